@@ -1,0 +1,4 @@
+#!/usr/bin/env bash
+# Run the test suite (creates/reuses .venv). Extra arguments go to pytest, e.g. `-m slow`.
+source "$(dirname "$0")/_env.sh"
+exec python -m pytest -q -n 2 "$@"
