@@ -1,0 +1,25 @@
+"""Shared pytest helpers."""
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path | None:
+    """The real-data folder: $CARE_JAX_SHARED_DATA, else ../shared/data beside the repository."""
+    env = os.environ.get("CARE_JAX_SHARED_DATA")
+    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "data", Path("/work/shared/data")]:
+        if cand.is_dir():
+            return cand
+    return None
+
+
+@pytest.fixture
+def shared_data() -> Path:
+    d = shared_data_dir()
+    if d is None:
+        pytest.skip("real data folder ../shared/data not found (set CARE_JAX_SHARED_DATA)")
+    return d
