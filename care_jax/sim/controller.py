@@ -140,10 +140,14 @@ def lqr_track(state: EgoState, ref_poses: jax.Array, wheel_base: jax.Array,
     return accel, steer_rate
 
 
-def plan_to_world(plan: jax.Array, state: EgoState) -> jax.Array:
-    """Ego-frame plan [F, 3] (of the frame at `state`) -> world poses [F+1, 3] with the current pose
-    prepended (as nuPlan planners output the current state first)."""
-    xy = G.to_world(plan[:, :2], jnp.stack([state.x, state.y]), state.yaw)
-    yaw = G.wrap_angle(plan[:, 2] + state.yaw)
-    now = jnp.stack([state.x, state.y, state.yaw])[None]
-    return jnp.concatenate([now, jnp.concatenate([xy, yaw[:, None]], 1)], 0)
+def plan_to_world(plan: jax.Array, state: EgoState, start: jax.Array | None = None) -> jax.Array:
+    """Ego-frame plan [F, 3] (of the frame at `state`) -> world poses [F+1, 3] with the pose at the
+    current time prepended: `start` [3] (ego frame) if given, else the current pose itself (as
+    nuPlan planners output the current state first; nuPlan's log-future planner starts from the
+    LOGGED current state instead, which gives the tracker its lateral-error feedback)."""
+    if start is None:
+        start = jnp.zeros((3,), plan.dtype)
+    full = jnp.concatenate([start[None], plan], 0)
+    xy = G.to_world(full[:, :2], jnp.stack([state.x, state.y]), state.yaw)
+    yaw = G.wrap_angle(full[:, 2] + state.yaw)
+    return jnp.concatenate([xy, yaw[:, None]], 1)

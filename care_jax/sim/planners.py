@@ -1,0 +1,347 @@
+"""Planners for the closed-loop simulator.
+
+A planner is an object with
+  * `params`: a pytree passed to the jitted rollout as an argument (None for rule-based planners),
+  * `prepare(world) -> aux`: per-scenario precomputation, run once inside the jitted rollout,
+  * `plan(params, inputs, world, aux, t, key) -> [F, 3]`: (x, y, yaw) at +0.1 .. +F*0.1 s in the ego
+    frame of `inputs` (unbatched ModelInputs from the feature builder at world index t).
+Everything runs inside `lax.scan` / `vmap`, so plans must be pure jnp with static shapes.
+
+Planners here: `LogReplayPlanner` (the expert: the log future from inputs.ego_future),
+`ConstantVelocityPlanner`, `RuleBasedPlanner` (a PDM-Closed-style IDM planner on the route
+centreline, see its docstring) and `LearnedPlanner` (a PlanTF/CARE checkpoint).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from care_jax import geometry as G
+from care_jax import world as W
+
+DT = 0.1
+
+
+class Planner:
+    name: str = "planner"
+    params: Any = None
+    future_steps: int = 80
+
+    def prepare(self, world: W.World):
+        return ()
+
+    def plan(self, params, inputs: W.ModelInputs, world: W.World, aux, t, key) -> jax.Array:
+        raise NotImplementedError
+
+    def start_pose(self, inputs: W.ModelInputs, world: W.World, t) -> jax.Array:
+        """The trajectory's pose at the current time (ego frame) given to the tracker: the
+        current pose itself (zeros) for every planner but log replay."""
+        return jnp.zeros((3,), jnp.float32)
+
+    # Planners are static arguments of jitted functions: hash by identity.
+    def __hash__(self):
+        return id(self)
+
+    def __eq__(self, other):
+        return self is other
+
+
+def _extrapolate(xy, yaw, valid, v0):
+    """Fill invalid trailing points of a plan [F, 2]/[F] at constant velocity from the last valid."""
+    F = xy.shape[0]
+    k = jnp.arange(F)
+    n_valid = jnp.sum(valid)
+    last = jnp.maximum(n_valid - 1, 0)
+    p_last = jnp.where(n_valid > 0, xy[last], jnp.zeros(2))
+    p_prev = jnp.where(n_valid > 1, xy[jnp.maximum(last - 1, 0)], jnp.zeros(2))
+    y_last = jnp.where(n_valid > 0, yaw[last], 0.0)
+    vel = jnp.where(n_valid > 0, (p_last - p_prev) / DT, jnp.stack([v0, 0.0]))
+    steps = (k - jnp.where(n_valid > 0, last, -1)).astype(jnp.float32)[:, None]
+    fill = p_last + steps * DT * vel
+    ok = valid & (k < n_valid)
+    return jnp.where(ok[:, None], xy, fill), jnp.where(ok, yaw, y_last)
+
+
+class LogReplayPlanner(Planner):
+    """The expert: the logged future of the ego in the current (simulated) ego frame. Where the
+    log ends the plan continues at the last logged velocity. As nuPlan's log-future planner, the
+    trajectory starts at the LOGGED current pose, so the tracker corrects the lateral drift."""
+
+    name = "log_replay"
+
+    def start_pose(self, inputs, world, t):
+        e = world.ego
+        xy = G.to_local(e.xy[t], inputs.origin, inputs.angle)
+        return jnp.concatenate([xy, G.wrap_angle(e.yaw[t] - inputs.angle)[None]]).astype(jnp.float32)
+
+    def plan(self, params, inputs, world, aux, t, key):
+        f = inputs.ego_future
+        yaw = jnp.arctan2(f[:, 3], f[:, 2])
+        xy, yaw = _extrapolate(f[:, :2], yaw, inputs.ego_future_valid, inputs.ego_state[3])
+        return jnp.concatenate([xy, yaw[:, None]], -1)
+
+
+class ConstantVelocityPlanner(Planner):
+    """Straight ahead at the current speed."""
+
+    name = "constant_velocity"
+
+    def plan(self, params, inputs, world, aux, t, key):
+        tt = DT * jnp.arange(1, self.future_steps + 1, dtype=jnp.float32)
+        v = jnp.maximum(inputs.ego_state[3], 0.0)
+        return jnp.stack([v * tt, jnp.zeros_like(tt), jnp.zeros_like(tt)], -1)
+
+
+class LearnedPlanner(Planner):
+    """A trained planner: `model.apply({'params': params}, inputs[None], train=False)` then the
+    highest-scoring mode (`care_jax.model.planner.best_plan`)."""
+
+    def __init__(self, model, params, name: str = "learned"):
+        self.model = model
+        self.params = params
+        self.name = name
+
+    @classmethod
+    def from_checkpoint(cls, path, name: str | None = None):
+        from care_jax.training.checkpoint import load_planner
+
+        config, model, params = load_planner(path)
+        obj = cls(model, params, name or str(path))
+        obj.config = config
+        return obj
+
+    def plan(self, params, inputs, world, aux, t, key):
+        from care_jax.model.planner import best_plan
+
+        batched = jax.tree_util.tree_map(lambda x: x[None], inputs)
+        out = self.model.apply({"params": params}, batched, train=False)
+        return best_plan(out)[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# Rule-based planner (PDM-Closed style)
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RuleBasedConfig:
+    speed_fractions: tuple = (0.2, 0.4, 0.6, 0.8, 1.0)
+    lateral_offsets: tuple = (0.0, 1.0, -1.0)
+    fallback_speed: float = 15.0
+    min_gap: float = 1.0
+    headway: float = 1.5
+    accel_max: float = 1.5
+    decel_max: float = 3.0
+    exponent: float = 10.0
+    proposal_steps: int = 40  # scored horizon (4 s)
+    score_every: int = 4  # score collisions every k steps
+    centerline_points: int = 120
+    brake_decel: float = 3.0
+
+
+@struct.dataclass
+class RouteAux:
+    center: jax.Array  # [C, 2] route centreline, world frame
+    limit: jax.Array  # [C] speed limit near each point (0 where unknown)
+    lane_start_s: jax.Array  # [R] arc length where each route lane starts
+    route_lanes: jax.Array  # [R]
+    route_valid: jax.Array  # [R]
+    ok: jax.Array  # [] a route centreline exists
+
+
+def route_centerline(world: W.World, num_points: int = 120):
+    """Concatenated centrelines of the route lanes, resampled to num_points; per-point speed limit;
+    arc length of each route lane's start."""
+    ln, rt = world.lanes, world.route
+    lanes = jnp.clip(rt.lanes, 0, None)
+    pts = ln.centerline[lanes]  # [R, P, 2]
+    pv = ln.point_valid[lanes] & rt.valid[:, None]
+    R, P = pv.shape
+    flat, fv = pts.reshape(R * P, 2), pv.reshape(R * P)
+    order = jnp.argsort(~fv, stable=True)  # valid points first, in route order
+    flat, fv = flat[order], fv[order]
+    lane_of = (jnp.arange(R * P) // P)[order]
+    cum = G.polyline_lengths(flat, fv)
+    center, ok = G.resample_polyline(flat, fv, num_points)
+    # per resampled point: the speed limit of the lane it came from
+    total = jnp.max(jnp.where(fv, cum, 0.0))
+    s_res = jnp.linspace(0.0, 1.0, num_points) * total
+    cum_m = jnp.where(fv, cum, total + 1.0 + jnp.arange(R * P))
+    idx = jnp.clip(jnp.searchsorted(cum_m, s_res, side="right") - 1, 0, R * P - 1)
+    lane_idx = lanes[lane_of[idx]]
+    limit = jnp.where(ln.has_speed_limit[lane_idx], ln.speed_limit[lane_idx], 0.0)
+    first = jnp.argmax((lane_of[:, None] == jnp.arange(R)[None]) & fv[:, None], axis=0)  # [R]
+    lane_start_s = cum[first]
+    return RouteAux(center=center, limit=limit, lane_start_s=lane_start_s, route_lanes=rt.lanes,
+                    route_valid=rt.valid, ok=ok & jnp.any(rt.valid))
+
+
+class RuleBasedPlanner(Planner):
+    """PDM-Closed-style planner (research/closed_loop_details.md §1), simplified:
+
+    * path: the route centreline (concatenated route lanes), shifted by 0 / +-1 m;
+    * 15 proposals = 3 paths x IDM at 5 fractions of the current lane's speed limit (PDM's IDM:
+      s0 1 m, T 1.5 s, a 1.5, b 3, exponent 10); leads = agents forecast at constant velocity
+      (in the path's Frenet frame) whose box reaches into the ego's corridor, and the start of any
+      red-light route lane;
+    * scoring over 4 s: no collision (ego box vs constant-velocity agent boxes, every 0.4 s) x
+      drivable (box corners inside some lane or drivable polygon at 2 s and 4 s) x progress
+      relative to the best proposal; ties go to the first (centreline, slowest);
+    * if every proposal collides: brake to a stop at `brake_decel` along the centreline.
+    Not modelled: LQR-simulation of the proposals (scored on the IDM poses directly), TTC and
+    comfort terms, PDM's route correction (the route comes from the world).
+    """
+
+    name = "rule_based"
+
+    def __init__(self, cfg: RuleBasedConfig = RuleBasedConfig()):
+        self.cfg = cfg
+
+    def prepare(self, world):
+        return route_centerline(world, self.cfg.centerline_points)
+
+    def plan(self, params, inputs, world, aux: RouteAux, t, key):
+        c = self.cfg
+        F = self.future_steps
+        origin, angle = inputs.origin, inputs.angle
+        v0 = jnp.maximum(inputs.ego_state[3], 0.0)
+        C = aux.center.shape[0]
+        cvalid = jnp.ones((C,), bool)
+        center = G.to_local(aux.center, origin, angle)
+        straight = jnp.stack([jnp.linspace(-10.0, 200.0, C), jnp.zeros(C)], -1)
+        center = jnp.where(aux.ok, center, straight)
+        cum = G.polyline_lengths(center, cvalid)
+        _, s_ego, _, _ = G.project_to_polyline(jnp.zeros(2), center, cvalid)
+        i_ego = jnp.clip(jnp.searchsorted(cum, s_ego) , 0, C - 1)
+        limit = jnp.where(aux.ok & (aux.limit[i_ego] > 0), aux.limit[i_ego], c.fallback_speed)
+        targets = limit * jnp.asarray(c.speed_fractions, jnp.float32)  # [V]
+        offsets = jnp.asarray(c.lateral_offsets, jnp.float32)  # [O]
+        ego_len, ego_wid = inputs.ego_shape[1], inputs.ego_shape[0]
+        r2c = W.PACIFICA_REAR_TO_CENTER
+
+        # agents at "now" in the path's Frenet frame, forecast at constant velocity
+        a_xy = inputs.agent_xy[:, -1]
+        a_vel = inputs.agent_vel[:, -1]
+        a_yaw = inputs.agent_yaw[:, -1]
+        a_shape = inputs.agent_shape[:, -1]
+        a_ok = inputs.agent_valid[:, -1]
+        _, a_s, a_head, a_lat = jax.vmap(lambda p: G.project_to_polyline(p, center, cvalid))(a_xy)
+        tang = jnp.stack([jnp.cos(a_head), jnp.sin(a_head)], -1)
+        norm = jnp.stack([-jnp.sin(a_head), jnp.cos(a_head)], -1)
+        a_vs = jnp.sum(a_vel * tang, -1)
+        a_vl = jnp.sum(a_vel * norm, -1)
+        rel = a_yaw - a_head
+        a_along = 0.5 * a_shape[:, 1] * jnp.abs(jnp.cos(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.sin(rel))
+        a_norm = 0.5 * a_shape[:, 1] * jnp.abs(jnp.sin(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.cos(rel))
+        # red lights on the route: a standing obstacle at the start of the lane
+        tl = world.lanes.tl_state[jnp.clip(aux.route_lanes, 0, None), t]
+        red = aux.route_valid & (tl == W.TL_RED) & aux.ok
+        red_s = jnp.where(red, aux.lane_start_s, jnp.inf)  # arc lengths are frame-independent
+
+        def lead(s, k, off):
+            """gap and lead speed for an ego rear axle at progress s [V] on path offset `off`."""
+            tk = k * DT
+            sj = a_s + a_vs * tk
+            lj = a_lat + a_vl * tk
+            front = s + r2c + 0.5 * ego_len
+            on = (a_ok & (jnp.abs(lj - off) < 0.5 * ego_wid + a_norm))[None] & (sj[None] > (s + r2c)[:, None])
+            gap_a = jnp.where(on, sj[None] - a_along[None] - front[:, None], jnp.inf)  # [V, N]
+            gap_r = jnp.where(red[None] & (red_s[None] > front[:, None] - 0.5), red_s[None] - front[:, None], jnp.inf)
+            gaps = jnp.concatenate([gap_a, gap_r], 1)
+            vls = jnp.concatenate([jnp.broadcast_to(a_vs, gap_a.shape), jnp.zeros(gap_r.shape)], 1)
+            j = jnp.argmin(gaps, 1)
+            g = jnp.take_along_axis(gaps, j[:, None], 1)[:, 0]
+            vl = jnp.take_along_axis(vls, j[:, None], 1)[:, 0]
+            return jnp.where(jnp.isfinite(g), g, 1e4), jnp.where(jnp.isfinite(g), vl, 0.0)
+
+        def idm_path(off):
+            def step(carry, k):
+                s, v = carry
+                gap, vl = lead(s, k, off)
+                s_star = c.min_gap + v * c.headway + v * (v - vl) / (2.0 * jnp.sqrt(c.accel_max * c.decel_max))
+                acc = c.accel_max * (1 - (v / jnp.maximum(targets, 1e-3)) ** c.exponent
+                                     - (s_star / jnp.maximum(gap, c.min_gap)) ** 2)
+                acc = jnp.clip(acc, -c.decel_max, c.accel_max)
+                s_new = s + v * DT
+                v_new = jnp.maximum(v + acc * DT, 0.0)
+                return (s_new, v_new), s_new
+
+            V = targets.shape[0]
+            _, s_traj = jax.lax.scan(step, (jnp.full((V,), s_ego), jnp.full((V,), v0)), jnp.arange(F))
+            return s_traj.T  # [V, F]
+
+        s_all = jax.vmap(idm_path)(offsets)  # [O, V, F]
+        pts, head = G.interpolate_polyline(center, cvalid, s_all)  # [O, V, F, 2], [O, V, F]
+        nrm = jnp.stack([-jnp.sin(head), jnp.cos(head)], -1)
+        pts = pts + offsets[:, None, None, None] * nrm
+        O, V = offsets.shape[0], targets.shape[0]
+        pts, head, s_flat = pts.reshape(O * V, F, 2), head.reshape(O * V, F), s_all.reshape(O * V, F)
+
+        # --- scoring ---------------------------------------------------------------------------
+        ks = jnp.arange(c.score_every - 1, c.proposal_steps, c.score_every)  # 0.4 s .. 4 s
+        e_c = pts[:, ks] + r2c * jnp.stack([jnp.cos(head[:, ks]), jnp.sin(head[:, ks])], -1)  # [Pp, K, 2]
+        tk = (ks + 1) * DT
+        f_xy = a_xy[None] + tk[:, None, None] * a_vel[None]  # [K, N, 2]
+        Pp, K, N = e_c.shape[0], ks.shape[0], a_xy.shape[0]
+        bs = (Pp, K, N)
+        hit = G.box_overlap(jnp.broadcast_to(e_c[:, :, None], bs + (2,)), jnp.broadcast_to(head[:, ks][:, :, None], bs),
+                            jnp.broadcast_to(ego_len, bs), jnp.broadcast_to(ego_wid, bs),
+                            jnp.broadcast_to(f_xy[None], bs + (2,)), jnp.broadcast_to(a_yaw, bs),
+                            jnp.broadcast_to(a_shape[:, 1], bs), jnp.broadcast_to(a_shape[:, 0], bs))
+        collide = jnp.any(hit & a_ok[None, None], axis=(1, 2))
+        kd = jnp.array([c.proposal_steps // 2 - 1, c.proposal_steps - 1])
+        corners = G.box_corners(pts[:, kd] + r2c * jnp.stack([jnp.cos(head[:, kd]), jnp.sin(head[:, kd])], -1),
+                                head[:, kd], ego_len, ego_wid)  # [Pp, 2, 4, 2]
+        corners_w = G.to_world(corners, origin, angle)
+        inside = drivable_contains(world, corners_w)
+        drivable = jnp.all(inside, axis=(1, 2)) | ~aux.ok
+        progress = s_flat[:, c.proposal_steps - 1] - s_ego
+        ok = ~collide & drivable
+        best_prog = jnp.max(jnp.where(ok, progress, 0.0))
+        ep = jnp.where(best_prog > 0.1, progress / jnp.maximum(best_prog, 0.1), 1.0)
+        score = jnp.where(ok, ep, 0.0)
+        b = jnp.argmax(score)
+        plan = jnp.concatenate([pts[b], head[b][:, None]], -1)
+
+        # emergency brake along the centreline
+        tt = DT * jnp.arange(1, F + 1)
+        stop_t = v0 / c.brake_decel
+        d = jnp.where(tt < stop_t, v0 * tt - 0.5 * c.brake_decel * tt ** 2, 0.5 * v0 * stop_t)
+        bp, bh = G.interpolate_polyline(center, cvalid, s_ego + d)
+        brake = jnp.concatenate([bp, bh[:, None]], -1)
+        return jnp.where(jnp.any(ok), plan, brake)
+
+
+def drivable_contains(world: W.World, points: jax.Array) -> jax.Array:
+    """points [..., 2] (world frame) inside some lane polygon or drivable polygon -> [...] bool."""
+    ln = world.lanes
+    poly = jnp.concatenate([ln.left, ln.right[:, ::-1]], 1)  # [L, 2P, 2]
+    pv = jnp.concatenate([ln.point_valid, ln.point_valid[:, ::-1]], 1) & ln.valid[:, None]
+    # make valid vertices a prefix (the right boundary is reversed)
+    order = jnp.argsort(~pv, axis=1, stable=True)
+    poly = jnp.take_along_axis(poly, order[..., None], 1)
+    pv = jnp.take_along_axis(pv, order, 1)
+    flat = points.reshape(-1, 2)
+    in_lane = jax.vmap(lambda q, m: G.point_in_polygon(flat, q, m))(poly, pv)  # [L, M]
+    dr = world.drivable
+    in_dr = jax.vmap(lambda q, m: G.point_in_polygon(flat, q, m))(dr.polygon, dr.point_valid & dr.valid[:, None])
+    inside = jnp.any(in_lane & ln.valid[:, None], 0) | jnp.any(in_dr & dr.valid[:, None], 0)
+    return inside.reshape(points.shape[:-1])
+
+
+PLANNERS = {
+    "log_replay": LogReplayPlanner,
+    "constant_velocity": ConstantVelocityPlanner,
+    "rule_based": RuleBasedPlanner,
+}
+
+
+def make_planner(name: str) -> Planner:
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; expected one of {sorted(PLANNERS)}")
+    return PLANNERS[name]()

@@ -1,0 +1,143 @@
+"""Closed-loop rollout tests. They use `care_jax.data.features.build` when it is importable and a
+small stand-in builder (ego, log future and the first N agents; no map) otherwise."""
+
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+from care_jax import geometry as G
+from care_jax import testing as TT
+from care_jax import world as W
+from care_jax.sim import planners as PL
+from care_jax.sim import rollout as RO
+
+NOW = 20
+
+
+def standin_build(world, t, N=8, H=21, F=80, M=4, K=20):
+    e, a = world.ego, world.agents
+    T = e.xy.shape[0]
+    origin, angle = e.xy[t], e.yaw[t]
+    v = G.rotate(e.vel[t], -angle)[0]
+    fi = t + 1 + jnp.arange(F)
+    fok = (fi < world.num_valid_steps) & e.valid[jnp.clip(fi, 0, T - 1)]
+    fc = jnp.clip(fi, 0, T - 1)
+    fxy = jnp.where(fok[:, None], G.to_local(e.xy[fc], origin, angle), 0.0)
+    fyaw = e.yaw[fc] - angle
+    fut = jnp.where(fok[:, None], jnp.concatenate([fxy, jnp.cos(fyaw)[:, None], jnp.sin(fyaw)[:, None]], -1), 0.0)
+    hi = jnp.clip(t - H + 1 + jnp.arange(H), 0, T - 1)
+    hok = a.valid[:N][:, hi] & ((t - H + 1 + jnp.arange(H)) >= 0)[None]
+    axy = jnp.where(hok[..., None], G.to_local(a.xy[:N][:, hi], origin, angle), 0.0)
+    avel = jnp.where(hok[..., None], G.rotate(a.vel[:N][:, hi], -angle), 0.0)
+    ayaw = jnp.where(hok, G.wrap_angle(a.yaw[:N][:, hi] - angle), 0.0)
+    ashape = jnp.where(hok[..., None], jnp.stack([a.width[:N][:, hi], a.length[:N][:, hi]], -1), 0.0)
+    z = jnp.zeros
+    return W.ModelInputs(
+        ego_state=jnp.stack([0.0, 0.0, 0.0, v, e.accel[t], e.steer[t]]).astype(jnp.float32),
+        ego_shape=jnp.stack([e.width, e.length]), agent_xy=axy, agent_yaw=ayaw, agent_vel=avel,
+        agent_shape=ashape, agent_valid=hok, agent_type=a.type[:N], agent_hist=z((N, H - 1, 9)),
+        map_points=z((M, K, 2)), map_vectors=z((M, K, 2)), map_point_valid=z((M, K), bool), map_pose=z((M, 3)),
+        map_type=z((M,), jnp.int32), map_on_route=z((M,), bool), map_tl=z((M,), jnp.int32),
+        map_speed_limit=z((M,)), map_has_speed_limit=z((M,), bool), map_valid=z((M,), bool),
+        ego_future=fut, ego_future_valid=fok, agent_future=z((N, F, 2)), agent_future_valid=z((N, F), bool),
+        origin=origin, angle=angle,
+    )
+
+
+try:  # the shared feature builder, once it is in the checkout
+    from care_jax.data.features import build as _real_build
+
+    BUILD = lambda w, t: _real_build(w, t, None, with_targets=True)  # noqa: E731
+except ImportError:
+    BUILD = standin_build
+
+
+def curved_world(v=8.0, kappa=0.01, acc=0.3, sizes=W.WorldSizes()):
+    """Ego on a constant-curvature arc with acceleration, agents from straight_road."""
+    w = TT.straight_road(sizes, ego_speed=v, agents=(TT.AgentSpec(x=30.0, y=3.5, vx=6.0),))
+    t = np.arange(sizes.num_steps) * 0.1
+    s = v * t + 0.5 * acc * t ** 2
+    yaw = kappa * s
+    w.ego.xy[:, 0] = np.sin(yaw) / kappa
+    w.ego.xy[:, 1] = (1 - np.cos(yaw)) / kappa
+    w.ego.yaw[:] = yaw
+    sp = v + acc * t
+    w.ego.vel[:, 0] = sp * np.cos(yaw)
+    w.ego.vel[:, 1] = sp * np.sin(yaw)
+    w.ego.accel[:] = acc
+    w.ego.steer[:] = np.arctan(kappa * 3.089)
+    return W.validate_world(w)
+
+
+def run(worlds, planner, cfg=RO.SimConfig(), build=None):
+    stacked = W.stack_worlds(worlds)
+    return RO.simulate(stacked, planner, cfg, build_fn=build or BUILD)
+
+
+def test_log_replay_reproduces_the_log():
+    # constant speed on a curve: tracks the log within a few centimetres
+    w0 = curved_world(acc=0.0)
+    log0 = run([w0], PL.LogReplayPlanner())
+    err0 = np.linalg.norm(np.asarray(log0.ego_xy[0]) - w0.ego.xy[NOW:NOW + 151], axis=-1)
+    assert err0.max() < 0.1, err0.max()
+    # accelerating at 0.3 m/s^2 on a curve: nuPlan's LQR lags a speed ramp by ~0.015 m/s
+    # (no longitudinal position feedback), so the along-track error grows to ~0.5 m in 15 s
+    w = curved_world()
+    log = run([w], PL.LogReplayPlanner())
+    err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + 151], axis=-1)
+    yaw_err = np.abs(np.asarray(G.wrap_angle(log.ego_yaw[0] - w.ego.yaw[NOW:NOW + 151])))
+    assert err[0] == 0.0
+    assert err.max() < 0.65, err.max()
+    assert yaw_err.max() < 0.02
+    assert np.asarray(log.valid).all()
+    assert log.ego_xy.shape == (1, 151, 2) and log.plans.shape == (1, 151, 80, 3)
+    # non-reactive agents are exactly the log
+    np.testing.assert_allclose(np.asarray(log.agent_xy[0, 0]), w.agents.xy[0, NOW:NOW + 151], atol=1e-5)
+
+
+def test_constant_velocity_drifts_from_a_curved_log_and_plans_are_in_the_ego_frame():
+    w = curved_world(kappa=0.02)
+    log = run([w], PL.ConstantVelocityPlanner())
+    err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + 151], axis=-1)
+    assert err[-1] > 20.0
+    # the executed heading barely changes: the plan is straight ahead in the ego frame
+    yaw = np.asarray(log.ego_yaw[0])
+    assert abs(yaw[-1] - yaw[0]) < 0.15  # only the initial steering unwinds
+    assert np.abs(np.asarray(log.ego_yaw_rate[0, 50:])).max() < 1e-3
+    np.testing.assert_allclose(np.asarray(log.plans[0, :, :, 1]), 0.0, atol=1e-6)
+
+
+def test_batched_rollout_equals_single_rollouts_and_reactive_agents_react():
+    w1 = curved_world()
+    w2 = TT.straight_road(ego_speed=0.0, agents=(TT.AgentSpec(x=-60.0, y=0.0, vx=10.0),))
+    cfg = RO.SimConfig(num_steps=60, reactive=True)
+    both = run([w1, w2], PL.LogReplayPlanner(), cfg)
+    one = run([w2], PL.LogReplayPlanner(), cfg)
+    np.testing.assert_allclose(np.asarray(both.ego_xy[1]), np.asarray(one.ego_xy[0]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(both.agent_xy[1]), np.asarray(one.agent_xy[0]), atol=1e-4)
+    # the agent behind the standing ego stops instead of driving through it (log: x = -40 + 10 t)
+    x = np.asarray(one.agent_xy[0, 0, :, 0])
+    assert x.max() + 2.25 < -1.127
+    assert np.asarray(one.ego_xy[0, :, 0]).max() < 0.05  # ego stays (log replay of a standing ego)
+
+
+def test_rule_based_planner_follows_the_route_and_stops_for_a_stopped_car():
+    w = TT.straight_road(ego_speed=8.0, agents=(TT.AgentSpec(x=70.0, y=0.0, vx=0.0),), speed_limit=10.0)
+    cfg = RO.SimConfig(num_steps=100)
+    log = run([w], PL.RuleBasedPlanner(), cfg)
+    xy = np.asarray(log.ego_xy[0])
+    assert np.abs(xy[:, 1]).max() < 0.6 or xy[-1, 1] > 0.5  # stays in lane or swerves left
+    front = xy[:, 0] + 1.461 + 2.588
+    hit = (front > 70.0 - 2.25) & (np.abs(xy[:, 1]) < 2.0)
+    assert not hit.any()
+
+
+def test_sim_config_from_mapping_rejects_unknown_fields():
+    c = RO.SimConfig.from_config({"num_steps": 10, "reactive": True, "idm": {"headway": 2.0}})
+    assert c.num_steps == 10 and c.reactive and c.idm.headway == 2.0
+    with pytest.raises(ValueError, match="unknown"):
+        RO.SimConfig.from_config({"nope": 1})
+    with pytest.raises(ValueError, match="world steps"):
+        RO.rollout_scenario(TT.straight_road(), PL.LogReplayPlanner(), None, jax.random.PRNGKey(0),
+                   RO.SimConfig(num_steps=151), build_fn=BUILD)
