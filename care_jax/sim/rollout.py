@@ -30,6 +30,7 @@ class SimConfig:
 
     num_steps: int = 150  # 15 s at 10 Hz after the 2 s history
     reactive: bool = False  # R-CLS (IDM vehicles) if True, else NR-CLS (log replay)
+    open_loop: bool = False  # OLS: the ego replays the log (nuPlan's log_play_back controller)
     tracker: TrackerConfig = TrackerConfig()
     bicycle: BicycleParams = BicycleParams()
     idm: AG.IDMConfig = AG.IDMConfig()
@@ -132,6 +133,8 @@ def rollout_scenario(world: W.World, planner: Planner, params, key: jax.Array, c
         start = planner.start_pose(inputs, world, t)
         acc, rate = lqr_track(ego, plan_to_world(plan, ego, start), L, cfg.tracker)
         ego_next = bicycle_step(ego, acc, rate, L, cfg.bicycle)
+        if cfg.open_loop:
+            ego_next = ego_state_from_world(world, jnp.minimum(t + 1, sizes.num_steps - 1))
         if cfg.reactive:
             c = ego.xy + e_center * jnp.stack([jnp.cos(ego.yaw), jnp.sin(ego.yaw)])
             idm_next = AG.idm_step(paths, idm, frame, sz[0], sz[1], c, ego.yaw, ego.vel, world.ego.length,

@@ -1,0 +1,177 @@
+"""Evaluation splits: which scenarios to score.
+
+A split name is one of
+  * a built-in synthetic split, stored as a JSON file in care_jax/evaluation/splits/:
+      `test-random`: a fixed random sample per scenario type from a seed range reserved for testing
+                     (disjoint from the candidate pool of test-hard and from training seeds);
+      `test-hard`:   per scenario type, the candidates on which the rule-based planner scores worst
+                     (NR-CLS), from a fixed pool of synthetic seeds (the way Test14-hard was mined
+                     with PDM-Closed); built once by `build_hard_split` and committed;
+  * a folder of ScenarioNet pickles (care_jax.data.scenarionet.load);
+  * `nuplan:<split name>` with a nuPlan root folder (care_jax.data.nuplan.split_scenarios).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from care_jax import world as W
+
+SPLIT_DIR = Path(__file__).with_name("splits")
+BUILTIN = ("test-random", "test-hard")
+CHALLENGE_TYPES = W.SCENARIO_TYPES[:-1]  # the 14 nuPlan types
+
+# Seed ranges of the synthetic generator. Training should use seeds below 1_000_000.
+RANDOM_SEED_RANGE = (1_000_000, 1_999_999)
+HARD_POOL_RANGE = (2_000_000, 2_999_999)
+
+
+class SplitError(ValueError):
+    pass
+
+
+def build_random_split(per_type: int = 20, seed: int = 0) -> dict:
+    """A fixed random sample of `per_type` seeds per scenario type from RANDOM_SEED_RANGE."""
+    rng = np.random.default_rng(seed)
+    lo, hi = RANDOM_SEED_RANGE
+    scen = []
+    for ty in CHALLENGE_TYPES:
+        for s in sorted(rng.choice(hi - lo, size=per_type, replace=False) + lo):
+            scen.append({"seed": int(s), "type": ty})
+    return {
+        "name": "test-random",
+        "how": f"numpy default_rng({seed}): {per_type} seeds per type, without replacement, from "
+               f"[{lo}, {hi}]; each scenario = care_jax.data.synthetic.generate(seed, cfg, scenario_type=type)",
+        "scenarios": scen,
+    }
+
+
+def hard_candidate_pool(per_type: int = 100, seed: int = 1) -> dict:
+    """The fixed candidate pool of test-hard: `per_type` seeds per type from HARD_POOL_RANGE."""
+    rng = np.random.default_rng(seed)
+    lo, hi = HARD_POOL_RANGE
+    return {ty: [int(s) for s in sorted(rng.choice(hi - lo, size=per_type, replace=False) + lo)]
+            for ty in CHALLENGE_TYPES}
+
+
+def build_hard_split(score_fn, per_type_pool: int = 100, keep: int = 20, seed: int = 1) -> dict:
+    """Run `score_fn(list of (seed, type)) -> list of scores` (the rule-based planner's NR-CLS) on the
+    candidate pool and keep the `keep` lowest-scoring per type (ties: lower seed first)."""
+    pool = hard_candidate_pool(per_type_pool, seed)
+    scen = []
+    for ty, seeds in pool.items():
+        scores = np.asarray(score_fn([(s, ty) for s in seeds]), np.float64)
+        order = np.lexsort((np.asarray(seeds), scores))[:keep]
+        scen += [{"seed": int(seeds[i]), "type": ty, "rule_based_nr_cls": float(scores[i])} for i in order]
+    return {
+        "name": "test-hard",
+        "how": f"candidate pool: numpy default_rng({seed}), {per_type_pool} seeds per type from {list(HARD_POOL_RANGE)}; "
+               f"scored with the rule-based planner (care_jax.sim.planners.RuleBasedPlanner) in NR-CLS; "
+               f"the {keep} lowest-scoring per type kept (as Test14-hard was mined with PDM-Closed)",
+        "scenarios": scen,
+    }
+
+
+def load_split_file(name: str) -> dict:
+    path = SPLIT_DIR / f"{name}.json"
+    if not path.is_file():
+        hint = (" (build it once with `python -m care_jax.evaluation.splits --build-hard`, which needs the "
+                "synthetic generator and the metrics)") if name == "test-hard" else ""
+        raise SplitError(f"split {name!r}: file {path} not found{hint}")
+    return json.loads(path.read_text())
+
+
+def describe(split: str) -> str:
+    return split
+
+
+def dump_split(spec: dict) -> str:
+    """JSON text with one scenario per line."""
+    head = {k: v for k, v in spec.items() if k != "scenarios"}
+    lines = ",\n".join("  " + json.dumps(s) for s in spec["scenarios"])
+    body = json.dumps(head, indent=1)[:-2]
+    return body + ',\n "scenarios": [\n' + lines + "\n ]\n}\n"
+
+
+def iter_split(split: str, cfg: Any = None, nuplan_root: str | None = None,
+               max_scenarios: int | None = None, per_type: int | None = None) -> Iterator[W.World]:
+    """Worlds of a split (see the module docstring), in a fixed order. `per_type` keeps the first
+    N scenarios of each type of a built-in split; `max_scenarios` caps the total."""
+    count = 0
+
+    def limit(it):
+        nonlocal count
+        for w in it:
+            if max_scenarios is not None and count >= max_scenarios:
+                return
+            count += 1
+            yield w
+
+    if split in BUILTIN:
+        spec = load_split_file(split)
+        try:
+            from care_jax.data import synthetic
+        except ImportError as e:
+            raise SplitError(f"split {split!r} needs care_jax.data.synthetic (the synthetic generator)") from e
+        seen: dict = {}
+        chosen = []
+        for sc in spec["scenarios"]:
+            seen[sc["type"]] = seen.get(sc["type"], 0) + 1
+            if per_type is None or seen[sc["type"]] <= per_type:
+                chosen.append(sc)
+        gen = ({"seed": s["seed"], "type": s["type"]} for s in chosen)
+        yield from limit(synthetic.generate(g["seed"], cfg, scenario_type=g["type"]) for g in gen)
+    elif split.startswith("nuplan:"):
+        if not nuplan_root:
+            raise SplitError(f"split {split!r} needs --nuplan-root DIR")
+        from care_jax.data import nuplan
+
+        yield from limit(nuplan.split_scenarios(split.split(":", 1)[1], nuplan_root, cfg))
+    else:
+        path = Path(split)
+        if not path.exists():
+            raise SplitError(f"split {split!r}: not a built-in split {BUILTIN}, not 'nuplan:<name>' and not an "
+                             f"existing ScenarioNet folder")
+        from care_jax.data import scenarionet
+
+        files = sorted(p for p in (path.rglob("*.pkl") if path.is_dir() else [path])
+                       if not p.name.startswith(("dataset_summary", "dataset_mapping")))
+        if not files:
+            raise SplitError(f"split {split!r}: no ScenarioNet .pkl files in {path}")
+        yield from limit(scenarionet.load(str(f), cfg) for f in files)
+
+
+def main(argv=None):  # pragma: no cover - build tool
+    import argparse
+
+    ap = argparse.ArgumentParser(description="build the built-in synthetic splits")
+    ap.add_argument("--build-random", action="store_true")
+    ap.add_argument("--build-hard", action="store_true")
+    ap.add_argument("--pool", type=int, default=100)
+    ap.add_argument("--keep", type=int, default=20)
+    args = ap.parse_args(argv)
+    SPLIT_DIR.mkdir(exist_ok=True)
+    if args.build_random:
+        (SPLIT_DIR / "test-random.json").write_text(dump_split(build_random_split()))
+    if args.build_hard:
+        from care_jax.evaluation import runner
+        from care_jax.sim.planners import RuleBasedPlanner
+        from care_jax.data import synthetic
+
+        planner = RuleBasedPlanner()
+
+        def score_fn(items):
+            worlds = [synthetic.generate(s, None, scenario_type=t) for s, t in items]
+            res = runner.evaluate_planner(planner, worlds, modes=("nr_cls",))
+            return [r["nr_cls"]["score"] for r in res["per_scenario"]]
+
+        spec = build_hard_split(score_fn, args.pool, args.keep)
+        (SPLIT_DIR / "test-hard.json").write_text(dump_split(spec))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,115 @@
+"""Evaluation library and eval.py, with stand-in metrics (care_jax.metrics is written in parallel)."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from care_jax import testing as TT
+from care_jax import world as W
+from care_jax.evaluation import plots, report, runner, splits
+from care_jax.sim import planners as PL
+from care_jax.sim.rollout import SimConfig
+from test_rollout import BUILD, curved_world
+
+STEPS = 90  # >= 80 so that OLS has a frame; short to keep the test fast
+
+
+def standin_cls(world, log, reactive):
+    c = log.ego_xy[:, None]  # [S, 1, 2]
+    d = jnp.linalg.norm(log.agent_xy.swapaxes(0, 1) - c, axis=-1)  # [S, A]
+    hit = jnp.any((d < 3.0) & log.agent_valid.swapaxes(0, 1))
+    S = log.ego_xy.shape[0]
+    ego_len = jnp.sum(jnp.linalg.norm(jnp.diff(log.ego_xy, axis=0), axis=-1))
+    exp = world.ego.xy[20:20 + S]
+    exp_len = jnp.sum(jnp.linalg.norm(jnp.diff(exp, axis=0), axis=-1))
+    prog = jnp.clip(jnp.maximum(ego_len, 2.0) / jnp.maximum(exp_len, 2.0), 0.0, 1.0)
+    return {"score": jnp.where(hit, 0.0, prog), "no_ego_at_fault_collisions": 1.0 - hit, "ego_progress": prog}
+
+
+def standin_ols(plans, expert):
+    err = jnp.mean(jnp.linalg.norm(plans[..., :2] - expert[..., :2], axis=-1))
+    return {"score": jnp.maximum(0.0, 1.0 - err / 8.0), "ade": err}
+
+
+FNS = runner.MetricFns(cls=standin_cls, ols=standin_ols)
+
+
+def worlds():
+    a = TT.straight_road(ego_speed=6.0, agents=(TT.AgentSpec(x=40.0, y=3.5, vx=5.0),), scenario_id="road_a")
+    b = curved_world()
+    b = b.replace(scenario_id=W.encode_id("curve_b"), scenario_type=np.int32(3))
+    return [a, b, a.replace(scenario_id=W.encode_id("road_c"))]
+
+
+def test_runner_scores_reference_planners_and_log_replay_wins(tmp_path):
+    cfg = SimConfig(num_steps=STEPS)
+    res = {}
+    for p in (PL.LogReplayPlanner(), PL.ConstantVelocityPlanner()):
+        res[p.name] = {"toy": runner.evaluate_planner(p, worlds(), runner.MODES, FNS, cfg, BUILD, batch_size=2)}
+    lr, cv = res["log_replay"]["toy"], res["constant_velocity"]["toy"]
+    assert len(lr["per_scenario"]) == 3 and lr["per_scenario"][1]["id"] == "curve_b"
+    assert lr["overall"]["ols"]["score"] > 0.999  # the log replays the log
+    assert lr["overall"]["nr_cls"]["score"] > 0.95
+    # on the curve, constant velocity leaves the log (lower OLS)
+    assert cv["per_scenario"][1]["ols"]["score"] < lr["per_scenario"][1]["ols"]["score"] - 0.1
+    assert lr["clearance"]["nr_cls"].shape == (3, STEPS + 1)
+    assert set(lr["per_type"]) == {W.SCENARIO_TYPES[3], "unknown"}
+
+    data = report.write_metrics_json(res, tmp_path / "metrics.json")
+    back = json.loads((tmp_path / "metrics.json").read_text())
+    assert back["planners"]["log_replay"]["toy"]["overall"]["nr_cls"]["score"] == pytest.approx(
+        lr["overall"]["nr_cls"]["score"])
+    assert len(back["planners"]["log_replay"]["toy"]["tail_risk"]["r_cls"]["cvar"]) == STEPS + 1
+    md = report.write_report(res, tmp_path / "report.md")
+    assert "| log_replay |" in md and "Collisions" in md and "NR-CLS" in md
+    plots.plot_tail_risk({k: v["toy"]["clearance"]["nr_cls"] for k, v in res.items()}, tmp_path / "tr.png")
+    plots.plot_ecdf({k: [r["nr_cls"]["score"] for r in v["toy"]["per_scenario"]] for k, v in res.items()},
+                    tmp_path / "ecdf.png")
+    assert (tmp_path / "tr.png").stat().st_size > 1000 and data["planners"]
+
+
+def test_tail_risk_curves_match_numpy():
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(200, 5))
+    cur = runner.tail_risk_curves(c, 0.9)
+    r = -c[:, 2]
+    var = np.quantile(r, 0.9)
+    assert cur["var"][2] == pytest.approx(var)
+    assert cur["cvar"][2] == pytest.approx(r[r >= var].mean())
+
+
+def test_gif_and_builtin_split_files(tmp_path):
+    w = worlds()[0]
+    log = runner.simulate_one(PL.LogReplayPlanner(), w, "nr_cls", SimConfig(num_steps=12), BUILD)
+    f = plots.animate(w, log, tmp_path / "a.gif", every=6)
+    from PIL import Image
+
+    im = Image.open(f)
+    assert im.n_frames == 3
+    spec = splits.load_split_file("test-random")
+    types = [s["type"] for s in spec["scenarios"]]
+    assert len(set(types)) == 14 and all(types.count(t) == 20 for t in set(types))
+    assert spec == json.loads(splits.dump_split(splits.build_random_split()))  # reproducible
+    pool = set(s for v in splits.hard_candidate_pool().values() for s in v)
+    assert not pool & {s["seed"] for s in spec["scenarios"]}  # disjoint seed ranges
+
+
+def test_eval_cli_end_to_end_with_standins(tmp_path, monkeypatch):
+    import eval as ev
+    from care_jax.sim import rollout as RO
+
+    monkeypatch.setattr(splits, "iter_split", lambda *a, **k: iter(worlds()[:2]))
+    monkeypatch.setattr(runner, "default_metric_fns", lambda: FNS)
+    monkeypatch.setattr(RO, "default_build_fn", lambda cfg=None: BUILD)
+    rc = ev.main(["--planner", "log_replay,constant_velocity", "--split", "toy", "--out", str(tmp_path),
+                  "--num-steps", str(STEPS), "--batch-size", "2", "--quiet", "--modes", "ols,nr_cls"])
+    assert rc == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(m["planners"]) == {"log_replay", "constant_velocity"}
+    assert (tmp_path / "report.md").is_file() and list((tmp_path / "gifs").glob("*.gif"))
+    with pytest.raises(SystemExit, match="not found"):
+        ev.main(["--ckpt", str(tmp_path / "missing"), "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="unknown planner"):
+        ev.main(["--planner", "nope", "--out", str(tmp_path)])
