@@ -32,6 +32,7 @@ def parse_args(argv=None):
     ap.add_argument("--num-steps", type=int, default=150)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-gif", action="store_true")
+    ap.add_argument("--gif-every", type=int, default=3, help="simulation steps per GIF frame")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
 
@@ -85,6 +86,7 @@ def main(argv=None) -> int:
     metric_fns = runner.default_metric_fns()
 
     results = {p.name: {} for p in planners}
+    builds = {}
     t_start = time.time()
     for split in split_names:
         worlds = list(splits.iter_split(split, config, args.nuplan_root, args.max_scenarios, per_type))
@@ -92,7 +94,7 @@ def main(argv=None) -> int:
             raise SystemExit(f"eval.py: split {split!r} has no scenarios")
         for p in planners:
             pcfg = getattr(p, "config", config)
-            build = default_build_fn(pcfg.features if hasattr(pcfg, "features") else None)
+            build = builds.setdefault(p.name, default_build_fn(pcfg.features if hasattr(pcfg, "features") else None))
             results[p.name][split] = runner.evaluate_planner(
                 p, worlds, modes, metric_fns, sim_cfg, build, args.batch_size, args.seed,
                 progress=not args.quiet, total=len(worlds))
@@ -121,11 +123,10 @@ def main(argv=None) -> int:
             for label, idx in (("worst", min(range(len(sc)), key=sc.__getitem__)),
                                ("best", max(range(len(sc)), key=sc.__getitem__))):
                 w = r0["worlds"][idx]
-                pcfg = getattr(p0, "config", config)
                 log = runner.simulate_one(p0, w, cl_mode, sim_cfg,
-                                          default_build_fn(pcfg.features if hasattr(pcfg, "features") else None))
+                                          builds[p0.name], batch_size=args.batch_size, seed=args.seed)
                 f = out / "gifs" / f"{tag}_{cl_mode}_{label}.gif"
-                plots.animate(w, log, f, title=f"{p0.name} {label} {r0['per_scenario'][idx]['id']} "
+                plots.animate(w, log, f, every=args.gif_every, title=f"{p0.name} {label} {r0['per_scenario'][idx]['id']} "
                                                f"({sc[idx]:.2f})")
                 plot_files[f"{label} scenario ({p0.name}, {split}, {cl_mode})"] = str(f.relative_to(out))
 

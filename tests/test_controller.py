@@ -39,7 +39,7 @@ def arc(t, v=8.0, a=0.0, kappa=0.02):
 def test_velocity_fit_matches_numpy_reference():
     t = np.arange(21) * DT
     poses = arc(t, v=6.0, a=1.0)
-    vel, acc = C.fit_velocity_profile(jnp.asarray(poses, jnp.float32), DT, 1e-4)
+    vel, acc = jax.jit(C.fit_velocity_profile, static_argnums=(1, 2))(jnp.asarray(poses, jnp.float32), DT, 1e-4)
     vr, ar = np_fit_velocity(poses, DT, 1e-4)
     np.testing.assert_allclose(np.asarray(vel), vr, atol=2e-2)
     # and both recover the true profile
@@ -55,19 +55,17 @@ def test_curvature_fit_recovers_constant_curvature():
 
 
 def _closed_loop(ref_fn, s0, steps=100, cfg=C.TrackerConfig()):
-    @jax.jit
-    def step(s, ref):
-        a, r = C.lqr_track(s, ref, jnp.float32(L), cfg)
-        return D.bicycle_step(s, a, r, jnp.float32(L))
+    refs = np.stack([ref_fn((k + np.arange(81)) * DT) for k in range(steps)])
+    want = ref_fn((np.arange(steps) + 1) * DT)
 
-    s, errs, speeds = s0, [], []
-    for k in range(steps):
-        ref = ref_fn((k + np.arange(81)) * DT)
-        s = step(s, jnp.asarray(ref, jnp.float32))
-        want = ref_fn(np.array([(k + 1) * DT]))[0]
-        errs.append(np.hypot(float(s.x) - want[0], float(s.y) - want[1]))
-        speeds.append(float(s.v))
-    return np.array(errs), np.array(speeds), s
+    def body(s, ref):
+        a, r = C.lqr_track(s, ref, jnp.float32(L), cfg)
+        s = D.bicycle_step(s, a, r, jnp.float32(L))
+        return s, (s.x, s.y, s.v)
+
+    s, (x, y, v) = jax.jit(lambda s, r: jax.lax.scan(body, s, r))(s0, jnp.asarray(refs, jnp.float32))
+    errs = np.hypot(np.asarray(x) - want[:, 0], np.asarray(y) - want[:, 1])
+    return errs, np.asarray(v), s
 
 
 def test_tracker_follows_a_curve_and_recovers_from_an_offset():
@@ -101,7 +99,8 @@ def test_fit_window_barely_changes_the_commands():
     f = jnp.float32
     s0 = D.EgoState(x=f(0.3), y=f(0.5), yaw=f(0.05), v=f(6.0), accel=f(0.2), steer=f(0.01), steer_rate=f(0), yaw_rate=f(0))
     ref = jnp.asarray(arc(np.arange(81) * DT, v=7.0, a=0.3, kappa=0.03), jnp.float32)
-    a20, r20 = C.lqr_track(s0, ref, f(L), C.TrackerConfig(fit_steps=20))
-    a80, r80 = C.lqr_track(s0, ref, f(L), C.TrackerConfig(fit_steps=80))
+    track = jax.jit(C.lqr_track, static_argnums=3)
+    a20, r20 = track(s0, ref, f(L), C.TrackerConfig(fit_steps=20))
+    a80, r80 = track(s0, ref, f(L), C.TrackerConfig(fit_steps=80))
     assert abs(float(a20) - float(a80)) < 0.05
     assert abs(float(r20) - float(r80)) < 0.02

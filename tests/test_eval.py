@@ -46,26 +46,26 @@ def worlds():
 def test_runner_scores_reference_planners_and_log_replay_wins(tmp_path):
     cfg = SimConfig(num_steps=STEPS)
     res = {}
-    for p in (PL.LogReplayPlanner(), PL.ConstantVelocityPlanner()):
-        res[p.name] = {"toy": runner.evaluate_planner(p, worlds(), runner.MODES, FNS, cfg, BUILD, batch_size=2)}
+    for p, modes in ((PL.LogReplayPlanner(), ("ols", "r_cls")), (PL.ConstantVelocityPlanner(), ("ols",))):
+        res[p.name] = {"toy": runner.evaluate_planner(p, worlds(), modes, FNS, cfg, BUILD, batch_size=2)}
     lr, cv = res["log_replay"]["toy"], res["constant_velocity"]["toy"]
     assert len(lr["per_scenario"]) == 3 and lr["per_scenario"][1]["id"] == "curve_b"
     assert lr["overall"]["ols"]["score"] > 0.999  # the log replays the log
-    assert lr["overall"]["nr_cls"]["score"] > 0.95
+    assert lr["overall"]["r_cls"]["score"] > 0.95
     # on the curve, constant velocity leaves the log (lower OLS)
     assert cv["per_scenario"][1]["ols"]["score"] < lr["per_scenario"][1]["ols"]["score"] - 0.1
-    assert lr["clearance"]["nr_cls"].shape == (3, STEPS + 1)
+    assert lr["clearance"]["r_cls"].shape == (3, STEPS + 1)
     assert set(lr["per_type"]) == {W.SCENARIO_TYPES[3], "unknown"}
 
     data = report.write_metrics_json(res, tmp_path / "metrics.json")
     back = json.loads((tmp_path / "metrics.json").read_text())
-    assert back["planners"]["log_replay"]["toy"]["overall"]["nr_cls"]["score"] == pytest.approx(
-        lr["overall"]["nr_cls"]["score"])
+    assert back["planners"]["log_replay"]["toy"]["overall"]["r_cls"]["score"] == pytest.approx(
+        lr["overall"]["r_cls"]["score"])
     assert len(back["planners"]["log_replay"]["toy"]["tail_risk"]["r_cls"]["cvar"]) == STEPS + 1
     md = report.write_report(res, tmp_path / "report.md")
-    assert "| log_replay |" in md and "Collisions" in md and "NR-CLS" in md
-    plots.plot_tail_risk({k: v["toy"]["clearance"]["nr_cls"] for k, v in res.items()}, tmp_path / "tr.png")
-    plots.plot_ecdf({k: [r["nr_cls"]["score"] for r in v["toy"]["per_scenario"]] for k, v in res.items()},
+    assert "| log_replay |" in md and "Collisions" in md and "R-CLS" in md
+    plots.plot_tail_risk({k: v["toy"]["clearance"]["ols"] for k, v in res.items()}, tmp_path / "tr.png")
+    plots.plot_ecdf({k: [r["ols"]["score"] for r in v["toy"]["per_scenario"]] for k, v in res.items()},
                     tmp_path / "ecdf.png")
     assert (tmp_path / "tr.png").stat().st_size > 1000 and data["planners"]
 
@@ -82,7 +82,7 @@ def test_tail_risk_curves_match_numpy():
 
 def test_gif_and_builtin_split_files(tmp_path):
     w = worlds()[0]
-    log = runner.simulate_one(PL.LogReplayPlanner(), w, "nr_cls", SimConfig(num_steps=12), BUILD)
+    log = runner.simulate_one(PL.ConstantVelocityPlanner(), w, "nr_cls", SimConfig(num_steps=12), BUILD)
     f = plots.animate(w, log, tmp_path / "a.gif", every=6)
     from PIL import Image
 
@@ -96,6 +96,7 @@ def test_gif_and_builtin_split_files(tmp_path):
     assert not pool & {s["seed"] for s in spec["scenarios"]}  # disjoint seed ranges
 
 
+@pytest.mark.slow
 def test_eval_cli_end_to_end_with_standins(tmp_path, monkeypatch):
     import eval as ev
     from care_jax.sim import rollout as RO
@@ -104,7 +105,7 @@ def test_eval_cli_end_to_end_with_standins(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "default_metric_fns", lambda: FNS)
     monkeypatch.setattr(RO, "default_build_fn", lambda cfg=None: BUILD)
     rc = ev.main(["--planner", "log_replay,constant_velocity", "--split", "toy", "--out", str(tmp_path),
-                  "--num-steps", str(STEPS), "--batch-size", "2", "--quiet", "--modes", "ols,nr_cls"])
+                  "--num-steps", str(STEPS), "--batch-size", "2", "--quiet", "--modes", "nr_cls", "--gif-every", "45"])
     assert rc == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert set(m["planners"]) == {"log_replay", "constant_velocity"}

@@ -112,10 +112,14 @@ def test_batched_rollout_equals_single_rollouts_and_reactive_agents_react():
     w1 = curved_world()
     w2 = TT.straight_road(ego_speed=0.0, agents=(TT.AgentSpec(x=-60.0, y=0.0, vx=10.0),))
     cfg = RO.SimConfig(num_steps=60, reactive=True)
-    both = run([w1, w2], PL.LogReplayPlanner(), cfg)
-    one = run([w2], PL.LogReplayPlanner(), cfg)
-    np.testing.assert_allclose(np.asarray(both.ego_xy[1]), np.asarray(one.ego_xy[0]), atol=1e-4)
-    np.testing.assert_allclose(np.asarray(both.agent_xy[1]), np.asarray(one.agent_xy[0]), atol=1e-4)
+    planner = PL.LogReplayPlanner()
+    both = run([w1, w2], planner, cfg)
+    swapped = run([w2, w1], planner, cfg)  # same shapes: one compilation; results follow the scenario
+    one = jax.tree_util.tree_map(lambda x: x[0], swapped)
+    np.testing.assert_allclose(np.asarray(both.ego_xy[1]), np.asarray(one.ego_xy), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(both.agent_xy[1]), np.asarray(one.agent_xy), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(both.ego_xy[0]), np.asarray(swapped.ego_xy[1]), atol=1e-4)
+    one = jax.tree_util.tree_map(lambda x: x[None], one)
     # the agent behind the standing ego stops instead of driving through it (log: x = -40 + 10 t)
     x = np.asarray(one.agent_xy[0, 0, :, 0])
     assert x.max() + 2.25 < -1.127

@@ -196,7 +196,8 @@ def tail_risk_curves(clear: np.ndarray, alpha: float = 0.9) -> dict:
 
 def simulate_one(planner: Planner, world: W.World, mode: str, sim_cfg: SimConfig | None = None,
                  build_fn: Callable | None = None, batch_size: int = 1, seed: int = 0) -> SimLog:
-    """One scenario's SimLog (numpy), e.g. for an animation."""
+    """One scenario's SimLog (numpy), e.g. for an animation. With the batch size of an earlier
+    `evaluate_planner` call it reuses that compiled rollout."""
     sim_cfg = sim_cfg or SimConfig()
     cfg = dataclasses.replace(sim_cfg, reactive=(mode == "r_cls"), open_loop=(mode == "ols"))
     roll = make_rollout(planner, cfg, build_fn or default_build_fn())

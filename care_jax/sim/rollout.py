@@ -11,6 +11,7 @@ so the history the planner sees is the simulated one. The whole rollout is one `
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -158,10 +159,20 @@ def rollout_scenario(world: W.World, planner: Planner, params, key: jax.Array, c
 
 
 def make_rollout(planner: Planner, cfg: SimConfig = SimConfig(), build_fn: Callable | None = None):
-    """A jitted `fn(worlds [B], keys [B, 2], params) -> SimLog [B]` (vmapped over scenarios)."""
-    build_fn = build_fn or default_build_fn()
+    """A jitted `fn(worlds [B], keys [B, 2], params) -> SimLog [B]` (vmapped over scenarios).
+    Cached per (planner, cfg, build_fn), so repeated calls reuse the compiled program."""
+    return _make_rollout(planner, cfg, build_fn or _default_build())
+
+
+@functools.lru_cache(maxsize=64)
+def _make_rollout(planner, cfg, build_fn):
     fn = lambda w, k, p: rollout_scenario(w, planner, p, k, cfg, build_fn)  # noqa: E731
     return jax.jit(jax.vmap(fn, in_axes=(0, 0, None)))
+
+
+@functools.lru_cache(maxsize=8)
+def _default_build():
+    return default_build_fn()
 
 
 def simulate(worlds: W.World, planner: Planner, cfg: SimConfig = SimConfig(), seed: int = 0,
