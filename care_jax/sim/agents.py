@@ -51,7 +51,9 @@ class IDMConfig:
     exponent: float = 4.0  # delta
     radius: float = 100.0  # m, agents farther from the ego centre are removed
     lookahead: float = 60.0  # m of path searched for a lead
-    lookahead_points: int = 16
+    lookahead_points: int = 13  # 5 m apart
+    path_points: int = 256  # logged path resampled at uniform arc length
+    candidates: int = 8  # nearest objects (not behind) tested against each agent's path
     extension_s: float = 10.0  # path extension beyond the log, in seconds of the final speed
     lane_snap_distance: float = 5.0  # m, lane used for the speed limit must be this close
     replay_bicycles: bool = True  # nuPlan drops bicycles in R-CLS; we replay them by default
@@ -60,9 +62,9 @@ class IDMConfig:
 
 @struct.dataclass
 class AgentPaths:
-    xy: jax.Array  # [A, P, 2] logged centres from the start on, forward-filled, + extension point
+    xy: jax.Array  # [A, P, 2] logged centres from the start on + extension, uniform in arc length
     yaw: jax.Array  # [A, P] unwrapped logged headings
-    cum: jax.Array  # [A, P] cumulative arc length
+    cum: jax.Array  # [A, P] arc length of each point (uniform: total * linspace(0, 1, P))
     target_speed: jax.Array  # [A]
     length: jax.Array  # [A] box size at the start
     width: jax.Array  # [A]
@@ -133,6 +135,12 @@ def idm_init(world: W.World, t0: int, cfg: IDMConfig = IDMConfig()):
     xy = jnp.concatenate([xy, last[:, None]], 1)
     yaw = jnp.concatenate([yaw, yaw[:, -1:]], 1)
     cum = G.polyline_lengths(xy, jnp.ones(xy.shape[:2], bool))
+    # resample at uniform arc length so that lookups during the rollout are index arithmetic
+    n = cfg.path_points
+    s_u = cum[:, -1:] * jnp.linspace(0.0, 1.0, n)[None]  # [A, n]
+    xy_u = jax.vmap(_interp)(cum, xy, s_u)
+    yaw_u = jax.vmap(_interp)(cum, yaw, s_u)
+    xy, yaw, cum = xy_u, yaw_u, s_u
     controlled = (a.type == W.VEHICLE) & a.valid[:, t0]
     target = jax.vmap(lambda p: _lane_speed_limit(world, p, cfg))(a.xy[:, t0])
     paths = AgentPaths(xy=xy, yaw=yaw, cum=cum, target_speed=target, length=a.length[:, t0], width=a.width[:, t0],
@@ -151,10 +159,20 @@ def _interp(cum, values, s):
     return values[idx] * (1.0 - w) + values[idx + 1] * w
 
 
+def _interp_uniform(cum, values, s):
+    """_interp for uniformly spaced cum (cum[i] = total * i / (P-1)): no search."""
+    P = cum.shape[0]
+    total = cum[-1]
+    u = jnp.clip(s / jnp.maximum(total, 1e-6), 0.0, 1.0) * (P - 1)
+    idx = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, P - 2)
+    w = (u - idx).reshape(jnp.shape(s) + (1,) * (values.ndim - 1))
+    return values[idx] * (1.0 - w) + values[idx + 1] * w
+
+
 def idm_pose(paths: AgentPaths, state: IDMState):
     """Centre [A, 2], heading [A] and world velocity [A, 2] of the IDM agents."""
-    xy = jax.vmap(_interp)(paths.cum, paths.xy, state.s)
-    yaw = jax.vmap(_interp)(paths.cum, paths.yaw, state.s)
+    xy = jax.vmap(_interp_uniform)(paths.cum, paths.xy, state.s)
+    yaw = jax.vmap(_interp_uniform)(paths.cum, paths.yaw, state.s)
     vel = state.v[:, None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
     return xy, G.wrap_angle(yaw), vel
 
@@ -188,38 +206,64 @@ def _extent(length, width, rel_yaw):
     return along, normal
 
 
+def _first_min_onehot(x):
+    """One-hot [.., n] float of the first minimum along the last axis."""
+    is_min = x <= jnp.min(x, -1, keepdims=True)
+    first = is_min & (jnp.cumsum(is_min.astype(jnp.int32), -1) == 1)
+    return first.astype(jnp.float32)
+
+
 def find_leads(paths: AgentPaths, state: IDMState, frame: AgentFrame, agent_len, agent_wid,
                ego_center, ego_yaw, ego_vel, ego_length, ego_width, cfg: IDMConfig = IDMConfig()):
-    """Gap [A] and lead speed [A] for every agent along its path (no lead: end of path, speed 0)."""
+    """Gap [A] and lead speed [A] for every agent along its path (no lead: end of path, speed 0).
+
+    Candidates per agent: the `cfg.candidates` nearest objects (other agents and the ego) that are
+    not behind it; each is projected onto the agent's lookahead polyline."""
     K = cfg.lookahead_points
     ds = jnp.linspace(0.0, cfg.lookahead, K)
     total = paths.cum[:, -1]
     s_look = jnp.minimum(state.s[:, None] + ds[None], total[:, None])  # [A, K]
-    look = jax.vmap(_interp)(paths.cum, paths.xy, s_look)  # [A, K, 2]
+    look = jax.vmap(_interp_uniform)(paths.cum, paths.xy, s_look)  # [A, K, 2]
+    A = frame.xy.shape[0]
     # the objects: every agent (current frame) and the ego
     o_xy = jnp.concatenate([frame.xy, ego_center[None]], 0)  # [A+1, 2]
     o_yaw = jnp.concatenate([frame.yaw, ego_yaw[None]], 0)
     o_vel = jnp.concatenate([frame.vel, ego_vel[None]], 0)
     o_len = jnp.concatenate([agent_len, ego_length[None]], 0)
     o_wid = jnp.concatenate([agent_wid, ego_width[None]], 0)
-    A = frame.xy.shape[0]
     o_ok = jnp.concatenate([frame.valid, jnp.ones((1,), bool)], 0)
+    # candidate preselection by distance (cheap, [A, A+1])
+    rel = o_xy[None] - frame.xy[:, None]  # [A, A+1, 2]
+    dist = jnp.linalg.norm(rel, axis=-1)
+    fwd = rel[..., 0] * jnp.cos(frame.yaw)[:, None] + rel[..., 1] * jnp.sin(frame.yaw)[:, None]
     not_self = jnp.arange(A)[:, None] != jnp.arange(A + 1)[None, :]
-    look_ok = jnp.ones((K,), bool)
-
-    def per_agent(poly):
-        return jax.vmap(lambda p: G.project_to_polyline(p, poly, look_ok))(o_xy)
-
-    dist, s_proj, heading, lateral = jax.vmap(per_agent)(look)  # [A, A+1]
-    along, normal = _extent(o_len[None], o_wid[None], o_yaw[None] - heading)
-    on_path = (jnp.abs(lateral) <= 0.5 * paths.width[:, None] + normal) & (s_proj > 1e-3)
-    on_path = on_path & o_ok[None] & not_self & (s_proj < cfg.lookahead - 1e-3)
-    gap = s_proj - 0.5 * paths.length[:, None] - along
-    gap = jnp.where(on_path, gap, jnp.inf)
-    j = jnp.argmin(gap, axis=1)
-    lead_gap = jnp.take_along_axis(gap, j[:, None], 1)[:, 0]
-    h = jnp.take_along_axis(heading, j[:, None], 1)[:, 0]
-    lead_v = jnp.sum(o_vel[j] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1), -1)
+    cand_ok = o_ok[None] & not_self & (fwd > -0.5 * o_len[None] - 0.5 * paths.length[:, None]) & (
+        dist < cfg.lookahead + 0.5 * o_len[None] + 5.0)
+    M = min(cfg.candidates, A + 1)
+    _, idx = jax.lax.top_k(jnp.where(cand_ok, -dist, -jnp.inf), M)  # [A, M]
+    c_ok = jnp.take_along_axis(cand_ok, idx, 1)
+    q = o_xy[idx]  # [A, M, 2]
+    # projection onto each agent's lookahead polyline
+    a, b = look[:, :-1], look[:, 1:]  # [A, K-1, 2]
+    ab = b - a
+    ab2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-9)
+    seg_len = jnp.sqrt(ab2)
+    seg_s = jnp.concatenate([jnp.zeros((A, 1)), jnp.cumsum(seg_len, 1)[:, :-1]], 1)
+    seg_h = jnp.arctan2(ab[..., 1], ab[..., 0])
+    r = q[:, :, None] - a[:, None]  # [A, M, K-1, 2]
+    tt = jnp.clip(jnp.sum(r * ab[:, None], -1) / ab2[:, None], 0.0, 1.0)
+    d2 = jnp.sum((r - tt[..., None] * ab[:, None]) ** 2, -1)
+    oh = _first_min_onehot(d2)  # [A, M, K-1] (no argmin / gathers: slow on XLA:CPU)
+    t_k = jnp.sum(tt * oh, -1)
+    s_k = jnp.sum((seg_s[:, None] + tt * seg_len[:, None]) * oh, -1)
+    h_k = jnp.sum(seg_h[:, None] * oh, -1)
+    lat = jnp.sqrt(jnp.sum(d2 * oh, -1))
+    along, normal = _extent(o_len[idx], o_wid[idx], o_yaw[idx] - h_k)
+    on_path = (lat <= 0.5 * paths.width[:, None] + normal) & (s_k > 1e-3) & (s_k < cfg.lookahead - 1e-3) & c_ok
+    gap = jnp.where(on_path, s_k - 0.5 * paths.length[:, None] - along, jnp.inf)
+    lead_gap = jnp.min(gap, axis=1)
+    v_along = jnp.sum(o_vel[idx] * jnp.stack([jnp.cos(h_k), jnp.sin(h_k)], -1), -1)  # [A, M]
+    lead_v = jnp.sum(v_along * _first_min_onehot(gap), 1)
     has = jnp.isfinite(lead_gap)
     remaining = total - state.s
     end_gap = jnp.where(remaining < cfg.lookahead, remaining - 0.5 * paths.length, 1e6)
