@@ -65,7 +65,7 @@ def timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
-def bench_rollout(planner, n, steps, reactive, build, metrics):
+def bench_rollout(planner, n, steps, reactive, build, metrics, reps=3):
     from care_jax.sim.rollout import SimConfig, make_rollout
 
     worlds = make_worlds(n)
@@ -78,7 +78,7 @@ def bench_rollout(planner, n, steps, reactive, build, metrics):
     else:
         fn = roll
     _, t_first = timed(fn, worlds, keys, planner.params)
-    _, t_run = timed(fn, worlds, keys, planner.params)
+    t_run = min(timed(fn, worlds, keys, planner.params)[1] for _ in range(reps))  # min: the machine is shared
     ss = n * (steps + 1)
     return dict(scenarios=n, compile_s=t_first - t_run, run_s=t_run, steps_per_s=ss / t_run)
 
@@ -92,6 +92,7 @@ def main(argv=None):
     ap.add_argument("--learned-scenarios", type=int, default=32)
     ap.add_argument("--features-file", default=None)
     ap.add_argument("--no-metrics", action="store_true")
+    ap.add_argument("--reps", type=int, default=3, help="timed runs after compilation (min is reported)")
     args = ap.parse_args(argv)
 
     features = load_features(args.features_file)
@@ -106,12 +107,15 @@ def main(argv=None):
             print("# care_jax.metrics not importable: timing the simulator alone")
     from care_jax.sim.planners import LogReplayPlanner
 
+    import os
+
+    print(f"# load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"# jax {jax.__version__} on {jax.devices()[0].platform}, {args.steps} steps, "
           f"{'reactive (IDM)' if args.reactive else 'non-reactive'}")
     print("| planner | scenarios | compile s | run s | scenario-steps/s |")
     print("|---|---|---|---|---|")
     for n in (int(x) for x in args.scenarios.split(",")):
-        r = bench_rollout(LogReplayPlanner(), n, args.steps, args.reactive, build, metrics)
+        r = bench_rollout(LogReplayPlanner(), n, args.steps, args.reactive, build, metrics, args.reps)
         print(f"| log_replay | {n} | {r['compile_s']:.1f} | {r['run_s']:.2f} | {r['steps_per_s']:.0f} |", flush=True)
 
     if args.learned:
@@ -134,7 +138,7 @@ def main(argv=None):
             jax.block_until_ready(fwd(params, inputs))
         t_fwd = (time.perf_counter() - t0) / reps
         planner = LearnedPlanner(model, params, "plantf_random")
-        r = bench_rollout(planner, n, args.steps, args.reactive, build, metrics)
+        r = bench_rollout(planner, n, args.steps, args.reactive, build, metrics, reps=1)
         fwd_total = t_fwd * (args.steps + 1)
         print(f"\n# (b) learned planner, batch {n}: forward {t_fwd * 1e3:.1f} ms/step "
               f"({n / t_fwd:.1f} samples/s), x{args.steps + 1} steps = {fwd_total:.1f} s")

@@ -145,3 +145,22 @@ def test_sim_config_from_mapping_rejects_unknown_fields():
     with pytest.raises(ValueError, match="world steps"):
         RO.rollout_scenario(TT.straight_road(), PL.LogReplayPlanner(), None, jax.random.PRNGKey(0),
                    RO.SimConfig(num_steps=151), build_fn=BUILD)
+
+
+@pytest.mark.realdata
+def test_log_replay_on_real_scenarionet_scenes(shared_data):
+    """Real recorded scenes: log replay follows the log closely. Skips until the ScenarioNet reader
+    is in the checkout."""
+    scenarionet = pytest.importorskip("care_jax.data.scenarionet")
+    files = sorted(p for p in shared_data.rglob("*.pkl") if not p.name.startswith("dataset_"))[:2]
+    if not files:
+        pytest.skip("no ScenarioNet pickles in the shared data")
+    for f in files:
+        w = scenarionet.load(str(f))
+        n = int(w.num_valid_steps) - NOW - 1
+        if n < 20:
+            continue
+        log = run([w], PL.LogReplayPlanner(), RO.SimConfig(num_steps=min(150, n)))
+        m = np.asarray(log.valid[0]) & w.ego.valid[NOW:NOW + log.ego_xy.shape[1]]
+        err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + log.ego_xy.shape[1]], axis=-1)[m]
+        assert np.median(err) < 0.5 and err.max() < 3.0, (f.name, np.median(err), err.max())
