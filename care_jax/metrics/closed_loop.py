@@ -371,7 +371,8 @@ def log_from_world(world: W.World, num_steps: int = 151, now: int = 20, dt: floa
     yaw = e.yaw[tc]
     heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
     yaw_all = jnp.unwrap(e.yaw)
-    yaw_rate_all = jnp.concatenate([jnp.diff(yaw_all) / dt, jnp.zeros((1,), jnp.float32)])
+    d_yaw = jnp.diff(yaw_all) / dt
+    yaw_rate_all = jnp.concatenate([d_yaw, d_yaw[-1:]])  # forward difference, last one repeated
     n_world = jnp.minimum(T, world.num_valid_steps)
     fut = jnp.clip(tc[:, None] + jnp.arange(1, future_steps + 1)[None], 0, n_world - 1)  # [S, F]
     f_xy = G.to_local(e.xy[fut], e.xy[tc][:, None], yaw[:, None])
