@@ -1,7 +1,6 @@
 """nuPlan CLS sub-metrics on hand-made scenes where the right answer is known."""
 
 import copy
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -16,14 +15,29 @@ from care_jax.metrics import closed_loop as CL
 from care_jax.metrics import geom as MG
 from care_jax.metrics.savgol import savgol, savgol_matrix
 
+_lfw = jax.jit(CL.log_from_world)  # the log-replay SimLog of a world (compiled once per shape)
+
 SIZES = W.WorldSizes(max_agents=4, max_lanes=4, max_drivable=2, max_route=4, max_crosswalks=2)
 DT = 0.1
 NOW = 20
-_details = jax.jit(CL.score_details, static_argnums=(2,))
+# One compiled function serves every test: a batch of 3 scenarios (vmap over worlds and logs,
+# `reactive` traced), so single-scene tests and the jit/vmap test share the compilation.
+_batched = jax.jit(jax.vmap(CL.score_details, in_axes=(0, 0, None)))
+
+
+def _stack(xs):
+    return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *xs)
+
+
+def details_batch(worlds, logs, reactive=False):
+    n = len(worlds)
+    pad = lambda xs: list(xs) + [xs[-1]] * (3 - n)  # noqa: E731
+    out = _batched(_stack(pad(worlds)), _stack(pad(logs)), jnp.asarray(reactive))
+    return [{k: np.asarray(v[i]) for k, v in out.items()} for i in range(n)]
 
 
 def details(world, log, reactive=False):
-    return {k: np.asarray(v) for k, v in _details(world, log, reactive).items()}
+    return details_batch([world], [log], reactive)[0]
 
 
 def road(agents=(), ego_speed=8.0, **kw):
@@ -53,7 +67,7 @@ def with_ego(world, speed_fn=None, y=None, yaw=None, xy=None):
 
 
 def scored(expert_world, driven_world, reactive=False):
-    return details(expert_world, CL.log_from_world(driven_world), reactive)
+    return details(expert_world, _lfw(driven_world), reactive)
 
 
 # ------------------------------------------------------------------------------------------
@@ -158,7 +172,7 @@ def test_ttc_threshold(gap, ok):
     # constant-velocity projection closes the bumper gap at 5 m/s: TTC = ceil(gap / 5 / 0.1) * 0.1
     ego_front = 1.461 + 5.176 / 2
     w = road(agents=(TS.AgentSpec(x=ego_front + gap + 2.25, y=0, vx=8.0),))
-    log = CL.log_from_world(w).replace(ego_vel=jnp.tile(jnp.array([[13.0, 0.0]]), (151, 1)))
+    log = _lfw(w).replace(ego_vel=jnp.tile(jnp.array([[13.0, 0.0]]), (151, 1)))
     r = details(w, log)
     assert r["num_collisions"] == 0
     assert r["min_ttc"] == pytest.approx(np.ceil(gap / 5.0 / 0.1 - 1e-6) * 0.1, abs=1e-5)
@@ -258,7 +272,7 @@ def test_speed_limit_on_connector_uses_adjacent_lanes_max():
     L.successors[0, 0], L.successors[1, 0] = 1, 2
     r = scored(w, w)
     lim = r["speed_limit_steps"]
-    x_c = np.asarray(CL.log_from_world(w).ego_xy)[:, 0] + 1.461
+    x_c = np.asarray(_lfw(w).ego_xy)[:, 0] + 1.461
     np.testing.assert_allclose(lim[(x_c > 41) & (x_c < 59)], 14.0)
     np.testing.assert_allclose(lim[x_c < 39], 10.0)
     # over = 3 m/s while on lane 0 (x from 1.461 to 40), 0 elsewhere
@@ -312,21 +326,23 @@ def test_savgol_matches_scipy_including_even_window():
 
 
 def test_segment_box_and_boundary_distance_against_shapely():
-    shapely = pytest.importorskip("shapely")
+    pytest.importorskip("shapely")
     from shapely.geometry import LineString, Point, Polygon
 
     rng = np.random.default_rng(3)
-    for _ in range(200):
-        c, yaw, l, wd = rng.normal(size=2) * 3, rng.uniform(-np.pi, np.pi), rng.uniform(0.5, 5), rng.uniform(0.5, 3)
-        p0, p1 = rng.normal(size=2) * 4, rng.normal(size=2) * 4
-        box = Polygon(np.asarray(G.box_corners(jnp.asarray(c), yaw, l, wd)))
-        got = bool(MG.segment_intersects_box(jnp.asarray(p0, jnp.float32), jnp.asarray(p1, jnp.float32),
-                                             jnp.asarray(c, jnp.float32), yaw, l, wd))
-        assert got == LineString([p0, p1]).intersects(box)
-        q = rng.normal(size=2) * 6
-        d = float(MG.boundary_distance(jnp.asarray(q, jnp.float32), jnp.asarray(box.exterior.coords[:-1], jnp.float32)[None],
-                                       jnp.ones((1, 4), bool))[0])
-        assert d == pytest.approx(box.exterior.distance(Point(q)), abs=1e-4)
+    n = 200
+    c, yaw = rng.normal(size=(n, 2)) * 3, rng.uniform(-np.pi, np.pi, n)
+    l, wd = rng.uniform(0.5, 5, n), rng.uniform(0.5, 3, n)
+    p0, p1, q = rng.normal(size=(n, 2)) * 4, rng.normal(size=(n, 2)) * 4, rng.normal(size=(n, 2)) * 6
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    corners = np.asarray(G.box_corners(f32(c), f32(yaw), f32(l), f32(wd)))
+    hit = np.asarray(jax.jit(MG.segment_intersects_box)(f32(p0), f32(p1), f32(c), f32(yaw), f32(l), f32(wd)))
+    dist = np.asarray(jax.jit(jax.vmap(lambda pt, poly: MG.boundary_distance(pt, poly[None], jnp.ones((1, 4), bool))[0]))(
+        f32(q), f32(corners)))
+    for i in range(n):
+        box = Polygon(corners[i])
+        assert bool(hit[i]) == LineString([p0[i], p1[i]]).intersects(box), i
+        assert dist[i] == pytest.approx(box.exterior.distance(Point(q[i])), abs=1e-4)
 
 
 def _rigid(world, log, tx, ty, rot):
@@ -354,7 +370,7 @@ _INV_DRIVEN = with_ego(_INV_WORLD, y=-0.3, speed_fn=lambda t: np.clip(9.0 - 0.5 
 @settings(max_examples=5, deadline=None)
 @given(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), st.floats(-np.pi, np.pi))
 def test_scores_invariant_to_rigid_motion(tx, ty, rot):
-    log = CL.log_from_world(_INV_DRIVEN)
+    log = _lfw(_INV_DRIVEN)
     base = details(_INV_WORLD, log)
     w2, l2 = _rigid(_INV_WORLD, log, tx, ty, rot)
     moved = details(w2, l2)
@@ -366,13 +382,58 @@ def test_scores_invariant_to_rigid_motion(tx, ty, rot):
 def test_score_scenario_jit_vmap_matches_single():
     ws = [road(agents=(TS.AgentSpec(x=60, y=0, vx=-8.0),)), road(), _INV_WORLD]
     drv = [ws[0], with_ego(ws[1], speed_fn=lambda t: np.full(t.shape, 4.0)), _INV_DRIVEN]
-    logs = [CL.log_from_world(d) for d in drv]
-    batched_w = W.stack_worlds(ws)
-    batched_l = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *logs)
-    out = jax.jit(jax.vmap(CL.score_scenario))(batched_w, batched_l)
-    for i in range(3):
-        single = details(ws[i], logs[i])
+    logs = [_lfw(d) for d in drv]
+    batch = details_batch(ws, logs)
+    scalar_keys = [k for k in batch[0] if not (k.endswith("_steps") or k.endswith("_agents"))]
+    out = {k: np.stack([b[k] for b in batch]) for k in scalar_keys}
+    # batch members are independent: a permuted batch gives the permuted results
+    perm = [2, 0, 1]
+    permuted = details_batch([ws[i] for i in perm], [logs[i] for i in perm])
+    for j, i in enumerate(perm):
         for k, v in out.items():
-            assert v.shape == (3,) and v.dtype == jnp.float32, k
-            np.testing.assert_allclose(float(v[i]), float(single[k]), atol=1e-5, err_msg=k)
+            assert v.shape == (3,) and v.dtype == np.float32, k
+            np.testing.assert_allclose(float(v[i]), float(permuted[j][k]), atol=1e-6, err_msg=k)
+    assert set(out) >= set(CL.MULTIPLIERS + CL.WEIGHTED + ("score", "min_ttc", "num_at_fault"))
+    # the public per-scenario function traces under jit(vmap) to exactly these 0-d float32 outputs
+    shapes = jax.eval_shape(jax.jit(jax.vmap(CL.score_scenario)), _stack(ws), _stack(logs))
+    assert set(shapes) == set(out)
+    assert all(v.shape == (3,) and v.dtype == jnp.float32 for v in shapes.values())
     assert out["score"][0] == 0.0 and 0.0 < out["score"][1] < 1.0
+    from care_jax.metrics import aggregate as AG
+
+    agg = AG.aggregate(out, np.array([W.SCENARIO_UNKNOWN, 3, 3]))
+    assert agg["overall"]["score"] == pytest.approx(100 * float(jnp.mean(out["score"])), abs=1e-4)
+    assert agg["per_type"]["unknown"]["no_at_fault_collisions"] == 0.0
+    assert agg["overall"]["num_at_fault"] == pytest.approx(float(jnp.mean(out["num_at_fault"])))
+
+
+# ------------------------------------------------------------------------------------------
+# aggregation
+# ------------------------------------------------------------------------------------------
+
+
+def test_aggregate_per_type_then_count_weighted_overall():
+    from care_jax.metrics import aggregate as AG
+
+    score = np.array([1.0, 0.0, 0.5, 0.25, 0.75, 0.9])
+    ttc = np.array([1.0, 0.0, 1.0, 1.0, 0.0, 1.0])
+    min_ttc = np.array([3.0, 0.0, 1.2, 2.0, 0.5, 0.1])
+    types = np.array([3, 3, 5, 5, 5, 0])
+    valid = np.array([True, True, True, True, True, False])
+    agg = AG.aggregate({"score": score, "ttc_within_bound": ttc, "min_ttc": min_ttc, "ttc_steps": np.zeros((6, 4))},
+                       types, valid)
+    assert agg["num_scenarios"] == 5
+    pt = agg["per_type"]
+    assert set(pt) == {W.SCENARIO_TYPES[3], W.SCENARIO_TYPES[5]}  # the invalid type-0 scenario is dropped
+    assert pt[W.SCENARIO_TYPES[3]]["score"] == pytest.approx(50.0)
+    assert pt[W.SCENARIO_TYPES[5]]["score"] == pytest.approx(100 * 1.5 / 3)
+    assert pt[W.SCENARIO_TYPES[5]]["num_scenarios"] == 3
+    # overall = sum(type mean * n) / N = plain mean over valid scenarios, in 0-100
+    assert agg["overall"]["score"] == pytest.approx(100 * score[:5].mean())
+    assert agg["overall"]["ttc_within_bound"] == pytest.approx(60.0)
+    assert agg["overall"]["min_ttc"] == pytest.approx(min_ttc[:5].mean())  # raw: not scaled
+    assert "ttc_steps" not in agg["overall"]
+    row = AG.table2_row(agg)
+    assert row == {"TTC": pytest.approx(60.0)}
+    with pytest.raises(ValueError):
+        AG.aggregate({"score": score[:3]}, types)

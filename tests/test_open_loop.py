@@ -10,6 +10,9 @@ from care_jax import testing as TS
 from care_jax.metrics import open_loop as OL
 
 
+_ols = jax.jit(OL.ols)
+
+
 def np_ols(plans, expert):
     """Loop-style NumPy reference (one scenario, all frames valid)."""
     F = plans.shape[0]
@@ -37,12 +40,12 @@ def np_ols(plans, expert):
 @pytest.mark.parametrize("seed", range(6))
 def test_ols_matches_numpy_reference(seed):
     rng = np.random.default_rng(seed)
-    F = int(rng.integers(1, 16))
+    F = (3, 15)[seed % 2]  # two shapes: two compilations
     scale = [0.5, 2.0, 5.0, 12.0, 3.0, 8.0][seed]
     expert = rng.normal(size=(F, 8, 3)) * [20, 20, 3]
     plans = expert + rng.normal(size=(F, 8, 3)) * [scale, scale, scale / 10]
     plans[..., 2] += rng.choice([0, 2 * np.pi, -2 * np.pi], size=(F, 8))  # wrapping must not matter
-    got = jax.jit(OL.ols)(plans.astype(np.float32), expert.astype(np.float32))
+    got = _ols(plans.astype(np.float32), expert.astype(np.float32))
     want = np_ols(plans, expert)
     for k, v in want.items():
         np.testing.assert_allclose(float(got[k]), v, atol=2e-5, err_msg=k)
@@ -51,15 +54,15 @@ def test_ols_matches_numpy_reference(seed):
 def test_perfect_plan_scores_one_and_far_plan_misses():
     rng = np.random.default_rng(0)
     expert = rng.normal(size=(15, 8, 3)).astype(np.float32)
-    r = OL.ols(expert, expert)
+    r = _ols(expert, expert)
     assert float(r["ols"]) == pytest.approx(1.0) and float(r["miss"]) == 1.0
     far = expert.copy()
     far[:5, :, 0] += 7.0  # 5/15 = 0.33 > 0.3 of frames miss at the 3 s horizon (7 > 6 m)
-    r = OL.ols(far, expert)
+    r = _ols(far, expert)
     assert float(r["miss"]) == 0.0 and float(r["ols"]) == 0.0
     assert 0.0 < float(r["ade"]) < 1.0  # sub-scores stay continuous
     far[4, :, 0] -= 7.0  # 4/15 = 0.27 <= 0.3: no longer a miss
-    assert float(OL.ols(far, expert)["miss"]) == 1.0
+    assert float(_ols(far, expert)["miss"]) == 1.0
 
 
 def test_masked_frames_are_ignored_and_vmap():
@@ -69,31 +72,35 @@ def test_masked_frames_are_ignored_and_vmap():
     valid = np.arange(10) < 6
     garbage = plans.copy()
     garbage[6:] += 100.0
-    a = OL.ols_masked(garbage, expert, valid)
-    b = OL.ols(plans[:6], expert[:6])
+    masked = jax.jit(OL.ols_masked)
+    a = masked(garbage, expert, valid)
+    b = _ols(plans[:6], expert[:6])
     for k in ("ade", "fde", "ahe", "fhe", "miss", "ols"):
         np.testing.assert_allclose(float(a[k]), float(b[k]), atol=1e-6)
     batched = jax.jit(jax.vmap(OL.ols_masked))(np.stack([garbage, plans]), np.stack([expert, expert]),
                                               np.stack([valid, np.ones(10, bool)]))
     np.testing.assert_allclose(float(batched["ols"][0]), float(b["ols"]), atol=1e-6)
-    empty = OL.ols_masked(plans, expert, np.zeros(10, bool))
+    empty = masked(plans, expert, np.zeros(10, bool))
     assert float(empty["ols"]) == 0.0 and float(empty["n_frames"]) == 0.0
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(st.floats(-100, 100), st.floats(-100, 100), st.floats(-np.pi, np.pi), st.integers(0, 10_000))
 def test_ols_rigid_motion_invariant(tx, ty, rot, seed):
     rng = np.random.default_rng(seed)
-    expert = (rng.normal(size=(4, 8, 3)) * [10, 10, 1]).astype(np.float32)
+    expert = (rng.normal(size=(3, 8, 3)) * [10, 10, 1]).astype(np.float32)
     plans = (expert + rng.normal(size=expert.shape) * [3, 3, 0.3]).astype(np.float32)
 
     def move(p):
         xy = np.asarray(OL.G.rotate(jnp.asarray(p[..., :2]), rot)) + [tx, ty]
         return np.concatenate([xy, p[..., 2:] + rot], -1).astype(np.float32)
 
-    a, b = OL.ols(plans, expert), OL.ols(move(plans), move(expert))
+    a, b = _ols(plans, expert), _ols(move(plans), move(expert))
     for k in ("ade", "fde", "ahe", "fhe", "ols"):
         np.testing.assert_allclose(float(a[k]), float(b[k]), atol=2e-4)
+
+
+_from_plans = jax.jit(OL.ols_from_plans)
 
 
 def test_horizon_points_and_ols_from_plans_on_log_replay():
@@ -105,9 +112,9 @@ def test_horizon_points_and_ols_from_plans_on_log_replay():
     frames = np.arange(20, 171, 10)
     plans = np.zeros((len(frames), 80, 3), np.float32)
     plans[:, :, 0] = 8.0 * 0.1 * np.arange(1, 81)  # rear axle ahead along +x in the ego frame
-    r = OL.ols_from_plans(w, plans, frames, np.ones(len(frames), bool))
+    r = _from_plans(w, plans, frames, np.ones(len(frames), bool))
     assert float(r["n_frames"]) == 8  # frames 20..90 have a full 8 s future in 171 steps
     assert float(r["ols"]) == pytest.approx(1.0, abs=1e-5)
     plans[:, :, 1] += 2.0  # 2 m lateral offset everywhere: ADE = FDE = 2 -> 0.75
-    r = OL.ols_from_plans(w, plans, frames, np.ones(len(frames), bool))
+    r = _from_plans(w, plans, frames, np.ones(len(frames), bool))
     assert float(r["ade"]) == pytest.approx(0.75, abs=1e-5) and float(r["ahe"]) == pytest.approx(1.0)

@@ -13,7 +13,11 @@ from care_jax.metrics import closed_loop as CL
 from care_jax.metrics import tail_risk as TR
 from care_jax.sim.log import SimLog
 
+_lfw = jax.jit(CL.log_from_world)  # the log-replay SimLog of a world (compiled once per shape)
+
 CFG = R.RiskConfig()
+_plan = jax.jit(TR.plan_risk)
+_exec = jax.jit(TR.executed_risk, static_argnames=("ego_point", "window", "min_frames"))
 
 
 def random_log(rng, S=30, F=12, A=3):
@@ -50,8 +54,8 @@ def test_plan_and_executed_risk_match_numpy_reference():
     rng = np.random.default_rng(0)
     log = random_log(rng)
     S, F = log.plans.shape[:2]
-    pr = jax.jit(TR.plan_risk)(log)
-    er = TR.executed_risk(log, window=F)
+    pr = _plan(log)
+    er = _exec(log, window=F)
     for k in range(S):
         c, s = np.cos(log.ego_yaw[k]), np.sin(log.ego_yaw[k])
         plan_w = log.plans[k, :, :2] @ np.array([[c, s], [-s, c]]) + log.ego_xy[k]
@@ -78,8 +82,8 @@ SIZES = W.WorldSizes(max_agents=4, max_lanes=2, max_drivable=1, max_route=2, max
 def test_log_replay_plan_risk_equals_executed_risk_and_danger_ordering():
     # a car approaching head-on in the ego lane: risk rises towards the encounter
     w = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=0.0, vx=-8.0),))
-    log = CL.log_from_world(w)
-    pr, er = TR.plan_risk(log), TR.executed_risk(log)
+    log = _lfw(w)
+    pr, er = _plan(log), _exec(log)
     full = np.asarray(er["valid"])
     assert full.sum() == 151 - 80
     np.testing.assert_allclose(np.asarray(pr["cvar"])[full], np.asarray(er["cvar"])[full], atol=1e-4)
@@ -87,9 +91,9 @@ def test_log_replay_plan_risk_equals_executed_risk_and_danger_ordering():
     # the same car one lane over is much less risky; far away it is harmless
     w2 = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=3.5, vx=-8.0),))
     w3 = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=40.0, vx=-8.0),))
-    c1 = float(jnp.max(TR.executed_risk(log)["cvar"]))
-    c2 = float(jnp.max(TR.executed_risk(CL.log_from_world(w2))["cvar"]))
-    c3 = float(jnp.max(TR.executed_risk(CL.log_from_world(w3))["cvar"]))
+    c1 = float(jnp.max(_exec(log)["cvar"]))
+    c2 = float(jnp.max(_exec(_lfw(w2))["cvar"]))
+    c3 = float(jnp.max(_exec(_lfw(w3))["cvar"]))
     assert c1 > c2 > c3 and c3 < 1e-6
     rep = jax.jit(TR.tail_risk_report)(log)
     assert rep["plan_cvar_max"] == pytest.approx(float(jnp.max(pr["cvar"])))
@@ -99,20 +103,24 @@ def test_log_replay_plan_risk_equals_executed_risk_and_danger_ordering():
 
 def test_center_point_option_shifts_ego():
     w = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=0.0, vx=-8.0),))
-    log = CL.log_from_world(w)
-    a = TR.executed_risk(log, ego_point="rear")
-    b = TR.executed_risk(log, ego_point="center", rear_to_center=0.0)
+    log = _lfw(w)
+    a = _exec(log, ego_point="rear")
+    b = _exec(log, ego_point="center", rear_to_center=0.0)
     np.testing.assert_allclose(np.asarray(a["cvar"]), np.asarray(b["cvar"]), atol=1e-6)
     with pytest.raises(ValueError):
         TR.executed_risk(log, ego_point="nose")
 
 
+_ecdf = jax.jit(TR.ecdf)
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.lists(st.floats(-5, 5, width=32), min_size=1, max_size=20), st.integers(0, 2**20))
 def test_ecdf_matches_numpy(vals, seed):
-    x = np.asarray(vals, np.float32)
-    valid = np.random.default_rng(seed).random(len(x)) < 0.7
-    v, p = TR.ecdf(x, valid)
+    x = np.zeros(20, np.float32)  # fixed padded length: one compilation
+    x[: len(vals)] = vals
+    valid = (np.random.default_rng(seed).random(20) < 0.7) & (np.arange(20) < len(vals))
+    v, p = _ecdf(x, valid)
     v, p = np.asarray(v), np.asarray(p)
     n = valid.sum()
     if n == 0:
@@ -131,8 +139,7 @@ def test_tail_risk_rigid_invariance(tx, ty, rot):
     Rm = np.array([[c, -s], [s, c]], np.float32)
     moved = log.replace(ego_xy=log.ego_xy @ Rm.T + [tx, ty], ego_yaw=log.ego_yaw + rot,
                         agent_xy=log.agent_xy @ Rm.T + [tx, ty])
-    f = jax.jit(TR.plan_risk)
-    a, b = f(log), f(jax.tree_util.tree_map(lambda x: np.asarray(x, x.dtype), moved))
+    a, b = _plan(log), _plan(jax.tree_util.tree_map(lambda x: np.asarray(x, x.dtype), moved))
     np.testing.assert_allclose(np.asarray(a["cvar"]), np.asarray(b["cvar"]), atol=2e-3)
 
 
@@ -141,4 +148,4 @@ def test_vmap_over_scenarios():
     batched = jax.tree_util.tree_map(lambda *x: np.stack(x), *logs)
     out = jax.jit(jax.vmap(TR.plan_risk))(batched)
     for i in range(3):
-        np.testing.assert_allclose(np.asarray(out["cvar"][i]), np.asarray(TR.plan_risk(logs[i])["cvar"]), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(out["cvar"][i]), np.asarray(_plan(logs[i])["cvar"]), atol=1e-6)

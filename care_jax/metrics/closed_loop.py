@@ -165,9 +165,9 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     a_wid = world.agents.width[:, t_idx]
     a_type = world.agents.type
     a_speed = jnp.where(a_type[:, None] == W.STATIC, 0.0, jnp.linalg.norm(log.agent_vel, axis=-1))
-    keep_type = jnp.ones((A,), bool)
-    if reactive and cfg.drop_bicycles_when_reactive:
-        keep_type = a_type != W.BICYCLE
+    # R-CLS: nuPlan simulates no bicycles (`reactive` may be a Python or a traced bool)
+    drop_bikes = jnp.asarray(reactive, bool) & cfg.drop_bicycles_when_reactive
+    keep_type = ~(drop_bikes & (a_type == W.BICYCLE))
     a_valid = log.agent_valid & step_valid[None] & keep_type[:, None]
 
     # ---- map
@@ -351,7 +351,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
 
 def score_scenario(world: W.World, log, reactive: bool = False, cfg: CLSConfig | None = None) -> dict[str, jax.Array]:
     """nuPlan CLS of one scenario: `score`, the multipliers, the weighted metrics and raw scalars
-    (all 0-d float32). jit/vmap-able; `reactive` is static (use functools.partial)."""
+    (all 0-d float32). jit/vmap-able; `reactive` may be a Python bool or a traced bool."""
     d = score_details(world, log, reactive, cfg)
     return {k: v for k, v in d.items() if not (k.endswith("_steps") or k.endswith("_agents"))}
 
