@@ -75,6 +75,8 @@ class CLSConfig:
     w_ttc: float = 5.0
     w_speed: float = 4.0
     w_comfort: float = 2.0
+    # memory: steps per chunk of the map containment / distance queries (lax.map batch_size)
+    map_chunk: int = 16
 
 
 def _prefix_len(valid):
@@ -174,11 +176,19 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     lanes = world.lanes
     lpoly, lpv = MG.lane_polygons(lanes)
     adj = MG.successor_matrix(lanes.successors, Ln) & lanes.valid[:, None] & lanes.valid[None, :]
-    corner_in_lane = MG.in_polygons(corners, lpoly, lpv)  # [S, 4, L]
-    center_in_lane = MG.in_polygons(center, lpoly, lpv)  # [S, L]
-    rear_in_lane = MG.in_polygons(rear, lpoly, lpv)
     dpoly, dpv = world.drivable.polygon, world.drivable.point_valid & world.drivable.valid[:, None]
-    corner_in_drv = MG.in_polygons(corners, dpoly, dpv)  # [S, 4, D]
+
+    def map_queries(pts):  # pts [6, 2] = 4 corners, centre, rear axle of one step
+        in_l = MG.in_polygons(pts, lpoly, lpv)  # [6, L]
+        in_d = MG.in_polygons(pts[:4], dpoly, dpv)  # [4, D]
+        d_l = jnp.min(MG.boundary_distance(pts[:4], lpoly, lpv), -1)
+        d_d = jnp.min(MG.boundary_distance(pts[:4], dpoly, dpv), -1) if dpoly.shape[0] else jnp.full_like(d_l, jnp.inf)
+        return in_l, in_d, jnp.minimum(d_l, d_d)
+
+    # chunked over steps to bound the memory of the [points, polygons, vertices] tests
+    pts = jnp.concatenate([corners, center[:, None], rear[:, None]], 1)  # [S, 6, 2]
+    in_l, corner_in_drv, d_area = jax.lax.map(map_queries, pts, batch_size=cfg.map_chunk)
+    corner_in_lane, center_in_lane, rear_in_lane = in_l[:, :4], in_l[:, 4], in_l[:, 5]  # [S,4,L], [S,L], [S,L]
     in_common = _common_or_connected(corner_in_lane, adj)
     in_intersection = jnp.any(rear_in_lane & (lanes.lane_type == W.LANE_CONNECTOR), -1)  # connector ~ intersection
     cur_lane = _current_lane(center_in_lane, adj, lanes.lane_type, step_valid)
@@ -219,10 +229,12 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     e_c = center[:, None] + (speed[:, None, None] * times[None, :, None]) * heading[:, None]  # [S, K, 2]
     a_head = jnp.stack([jnp.cos(a_yaw), jnp.sin(a_yaw)], -1)
     a_c = a_xy[:, :, None] + (a_speed[..., None, None] * times[None, None, :, None]) * a_head[:, :, None]  # [A, S, K, 2]
-    proj_hit = MG.boxes_overlap(
-        e_c[None], yaw[None, :, None], e_len, e_wid, a_c, a_yaw[..., None], a_len[..., None], a_wid[..., None]
-    ) & tracks[..., None]  # [A, S, K]
-    any_t = jnp.any(proj_hit, 0)  # [S, K]
+
+    def hits_at(xs):  # one projection time: ego [S, 2], agents [A, S, 2] -> [S] any relevant hit
+        ec, ac = xs
+        return jnp.any(MG.boxes_overlap(ec[None], yaw[None], e_len, e_wid, ac, a_yaw, a_len, a_wid) & tracks, 0)
+
+    any_t = jax.lax.map(hits_at, (jnp.moveaxis(e_c, 1, 0), jnp.moveaxis(a_c, 2, 0))).T  # [S, K]
     ttc_proj = jnp.where(jnp.any(any_t, -1), times[jnp.argmax(any_t, -1)], jnp.inf)
     no_track = ~jnp.any(tracks, 0)
     ttc = jnp.where(at_fault_step, 0.0, jnp.where(no_track | (speed <= cfg.ttc_stopped_speed), jnp.inf, ttc_proj))
@@ -232,9 +244,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
 
     # ---- drivable area
     out_corner = ~jnp.any(corner_in_lane, -1) & ~jnp.any(corner_in_drv, -1) & step_valid[:, None]  # [S, 4]
-    d_lane = jnp.min(MG.boundary_distance(corners, lpoly, lpv), -1)
-    d_drv = jnp.min(MG.boundary_distance(corners, dpoly, dpv), -1) if dpoly.shape[0] else jnp.full_like(d_lane, jnp.inf)
-    d_area = jnp.minimum(d_lane, d_drv)  # distance to the drivable area (union) from an outside corner
+    # d_area: distance from a corner to the drivable area (the union), meaningful for outside corners
     violation = jnp.where(out_corner, d_area, 0.0)
     violation = jnp.where(jnp.isfinite(violation), violation, 1e6)
     far = out_corner & (d_area >= cfg.dac_max_violation)
