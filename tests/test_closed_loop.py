@@ -437,3 +437,14 @@ def test_aggregate_per_type_then_count_weighted_overall():
     assert row == {"TTC": pytest.approx(60.0)}
     with pytest.raises(ValueError):
         AG.aggregate({"score": score[:3]}, types)
+
+
+def test_speed_limit_score_decreases_with_overspeed():
+    w = road(ego_speed=10.0, speed_limit=10.0)
+    speeds = (10.5, 11.5, 13.0)
+    driven = [with_ego(w, speed_fn=lambda t, v=v: np.full(t.shape, v)) for v in speeds]
+    out = details_batch([w] * 3, [_lfw(d) for d in driven])
+    slc = [o["speed_limit_compliance"] for o in out]
+    for v, s in zip(speeds, slc):
+        assert s == pytest.approx(max(0.0, 1 - (v - 10.0) * 151 * DT / (2.23 * 15.0)), abs=1e-4)
+    assert slc[0] > slc[1] > slc[2] == 0.0

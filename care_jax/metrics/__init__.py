@@ -1,0 +1,13 @@
+"""nuPlan-style metrics: open-loop score (OLS), closed-loop score (CLS, NR and R), tail-risk
+diagnostics (VaR / CVaR of the clearance risk, ECDF) and split aggregation. See docs/metrics.md."""
+
+from care_jax.metrics.aggregate import TABLE2_COLUMNS, aggregate, table2_row
+from care_jax.metrics.closed_loop import CLSConfig, log_from_world, score_details, score_scenario
+from care_jax.metrics.open_loop import OLSConfig, horizon_points, ols, ols_from_plans, ols_masked
+from care_jax.metrics.tail_risk import ecdf, executed_risk, plan_risk, tail_risk_report
+
+__all__ = [
+    "CLSConfig", "OLSConfig", "TABLE2_COLUMNS", "aggregate", "ecdf", "executed_risk", "horizon_points",
+    "log_from_world", "ols", "ols_from_plans", "ols_masked", "plan_risk", "score_details", "score_scenario",
+    "table2_row", "tail_risk_report",
+]
