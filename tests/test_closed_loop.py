@@ -448,3 +448,43 @@ def test_speed_limit_score_decreases_with_overspeed():
     for v, s in zip(speeds, slc):
         assert s == pytest.approx(max(0.0, 1 - (v - 10.0) * 151 * DT / (2.23 * 15.0)), abs=1e-4)
     assert slc[0] > slc[1] > slc[2] == 0.0
+
+
+def _reverse_lane(w, i):
+    L = w.lanes
+    L.centerline[i] = L.centerline[i, ::-1].copy()
+    left, right = L.left[i, ::-1].copy(), L.right[i, ::-1].copy()
+    L.left[i], L.right[i] = right, left  # facing the other way swaps the sides
+
+
+def test_wrong_way_lane_and_overlapping_lanes():
+    # lane 0 runs against the ego (-x); lane 1 is moved onto it and runs with the ego (+x)
+    w = road(ego_speed=8.0)
+    _reverse_lane(w, 0)
+    w.lanes.centerline[1, :, 1] = 0.0
+    w.lanes.left[1, :, 1], w.lanes.right[1, :, 1] = 1.75, -1.75
+    alone = copy.deepcopy(w)
+    alone.lanes.valid[1] = False
+    both, only_wrong = details_batch([w, alone], [_lfw(w), _lfw(alone)])
+    assert np.all(both["current_lane_steps"] == 1)  # the aligned one of two overlapping lanes
+    assert both["driving_direction_compliance"] == 1.0
+    assert np.all(only_wrong["current_lane_steps"] == 0)  # a wrong-way ego alone in a lane is in it
+    assert only_wrong["max_backward_progress"] == pytest.approx(8.0 * 1.1, abs=0.05)
+    assert only_wrong["driving_direction_compliance"] == 0.0
+
+
+def test_log_replay_of_a_short_world_has_no_end_spike():
+    # the yaw rate at the last logged step must not difference against padding
+    T, v = SIZES.num_steps, 8.0
+    t = (np.arange(T) - NOW) * DT
+    yaw = (v / 10.0) * t
+    w = with_ego(road(ego_speed=v), xy=np.stack([10 * np.sin(yaw), 10 - 10 * np.cos(yaw)], -1), yaw=yaw)
+    w.ego.vel[:] = v * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    short = copy.deepcopy(w)
+    short = short.replace(num_valid_steps=np.int32(101))
+    short.ego.xy[101:], short.ego.yaw[101:], short.ego.valid[101:] = 0.0, 0.0, False
+    log = _lfw(short)
+    assert np.abs(np.asarray(log.ego_yaw_rate)[:81]).max() == pytest.approx(0.8, abs=1e-3)
+    r = details(short, log)
+    assert r["num_steps"] == 81 and r["max_abs_yaw_rate"] == pytest.approx(0.8, abs=1e-3)
+    assert r["comfortable"] == 1.0

@@ -88,30 +88,29 @@ def _prefix_len(valid):
 # ----------------------------------------------------------------------------------------------
 
 
-def _current_lane(center_in_lane, adj, lane_type, step_valid):
-    """Sticky lane of the ego centre per step: keep the previous lane while inside it; else a
-    successor of it that contains the point; else the first containing LANE, else the first
-    containing connector; -1 when on no lane. center_in_lane [S, L] -> [S] int32."""
+def _current_lane(center_in_lane, aligned, adj, lane_type, step_valid):
+    """Sticky lane of the ego centre per step, among the lanes containing it, by priority:
+    aligned with the ego heading (|lane direction - yaw| < 90 deg at the projection) first, then
+    the previous step's lane, then its successors, then LANE over connector, then the lowest
+    index; -1 when on no lane. Without the alignment term this is nuPlan's order (stay, outgoing
+    edges, lane, connectors); alignment only breaks ties between overlapping lanes (maps whose
+    lanes overlap in intersections), so a wrong-way ego alone in a lane is still in it.
+    center_in_lane, aligned [S, L] -> [S] int32."""
     L = center_in_lane.shape[-1]
     ar = jnp.arange(L)
 
-    def first(mask):
-        return jnp.where(jnp.any(mask), jnp.argmax(mask), -1)
-
     def step(prev, xs):
-        inside, ok = xs
+        inside, al, ok = xs
         prev_c = jnp.clip(prev, 0, L - 1)
-        keep = (prev >= 0) & inside[prev_c]
-        succ = inside & adj[prev_c] & (prev >= 0)
-        lane_first = first(inside & (lane_type == W.LANE))
-        cand = jnp.where(lane_first >= 0, lane_first, first(inside))
-        cur = jnp.where(keep, prev, jnp.where(jnp.any(succ), jnp.argmax(succ), cand))
-        cur = jnp.where(ok, cur, -1)
+        is_prev = (ar == prev) & (prev >= 0)
+        is_succ = adj[prev_c] & (prev >= 0)
+        prio = 8.0 * al + 4.0 * is_prev + 2.0 * is_succ + 1.0 * (lane_type == W.LANE)
+        prio = jnp.where(inside, prio, -1.0)
+        cur = jnp.where(jnp.any(inside) & ok, jnp.argmax(prio), -1).astype(jnp.int32)
         return cur, cur
 
-    del ar
-    _, lanes = jax.lax.scan(step, jnp.int32(-1), (center_in_lane, step_valid))
-    return lanes.astype(jnp.int32)
+    _, lanes = jax.lax.scan(step, jnp.int32(-1), (center_in_lane, aligned, step_valid))
+    return lanes
 
 
 def _common_or_connected(corner_in_lane, adj):
@@ -178,20 +177,23 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     adj = MG.successor_matrix(lanes.successors, Ln) & lanes.valid[:, None] & lanes.valid[None, :]
     dpoly, dpv = world.drivable.polygon, world.drivable.point_valid & world.drivable.valid[:, None]
 
-    def map_queries(pts):  # pts [6, 2] = 4 corners, centre, rear axle of one step
+    def map_queries(xs):  # pts [6, 2] = 4 corners, centre, rear axle of one step; ego yaw []
+        pts, psi = xs
         in_l = MG.in_polygons(pts, lpoly, lpv)  # [6, L]
         in_d = MG.in_polygons(pts[:4], dpoly, dpv)  # [4, D]
         d_l = jnp.min(MG.boundary_distance(pts[:4], lpoly, lpv), -1)
         d_d = jnp.min(MG.boundary_distance(pts[:4], dpoly, dpv), -1) if dpoly.shape[0] else jnp.full_like(d_l, jnp.inf)
-        return in_l, in_d, jnp.minimum(d_l, d_d)
+        lane_dir = jax.vmap(lambda c, v: G.project_to_polyline(pts[4], c, v)[2])(lanes.centerline, lanes.point_valid)
+        aligned = jnp.abs(G.wrap_angle(lane_dir - psi)) < 0.5 * jnp.pi  # [L]
+        return in_l, in_d, jnp.minimum(d_l, d_d), aligned
 
     # chunked over steps to bound the memory of the [points, polygons, vertices] tests
     pts = jnp.concatenate([corners, center[:, None], rear[:, None]], 1)  # [S, 6, 2]
-    in_l, corner_in_drv, d_area = jax.lax.map(map_queries, pts, batch_size=cfg.map_chunk)
+    in_l, corner_in_drv, d_area, center_aligned = jax.lax.map(map_queries, (pts, yaw), batch_size=cfg.map_chunk)
     corner_in_lane, center_in_lane, rear_in_lane = in_l[:, :4], in_l[:, 4], in_l[:, 5]  # [S,4,L], [S,L], [S,L]
     in_common = _common_or_connected(corner_in_lane, adj)
     in_intersection = jnp.any(rear_in_lane & (lanes.lane_type == W.LANE_CONNECTOR), -1)  # connector ~ intersection
-    cur_lane = _current_lane(center_in_lane, adj, lanes.lane_type, step_valid)
+    cur_lane = _current_lane(center_in_lane, center_aligned, adj, lanes.lane_type, step_valid)
 
     # ---- collisions
     overlap = MG.boxes_overlap(center[None], yaw[None], e_len, e_wid, a_xy, a_yaw, a_len, a_wid) & a_valid  # [A, S]
@@ -381,9 +383,9 @@ def log_from_world(world: W.World, num_steps: int = 151, now: int = 20, dt: floa
     yaw = e.yaw[tc]
     heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
     yaw_all = jnp.unwrap(e.yaw)
-    d_yaw = jnp.diff(yaw_all) / dt
-    yaw_rate_all = jnp.concatenate([d_yaw, d_yaw[-1:]])  # forward difference, last one repeated
     n_world = jnp.minimum(T, world.num_valid_steps)
+    d_yaw = jnp.diff(yaw_all) / dt  # forward difference; the last logged step repeats its predecessor's
+    yaw_rate_all = d_yaw[jnp.clip(jnp.arange(T), 0, jnp.maximum(n_world - 2, 0))]
     fut = jnp.clip(tc[:, None] + jnp.arange(1, future_steps + 1)[None], 0, n_world - 1)  # [S, F]
     f_xy = G.to_local(e.xy[fut], e.xy[tc][:, None], yaw[:, None])
     f_yaw = G.wrap_angle(e.yaw[fut] - yaw[:, None])
