@@ -118,3 +118,17 @@ def test_horizon_points_and_ols_from_plans_on_log_replay():
     plans[:, :, 1] += 2.0  # 2 m lateral offset everywhere: ADE = FDE = 2 -> 0.75
     r = _from_plans(w, plans, frames, np.ones(len(frames), bool))
     assert float(r["ade"]) == pytest.approx(0.75, abs=1e-5) and float(r["ahe"]) == pytest.approx(1.0)
+
+
+def test_ols_rear_axle_converts_to_centres():
+    # the same heading error moves the centre 1.461 m further: rear-axle inputs must not be scored raw
+    expert = np.zeros((2, 8, 3), np.float32)
+    expert[..., 0] = np.arange(1, 9) * 5.0
+    plans = expert.copy()
+    plans[..., 2] = 0.2  # rotated about the rear axle
+    raw = _ols(plans, expert)
+    conv = jax.jit(OL.ols_rear_axle)(plans, expert, 1.461)
+    assert float(raw["mean_ade"]) == 0.0
+    lever = 1.461 * np.hypot(1 - np.cos(0.2), np.sin(0.2))
+    assert float(conv["mean_ade"]) == pytest.approx(lever, abs=1e-5)
+    np.testing.assert_allclose(float(conv["ahe"]), 1 - 0.2 / 0.8, atol=1e-6)

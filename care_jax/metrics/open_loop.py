@@ -151,3 +151,14 @@ def ols_from_plans(world, plans80: jax.Array, frame_t: jax.Array, frame_valid: j
     pts = jax.vmap(plan_to_world)(pts, world.ego.xy[tc], world.ego.yaw[tc])
     pts = rear_to_center_poses(pts, world.ego.rear_to_center)
     return ols_masked(pts, exp, frame_valid & exp_ok & world.ego.valid[tc], cfg)
+
+
+def ols_rear_axle(plans: jax.Array, expert: jax.Array, rear_to_center, frame_valid: jax.Array | None = None,
+                  cfg: OLSConfig = OLSConfig()) -> dict[str, jax.Array]:
+    """OLS from REAR-AXLE poses [F, 8, 3] (any common frame per frame, e.g. each frame's ego frame):
+    both are shifted to the box centre first, as nuPlan compares centre poses."""
+    plans = rear_to_center_poses(plans, rear_to_center)
+    expert = rear_to_center_poses(expert, rear_to_center)
+    if frame_valid is None:
+        frame_valid = jnp.ones(plans.shape[:-2], bool)
+    return ols_masked(plans, expert, frame_valid, cfg)
