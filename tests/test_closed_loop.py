@@ -488,3 +488,21 @@ def test_log_replay_of_a_short_world_has_no_end_spike():
     r = details(short, log)
     assert r["num_steps"] == 81 and r["max_abs_yaw_rate"] == pytest.approx(0.8, abs=1e-3)
     assert r["comfortable"] == 1.0
+
+
+@settings(max_examples=4, deadline=None)
+@given(st.lists(st.floats(0.0, 1.2), min_size=3, max_size=3), st.sampled_from([0.0, 0.1, -0.1]))
+def test_drivable_area_property(offsets, yaw):
+    # ego beyond the right edge by `off` (measured at its outermost corner), possibly slightly rotated
+    w = road()
+    half_w, front, rear_len = 2.297 / 2, 1.461 + 5.176 / 2, 5.176 / 2 - 1.461
+    drv = []
+    for off in offsets:
+        # lowest corner y = y_rear + min over corners of the rotated corner offsets
+        ys = [dx * np.sin(yaw) + dy * np.cos(yaw) for dx in (front, -rear_len) for dy in (half_w, -half_w)]
+        drv.append(with_ego(w, y=-1.75 - off - min(ys), yaw=np.full(SIZES.num_steps, yaw, np.float32)))
+    out = details_batch([w] * 3, [_lfw(d) for d in drv])
+    for off, r in zip(offsets, out):
+        assert r["max_drivable_violation"] == pytest.approx(off, abs=2e-3)
+        if abs(off - 0.3) > 5e-3:
+            assert r["drivable_area_compliance"] == float(off < 0.3)
