@@ -506,3 +506,25 @@ def test_drivable_area_property(offsets, yaw):
         assert r["max_drivable_violation"] == pytest.approx(off, abs=2e-3)
         if abs(off - 0.3) > 5e-3:
             assert r["drivable_area_compliance"] == float(off < 0.3)
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_log_replay_on_real_scenes(shared_data):
+    SN = pytest.importorskip("care_jax.data.scenarionet")
+    if not hasattr(SN, "load"):
+        pytest.skip("care_jax.data.scenarionet.load not available")
+    paths = sorted(shared_data.glob("*_scenarionet/*.pkl"))
+    if not paths:
+        pytest.skip("no ScenarioNet pickles")
+    f = jax.jit(CL.score_scenario)
+    lfw = jax.jit(CL.log_from_world)
+    for p in paths:
+        w = SN.load(p)
+        r = {k: float(v) for k, v in f(w, lfw(w)).items()}
+        assert all(np.isfinite(v) for v in r.values()), p.name
+        for k in CL.MULTIPLIERS + CL.WEIGHTED + ("score",):
+            assert 0.0 <= r[k] <= 1.0, (p.name, k)
+        # the ego is the expert: full progress; no at-fault collision in these logs (observed)
+        assert r["progress"] == pytest.approx(1.0) and r["making_progress"] == 1.0, p.name
+        assert r["no_at_fault_collisions"] == 1.0, p.name
