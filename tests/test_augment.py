@@ -1,0 +1,124 @@
+"""augment.perturb: identity cases, consistent re-expression of the sample, ranges, no NaN."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from care_jax import geometry as G
+from care_jax import testing as TW
+from care_jax import world as W
+from care_jax.data import augment as AUG
+from care_jax.data import features as F
+
+SIZES = W.WorldSizes(num_steps=60, max_agents=6, max_lanes=4, lane_points=9, max_crosswalks=2, crosswalk_points=4,
+                     max_drivable=2, drivable_points=4, max_route=4)
+CFG = W.FeatureConfig(num_agents=4, future_steps=30, max_polylines=6, map_radius=50.0)
+BUILD = F.make_builder(CFG)
+ALWAYS = AUG.AugmentConfig(prob=1.0)
+PERTURB_ALWAYS = jax.jit(lambda x, k: AUG.perturb(x, k, ALWAYS))
+PERTURB_NEVER = jax.jit(lambda x, k: AUG.perturb(x, k, AUG.AugmentConfig(prob=0.0)))
+
+
+def _sample(agents=(TW.AgentSpec(20.0, 3.5, 4.0), TW.AgentSpec(-15.0, 0.0, 6.0)), yaw=0.3):
+    w = TW.straight_road(SIZES, agents=agents, ego_speed=5.0)
+    # rotate the whole world so the ego frame is not the world frame
+    R = lambda p: np.asarray(G.rotate(jnp.asarray(p), yaw), np.float32) + np.float32([7.0, -3.0])  # noqa: E731
+    w = w.replace(ego=w.ego.replace(xy=R(w.ego.xy), vel=np.asarray(G.rotate(w.ego.vel, yaw), np.float32), yaw=w.ego.yaw + np.float32(yaw)),
+                  agents=w.agents.replace(xy=R(w.agents.xy), vel=np.asarray(G.rotate(w.agents.vel, yaw), np.float32), yaw=w.agents.yaw + np.float32(yaw)),
+                  lanes=w.lanes.replace(centerline=R(w.lanes.centerline)))
+    return BUILD(w, SIZES.now)
+
+
+def _tree_equal(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_probability_zero_is_identity():
+    s = _sample()
+    _tree_equal(PERTURB_NEVER(s, jax.random.key(0)), s)
+
+
+def test_rejected_when_colliding_is_identity():
+    # an agent box around the ego: every perturbation overlaps it
+    s = _sample(agents=(TW.AgentSpec(1.461, 0.0, 5.0, length=12.0, width=6.0),))
+    for i in range(5):
+        _tree_equal(PERTURB_ALWAYS(s, jax.random.key(i)), s)
+
+
+def _world_points(s):
+    """World-frame positions of everything that must not move under re-centring."""
+    o, a = np.asarray(s.origin), float(s.angle)
+    tw = lambda p: np.asarray(G.to_world(jnp.asarray(p), jnp.asarray(o), a))  # noqa: E731
+    fut_yaw = np.arctan2(s.ego_future[:, 3], s.ego_future[:, 2]) + a
+    agent_now = np.asarray(s.agent_xy[:, -1])
+    return dict(
+        ego_future=tw(s.ego_future[:, :2]), ego_future_yaw=np.stack([np.cos(fut_yaw), np.sin(fut_yaw)], -1),
+        agents=tw(s.agent_xy), agent_future=tw(agent_now[:, None] + np.asarray(G.rotate(s.agent_future, 0.0))),
+        agent_vel=np.asarray(G.rotate(s.agent_vel, a)), map=tw(s.map_points), map_vec=np.asarray(G.rotate(s.map_vectors, a)),
+        map_pose=tw(s.map_pose[:, :2]),
+    )
+
+
+def test_accepted_sample_is_re_expressed_consistently():
+    s = _sample()
+    p = PERTURB_ALWAYS(s, jax.random.key(3))
+    assert not np.allclose(np.asarray(p.origin), np.asarray(s.origin))  # it was applied
+    a, b = _world_points(s), _world_points(p)
+    fv = np.asarray(s.ego_future_valid)
+    np.testing.assert_allclose(a["ego_future"][fv], b["ego_future"][fv], atol=1e-4)
+    np.testing.assert_allclose(a["ego_future_yaw"][fv], b["ego_future_yaw"][fv], atol=1e-5)
+    av = np.asarray(s.agent_valid)
+    np.testing.assert_allclose(a["agents"][av], b["agents"][av], atol=1e-4)
+    np.testing.assert_allclose(a["agent_vel"][av], b["agent_vel"][av], atol=1e-4)
+    afv = np.asarray(s.agent_future_valid)
+    np.testing.assert_allclose(a["agent_future"][afv], b["agent_future"][afv], atol=1e-4)
+    pv = np.asarray(s.map_point_valid)
+    np.testing.assert_allclose(a["map"][pv], b["map"][pv], atol=1e-3)
+    np.testing.assert_allclose(a["map_vec"][pv], b["map_vec"][pv], atol=1e-4)
+    mv = np.asarray(s.map_valid)
+    np.testing.assert_allclose(a["map_pose"][mv], b["map_pose"][mv], atol=1e-3)
+    # masks unchanged; invalid entries stay zero
+    for name in ("agent_valid", "map_point_valid", "ego_future_valid", "agent_future_valid", "map_valid"):
+        np.testing.assert_array_equal(np.asarray(getattr(p, name)), np.asarray(getattr(s, name)))
+    assert np.all(np.asarray(p.agent_xy)[~av] == 0) and np.all(np.asarray(p.map_points)[~pv] == 0)
+    # history differences are rotated, not translated: their norms are unchanged
+    np.testing.assert_allclose(np.linalg.norm(p.agent_hist[..., :2], axis=-1), np.linalg.norm(s.agent_hist[..., :2], axis=-1), atol=1e-5)
+
+
+def test_noise_ranges_and_clipping():
+    s = _sample(agents=())
+    keys = jax.random.split(jax.random.key(7), 400)
+    out = jax.jit(jax.vmap(lambda k: AUG.perturb(s, k, ALWAYS)))(keys)
+    # the new origin expressed in the old ego frame is the pose noise
+    rel = np.asarray(G.to_local(out.origin, s.origin, s.angle))
+    dyaw = np.asarray(G.wrap_angle(out.angle - s.angle))
+    assert np.all(np.abs(rel[:, 0]) <= 1.0 + 1e-4) and np.all(np.abs(rel[:, 1]) <= 0.75 + 1e-4)
+    assert np.all(np.abs(dyaw) <= 0.35 + 1e-5)
+    assert rel[:, 0].std() > 0.4  # actually random
+    st = np.asarray(out.ego_state)
+    np.testing.assert_array_equal(st[:, :3], 0.0)
+    assert np.all(st[:, 3] >= 0) and np.all(np.abs(st[:, 3] - float(s.ego_state[3])) <= 1.0 + 1e-5)
+    slow = s.replace(ego_state=s.ego_state.at[3].set(0.2))
+    v = jax.jit(jax.vmap(lambda k: AUG.perturb(slow, k, ALWAYS).ego_state[3]))(keys[:100])
+    assert np.all(np.asarray(v) >= 0) and np.any(np.asarray(v) == 0)  # clipped
+
+
+def test_half_of_the_samples_are_perturbed_and_no_nan():
+    s = _sample(agents=())
+    keys = jax.random.split(jax.random.key(1), 1000)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (1000,) + x.shape), s)
+    out = jax.jit(jax.vmap(AUG.perturb))(batch, keys)
+    changed = np.asarray(jnp.any(out.origin != s.origin, -1))
+    assert 0.44 < changed.mean() < 0.56
+    for leaf in jax.tree_util.tree_leaves(out):
+        if np.asarray(leaf).dtype.kind == "f":
+            assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_config_from_mapping():
+    c = AUG.AugmentConfig.from_config({"augment": {"prob": 0.25}})
+    assert c.prob == 0.25 and c.low[0] == -1.0
+    with pytest.raises(ValueError):
+        AUG.AugmentConfig.from_config({"probability": 1})
