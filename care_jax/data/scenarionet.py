@@ -1,0 +1,517 @@
+"""ScenarioNet / MetaDrive "ScenarioDescription" pickles (Waymo, nuScenes, ...) -> World.
+
+Reading is safe: a restricted unpickler admits only numpy array/scalar reconstruction,
+numpy.dtype, collections.defaultdict, builtins.int and the plain containers that pickle builds
+natively; anything else (e.g. os.system) raises ScenarioNetError naming the file and the global.
+
+Conversion choices (documented in docs/data.md; format notes in research/scenarionet_format.md):
+* Frame: world coordinates are re-centred on the ego position at "now" (float32 precision; WOMD
+  coordinates reach 1e4 m). The removed offset is returned by `load_with_origin`.
+* Time: world index `sizes.now` (20) = the scene's `metadata.current_time_index` when it is > 0;
+  otherwise (absent or 0, e.g. the WOMD 20 s files) scene index 20 (2 s of history). World steps
+  before the start of the data are invalid; `num_valid_steps` marks the end of the data.
+* Ego: track `metadata.sdc_id`; poses converted from the box centre to the rear axle with the
+  Pacifica rear-axle offset (except nuScenes, whose CAN-bus ego pose is the rear axle already); a box with width > length (nuScenes' swapped ego) is swapped back.
+  accel = finite difference of the longitudinal speed; steer = atan(yaw_rate * wheel_base / v)
+  (0 below 0.2 m/s), as PlanTF derives it.
+* Agents: every other track with a known type (VEHICLE, PEDESTRIAN, CYCLIST; cones, barriers,
+  OTHER -> static); the `max_agents` nearest to the ego (closest approach over the window) kept.
+* Lanes: LANE_* features except bike lanes; connectors = `interpolating` (WOMD) or
+  LANE_SURFACE_UNSTRUCTURE or (nuScenes) lanes without a polygon. Polylines are resampled to
+  `point_spacing` metres and split into chunks of `lane_points` points linked chunk -> next chunk;
+  the last chunk links to the first chunk of each exit lane (`exit_lanes`, or, where a file has no
+  links, lanes whose first point is within 0.5 m of this lane's last point).
+* Boundaries: from the lane's `left/right_boundaries` references (nearest point on the referenced
+  road line / edge, if within 0.3-4 m); otherwise a +-half-width offset of the centreline, the half
+  width being half the lane polygon's width (nuScenes), or 1.75 m.
+* Drivable polygons: WOMD DRIVEWAY polygons; nuScenes `boundary_*` rings are not used (their holes
+  cannot be expressed as a union; the lane strips cover the roads).
+* Crosswalks: CROSSWALK polygons / old CROSS_WALK polylines (minimum rotated rectangle if they
+  have more than `crosswalk_points` vertices). Road lines and road edges have no World field.
+* Traffic lights: `dynamic_map_states` (new and old layouts) -> lanes.tl_state of every chunk of
+  the controlled lane. Speed limits: speed_limit_mph * 0.44704 m/s (WOMD; 0 = unknown), else
+  speed_limit_mps, else speed_limit_kmh / 3.6 except nuScenes (its 100 km/h is a placeholder).
+* Route: lane chunks the logged ego drives along (within 2.5 m, heading within 45 deg), in order;
+  goal = the last logged ego pose.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import math
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from care_jax import world as W
+
+MPH = 0.44704
+DEFAULT_HALF_WIDTH = 1.75
+
+
+class ScenarioNetError(ValueError):
+    """A ScenarioNet file could not be read safely or is malformed."""
+
+
+_ALLOWED = {
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
+    ("collections", "defaultdict"),
+    ("builtins", "int"),
+}
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    def __init__(self, f, name):
+        super().__init__(f)
+        self._name = name
+
+    def find_class(self, module, name):
+        if (module, name) not in _ALLOWED:
+            raise ScenarioNetError(f"{self._name}: refused to load global {module}.{name} (only numpy arrays, "
+                                   "numpy.dtype, collections.defaultdict and builtins.int are allowed)")
+        return super().find_class(module, name)
+
+
+def read_raw(path) -> dict:
+    """The scenario dict of one pickle, read with the restricted unpickler."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise ScenarioNetError(f"{path}: cannot read ({e})") from e
+    try:
+        obj = _SafeUnpickler(io.BytesIO(data), str(path)).load()
+    except ScenarioNetError:
+        raise
+    except Exception as e:  # truncated / corrupted pickles raise many different types
+        raise ScenarioNetError(f"{path}: not a readable ScenarioNet pickle ({type(e).__name__}: {e})") from e
+    if not isinstance(obj, dict):
+        raise ScenarioNetError(f"{path}: expected a dict, got {type(obj).__name__}")
+    for key in ("tracks", "map_features", "metadata", "length"):
+        if key not in obj:
+            raise ScenarioNetError(f"{path}: missing top-level key {key!r}")
+    return obj
+
+
+# ---------------------------------------------------------------------------------------------
+# small geometry helpers (NumPy, float64)
+# ---------------------------------------------------------------------------------------------
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _xy(a) -> np.ndarray:
+    arr = np.asarray(a, np.float64)
+    if arr.ndim != 2 or arr.shape[0] == 0:
+        return np.zeros((0, 2))
+    return arr[:, :2]
+
+
+def _resample_spacing(pts: np.ndarray, spacing: float) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(int(math.ceil(s[-1] / spacing)) + 1, 2)
+    q = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], -1), q, s
+
+
+def _nearest_on_polyline(p: np.ndarray, line: np.ndarray):
+    """Nearest points [N, 2] on polyline line [K, 2] to points p [N, 2]."""
+    if len(line) == 1:
+        return np.broadcast_to(line[0], p.shape).copy()
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("nkd,kd->nk", p[:, None] - a[None], ab) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
+    proj = a[None] + t[..., None] * ab[None]
+    d = np.linalg.norm(p[:, None] - proj, axis=-1)
+    return proj[np.arange(len(p)), d.argmin(1)]
+
+
+def _normals(pts: np.ndarray) -> np.ndarray:
+    d = np.gradient(pts, axis=0) if len(pts) > 2 else np.repeat(pts[1:2] - pts[:1], len(pts), 0)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return np.stack([-d[:, 1], d[:, 0]], -1)  # left normal
+
+
+def _min_rect(poly: np.ndarray) -> np.ndarray:
+    from shapely.geometry import MultiPoint
+
+    r = MultiPoint([tuple(p) for p in poly]).minimum_rotated_rectangle
+    return np.asarray(r.exterior.coords)[:4] if r.geom_type == "Polygon" else poly[:4]
+
+
+# ---------------------------------------------------------------------------------------------
+# conversion
+# ---------------------------------------------------------------------------------------------
+
+_AGENT_TYPES = {"VEHICLE": W.VEHICLE, "PEDESTRIAN": W.PEDESTRIAN, "CYCLIST": W.BICYCLE, "OTHER": W.STATIC,
+                "TRAFFIC_CONE": W.STATIC, "TRAFFIC_BARRIER": W.STATIC, "TRAFFIC_OBJECT": W.STATIC}
+_LIGHT_STR = {"LANE_STATE_STOP": W.TL_RED, "LANE_STATE_ARROW_STOP": W.TL_RED,
+              "LANE_STATE_CAUTION": W.TL_YELLOW, "LANE_STATE_ARROW_CAUTION": W.TL_YELLOW,
+              "LANE_STATE_FLASHING_CAUTION": W.TL_YELLOW, "LANE_STATE_GO": W.TL_GREEN, "LANE_STATE_ARROW_GO": W.TL_GREEN,
+              "TRAFFIC_LIGHT_RED": W.TL_RED, "TRAFFIC_LIGHT_YELLOW": W.TL_YELLOW, "TRAFFIC_LIGHT_GREEN": W.TL_GREEN}
+# Waymo TrafficSignalLaneState enum 0..8 (old layout stores ints)
+_LIGHT_INT = [W.TL_UNKNOWN, W.TL_RED, W.TL_YELLOW, W.TL_GREEN, W.TL_RED, W.TL_YELLOW, W.TL_GREEN, W.TL_UNKNOWN,
+              W.TL_YELLOW]
+
+
+def _track_arrays(tr: dict, T: int, name: str, tid: str):
+    st = tr.get("state")
+    if not isinstance(st, dict) or "position" not in st or "heading" not in st:
+        raise ScenarioNetError(f"{name}: track {tid!r} lacks state.position / state.heading")
+    pos = np.asarray(st["position"], np.float64).reshape(T, -1)[:, :2]
+    yaw = _wrap(np.asarray(st["heading"], np.float64).reshape(T))
+    vel = np.asarray(st["velocity"], np.float64).reshape(T, 2) if "velocity" in st else np.zeros((T, 2))
+    if "size" in st:
+        size = np.asarray(st["size"], np.float64).reshape(T, -1)
+        length, width = size[:, 0], size[:, 1]
+    else:
+        length = np.asarray(st.get("length", np.zeros(T)), np.float64).reshape(T)
+        width = np.asarray(st.get("width", np.zeros(T)), np.float64).reshape(T)
+    valid = np.asarray(st.get("valid", np.ones(T)), np.float64).reshape(T) > 0.5
+    arrs = (pos, yaw, vel, length, width)
+    if not all(np.all(np.isfinite(a[valid])) for a in arrs):
+        raise ScenarioNetError(f"{name}: track {tid!r} has non-finite values at valid steps")
+    return pos, yaw, vel, length, width, valid
+
+
+def _window(src: np.ndarray, offset: int, Tw: int, fill=0):
+    """Scene-indexed array [Ts, ...] -> world-indexed [Tw, ...] (world k = scene k - offset)."""
+    out = np.full((Tw,) + src.shape[1:], fill, dtype=src.dtype)
+    k = np.arange(Tw)
+    s = k - offset
+    ok = (s >= 0) & (s < len(src))
+    out[ok] = src[s[ok]]
+    return out
+
+
+def _lane_speed(feat: dict, dataset: str):
+    if float(feat.get("speed_limit_mph", 0) or 0) > 0:
+        return float(feat["speed_limit_mph"]) * MPH, True
+    if float(feat.get("speed_limit_mps", 0) or 0) > 0:
+        return float(feat["speed_limit_mps"]), True
+    if "speed_limit_mph" not in feat and dataset != "nuscenes" and float(feat.get("speed_limit_kmh", 0) or 0) > 0:
+        return float(feat["speed_limit_kmh"]) / 3.6, True
+    return 0.0, False
+
+
+def _boundary(refs, sign, pts, src_index, lines, half):
+    """Boundary points (sign +1 left, -1 right) for resampled centreline pts; src_index = nearest
+    source-polyline index per point (boundary references index the source polyline)."""
+    out = pts + sign * half * _normals(pts)
+    for ref in refs or []:
+        try:
+            a, b = int(ref["lane_start_index"]), int(ref["lane_end_index"])
+            line = lines[str(ref["boundary_feature_id"])]["polyline"]
+        except (KeyError, ValueError, TypeError):
+            continue
+        if len(line) == 0:
+            continue
+        m = (src_index >= a) & (src_index <= b)
+        if not m.any():
+            continue
+        near = _nearest_on_polyline(pts[m], line)
+        d = np.linalg.norm(near - pts[m], axis=1)
+        good = (d > 0.3) & (d < 4.0)
+        idx = np.flatnonzero(m)[good]
+        out[idx] = near[good]
+    return out
+
+
+def _polygon_half_width(pts: np.ndarray, polygon) -> float:
+    ring = np.asarray(polygon, np.float64)
+    if len(ring) < 3:
+        return DEFAULT_HALF_WIDTH
+    closed = np.concatenate([ring, ring[:1]])
+    d = np.linalg.norm(_nearest_on_polyline(pts, closed) - pts, axis=1)
+    h = float(np.median(d))
+    return h if 0.5 < h < 4.0 else DEFAULT_HALF_WIDTH
+
+
+def load_with_origin(path, cfg: Any = None, point_spacing: float = 2.0):
+    """Like `load`, also returning the world-frame origin [2] (float64) that was subtracted."""
+    name = str(path)
+    sizes = _sizes(cfg)
+    raw = read_raw(path)
+    try:
+        return _convert(raw, sizes, name, point_spacing)
+    except ScenarioNetError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ScenarioNetError(f"{name}: malformed scenario ({type(e).__name__}: {e})") from e
+
+
+def load(path, cfg: Any = None, point_spacing: float = 2.0) -> W.World:
+    """One ScenarioNet pickle -> a validated NumPy World. cfg: WorldSizes / full config / None."""
+    return load_with_origin(path, cfg, point_spacing)[0]
+
+
+def _sizes(cfg) -> W.WorldSizes:
+    if cfg is not None and not isinstance(cfg, W.WorldSizes) and "world" in cfg:
+        cfg = cfg["world"]
+    return W.WorldSizes.from_config(cfg)
+
+
+def _convert(raw: dict, sizes: W.WorldSizes, name: str, spacing: float):
+    md = raw["metadata"]
+    Ts = int(raw["length"])
+    Tw, now = sizes.num_steps, sizes.now
+    dataset = str(md.get("dataset", "unknown"))
+    cti = md.get("current_time_index")
+    now_scene = int(cti) if cti is not None and int(cti) > 0 else min(now, Ts - 1)
+    offset = now - now_scene
+    w = W.empty_world(sizes)
+
+    # ---- ego
+    sdc = str(md.get("sdc_id"))
+    if sdc not in raw["tracks"]:
+        raise ScenarioNetError(f"{name}: metadata.sdc_id {sdc!r} is not a track")
+    pos, yaw, vel, length, width, valid = _track_arrays(raw["tracks"][sdc], Ts, name, sdc)
+    if not valid[now_scene]:
+        raise ScenarioNetError(f"{name}: ego not valid at the current step {now_scene}")
+    origin = pos[now_scene].copy()
+    el, ew = float(length[now_scene]), float(width[now_scene])
+    if ew > el:  # nuScenes writes the ego box swapped
+        el, ew = ew, el
+    if not (el > 0 and ew > 0):
+        el, ew = W.PACIFICA_LENGTH, W.PACIFICA_WIDTH
+    r2c, wb = W.PACIFICA_REAR_TO_CENTER, W.PACIFICA_WHEEL_BASE
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    # WOMD (and most converters) give the ego BOX CENTRE; nuScenes' ego pose is already the rear axle
+    rear = pos - origin - (0.0 if dataset == "nuscenes" else r2c) * heading
+    speed = np.sum(vel * heading, -1)
+    accel = np.where(valid, np.gradient(speed) / 0.1, 0.0) if Ts > 1 else np.zeros(Ts)
+    yaw_rate = np.gradient(np.unwrap(yaw)) / 0.1 if Ts > 1 else np.zeros(Ts)
+    steer = np.where(np.abs(speed) > 0.2, np.arctan(yaw_rate * wb / np.maximum(np.abs(speed), 0.2)), 0.0)
+    steer = np.clip(steer, -2 * np.pi / 3, 2 * np.pi / 3)
+    e_valid = _window(valid, offset, Tw, False)
+    m = lambda x: np.where(e_valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0).astype(np.float32)  # noqa: E731
+    w = w.replace(ego=w.ego.replace(
+        xy=m(_window(rear, offset, Tw)), yaw=m(_window(yaw, offset, Tw)), vel=m(_window(vel, offset, Tw)),
+        accel=m(_window(accel, offset, Tw)), steer=m(_window(steer, offset, Tw)), valid=e_valid,
+        length=np.float32(el), width=np.float32(ew)))
+    ego_xy = np.asarray(w.ego.xy, np.float64)
+
+    # ---- agents
+    cands = []
+    for tid, tr in raw["tracks"].items():
+        if tid == sdc or tr.get("type") not in _AGENT_TYPES:
+            continue
+        p, y, v, ln_, wd, va = _track_arrays(tr, Ts, name, tid)
+        va_w = _window(va, offset, Tw, False)
+        if not va_w.any():
+            continue
+        pw = _window(p - origin, offset, Tw)
+        both = va_w & e_valid
+        d = np.linalg.norm(pw - ego_xy, axis=1)
+        dist = d[both].min() if both.any() else np.inf
+        cands.append((dist, tid, tr["type"], pw, y, v, ln_, wd, va_w))
+    cands.sort(key=lambda c: (c[0], c[1]))
+    ag = w.agents
+    for k, (_, tid, typ, pw, y, v, ln_, wd, va_w) in enumerate(cands[: sizes.max_agents]):
+        mk = lambda x: np.where(va_w.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0).astype(np.float32)  # noqa: E731
+        ag.xy[k] = mk(pw)
+        ag.yaw[k] = mk(_window(y, offset, Tw))
+        ag.vel[k] = mk(_window(v, offset, Tw))
+        ag.length[k] = mk(_window(ln_, offset, Tw))
+        ag.width[k] = mk(_window(wd, offset, Tw))
+        ag.valid[k] = va_w
+        ag.type[k] = _AGENT_TYPES[typ]
+        ag.track_id[k] = int(tid) if tid.isdigit() and int(tid) < 2**31 else k
+
+    # ---- lanes
+    feats = {str(k): v for k, v in raw["map_features"].items()}
+    _fill_lanes(w, feats, raw.get("dynamic_map_states") or {}, sizes, origin, ego_xy[e_valid], dataset, spacing,
+                offset, Ts, name)
+    _fill_crosswalks_drivable(w, feats, sizes, origin, ego_xy[e_valid])
+    w = _fill_route(w, sizes)
+
+    sid = str(raw.get("id", md.get("scenario_id", Path(name).stem)))
+    src = dataset if dataset in W.SOURCES else "scenarionet"
+    w = w.replace(scenario_id=W.encode_id(sid), source=np.int32(W.SOURCES.index(src)),
+                  num_valid_steps=np.int32(min(Tw, offset + Ts)))
+    return W.validate_world(w, sizes, name=name), origin
+
+
+def _lane_features(feats: dict):
+    lanes = {}
+    for k, f in feats.items():
+        typ = str(f.get("type", ""))
+        if not typ.startswith("LANE_") or typ == "LANE_BIKE_LANE":
+            continue
+        pts = _xy(f.get("polyline", np.zeros((0, 3))))
+        if len(pts) < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < 1e-3:
+            continue  # 1-point / zero-length lanes (MetaDrive skips them too)
+        lanes[k] = (f, pts)
+    return lanes
+
+
+def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, offset, Ts, name):
+    P, L, S = sizes.lane_points, sizes.max_lanes, sizes.max_successors
+    lanes = _lane_features(feats)
+    has_links = any("exit_lanes" in f for f, _ in lanes.values())
+    lines = _road_lines(feats, origin)
+    chunks = []  # one dict per chunk: key, c (chunk index), pts, left, right, ...
+    for key, (f, pts_world) in lanes.items():
+        pts_src = pts_world - origin
+        pts, q, s_src = _resample_spacing(pts_src, spacing)
+        src_index = np.clip(np.searchsorted(s_src, q), 0, len(pts_src) - 1)
+        polygon = f.get("polygon")
+        half = DEFAULT_HALF_WIDTH
+        if polygon is not None and len(polygon) >= 3:
+            half = _polygon_half_width(pts, _xy(polygon) - origin)
+        left = _boundary(f.get("left_boundaries"), 1.0, pts, src_index, lines, half)
+        right = _boundary(f.get("right_boundaries"), -1.0, pts, src_index, lines, half)
+        typ = str(f.get("type"))
+        connector = bool(f.get("interpolating", False)) or typ == "LANE_SURFACE_UNSTRUCTURE" or (
+            dataset == "nuscenes" and f.get("polygon") is None)
+        speed, has_speed = _lane_speed(f, dataset)
+        n_chunks = max(int(math.ceil((len(pts) - 1) / (P - 1))), 1)
+        for c in range(n_chunks):
+            sl = slice(c * (P - 1), min(c * (P - 1) + P, len(pts)))
+            if sl.stop - sl.start < 2:
+                continue
+            chunks.append(dict(key=key, c=c, last=c == n_chunks - 1, pts=pts[sl], left=left[sl], right=right[sl],
+                               connector=connector, speed=speed, has_speed=has_speed))
+    # keep the chunks nearest to the ego path
+    if len(ego_path):
+        for ch in chunks:
+            ch["dist"] = float(np.min(np.linalg.norm(ch["pts"][:, None] - ego_path[None, ::5], axis=-1)))
+    else:
+        for ch in chunks:
+            ch["dist"] = float(np.min(np.linalg.norm(ch["pts"], axis=-1)))
+    chunks.sort(key=lambda ch: (ch["dist"], ch["key"], ch["c"]))
+    kept = chunks[:L]
+    index = {(ch["key"], ch["c"]): i for i, ch in enumerate(kept)}
+
+    # successor links
+    if has_links:
+        exits = {k: [str(e) for e in (f.get("exit_lanes") or [])] for k, (f, _) in lanes.items()}
+    else:  # infer by endpoint coincidence
+        firsts = {k: p[0] for k, (_, p) in lanes.items()}
+        keys = list(firsts)
+        fa = np.array([firsts[k] for k in keys]) if keys else np.zeros((0, 2))
+        exits = {}
+        for k, (_, p) in lanes.items():
+            d = np.linalg.norm(fa - p[-1], axis=1) if len(keys) else np.zeros(0)
+            exits[k] = [keys[j] for j in np.argsort(d) if d[j] < 0.5 and keys[j] != k]
+
+    ln = w.lanes
+    T = sizes.num_steps
+    tl_by_lane = _lights(lights, Ts, offset, T, name)
+    for i, ch in enumerate(kept):
+        n = len(ch["pts"])
+        ln.centerline[i, :n] = ch["pts"]
+        ln.left[i, :n] = ch["left"]
+        ln.right[i, :n] = ch["right"]
+        ln.point_valid[i, :n] = True
+        ln.valid[i] = True
+        ln.lane_type[i] = W.LANE_CONNECTOR if ch["connector"] else W.LANE
+        ln.speed_limit[i] = ch["speed"]
+        ln.has_speed_limit[i] = ch["has_speed"]
+        succ = [(ch["key"], ch["c"] + 1)] if not ch["last"] else [(e, 0) for e in exits.get(ch["key"], [])]
+        succ = [index[s] for s in succ if s in index][:S]
+        ln.successors[i, : len(succ)] = succ
+        ln.lane_id[i] = int(ch["key"]) if ch["key"].isdigit() and int(ch["key"]) < 2**31 else i
+        if ch["key"] in tl_by_lane:
+            ln.tl_state[i] = tl_by_lane[ch["key"]]
+
+
+def _road_lines(feats, origin):
+    """Road lines / edges as origin-relative 2-D polylines (the targets of boundary references)."""
+    return {k: {"polyline": _xy(f["polyline"]) - origin} for k, f in feats.items()
+            if "polyline" in f and not str(f.get("type", "")).startswith("LANE_")}
+
+
+def _lights(lights: dict, Ts: int, offset: int, Tw: int, name: str) -> dict:
+    out = {}
+    for key, lt in lights.items():
+        st = lt.get("state", {}) if isinstance(lt, dict) else {}
+        obj = st.get("object_state")
+        if obj is None:
+            continue
+        codes = np.full(Ts, W.TL_UNKNOWN, np.int32)
+        if "lane" in lt:  # new layout: one controlled lane, a list of strings / None
+            lane = str(lt["lane"])
+            for t, v in enumerate(list(obj)[:Ts]):
+                codes[t] = _LIGHT_STR.get(v, W.TL_UNKNOWN) if isinstance(v, str) else W.TL_UNKNOWN
+        else:  # old layout: int enum per step, lane per step (0 = not reported)
+            arr = np.asarray(obj).reshape(-1)[:Ts].astype(np.int64)
+            lanes = np.asarray(st.get("lane", np.zeros(Ts))).reshape(-1)[:Ts].astype(np.int64)
+            seen = lanes[lanes != 0]
+            lane = str(int(seen[0])) if len(seen) else str(key)
+            for t in range(len(arr)):
+                codes[t] = _LIGHT_INT[arr[t]] if lanes[t] != 0 and 0 <= arr[t] < len(_LIGHT_INT) else W.TL_UNKNOWN
+        out[lane] = _window(codes, offset, Tw, W.TL_UNKNOWN)
+    return out
+
+
+def _fill_crosswalks_drivable(w, feats, sizes, origin, ego_path):
+    def near(poly):
+        ref = ego_path[::5] if len(ego_path) else np.zeros((1, 2))
+        return float(np.min(np.linalg.norm(poly[:, None] - ref[None], axis=-1)))
+
+    cws, drv = [], []
+    for k, f in feats.items():
+        typ = str(f.get("type", ""))
+        if typ in ("CROSSWALK", "CROSS_WALK"):
+            poly = _xy(f.get("polygon", f.get("polyline", np.zeros((0, 3)))))
+            if len(poly) >= 3:
+                if len(poly) > sizes.crosswalk_points:
+                    poly = _min_rect(poly)
+                cws.append((near(poly - origin), k, poly - origin))
+        elif typ == "DRIVEWAY":
+            poly = _xy(f.get("polygon", np.zeros((0, 3))))
+            if len(poly) >= 3:
+                if len(poly) > sizes.drivable_points:
+                    poly = _min_rect(poly)
+                drv.append((near(poly - origin), k, poly - origin))
+    for target, items, cap in ((w.crosswalks, cws, sizes.max_crosswalks), (w.drivable, drv, sizes.max_drivable)):
+        for i, (_, _, poly) in enumerate(sorted(items, key=lambda x: (x[0], x[1]))[:cap]):
+            target.polygon[i, : len(poly)] = poly
+            target.point_valid[i, : len(poly)] = True
+            target.valid[i] = True
+
+
+def _fill_route(w, sizes):
+    """On-route lanes: the chunks the logged ego drives along (nearest centreline within 2.5 m with
+    heading within 45 deg at each valid step), in order of first visit; goal = last logged pose."""
+    ln, e = w.lanes, w.ego
+    steps = np.flatnonzero(e.valid)
+    order = []
+    if len(steps) and ln.valid.any():
+        p = e.xy[steps].astype(np.float64)  # [S, 2]
+        a = ln.centerline[:, :-1].astype(np.float64)  # [L, P-1, 2]
+        ab = ln.centerline[:, 1:] - ln.centerline[:, :-1]
+        seg_ok = ln.point_valid[:, 1:] & ln.point_valid[:, :-1] & ln.valid[:, None]
+        ab2 = np.maximum((ab * ab).sum(-1), 1e-12)
+        t = np.clip(np.einsum("sd,lkd->slk", p, ab) - (a * ab).sum(-1)[None], 0, None) / ab2[None]
+        t = np.clip(t, 0, 1)
+        proj = a[None] + t[..., None] * ab[None]
+        d = np.linalg.norm(proj - p[:, None, None], axis=-1)
+        head = np.arctan2(ab[..., 1], ab[..., 0])
+        aligned = np.abs(_wrap(head[None] - e.yaw[steps][:, None, None])) < math.pi / 4
+        d = np.where(seg_ok[None] & aligned, d, np.inf).min(-1)  # [S, L]
+        best = d.argmin(1)
+        for si, b in enumerate(best):
+            if d[si, b] < 2.5 and b not in order:
+                order.append(int(b))
+    order = order[: sizes.max_route]
+    r = w.route
+    r.lanes[: len(order)] = order
+    r.valid[: len(order)] = True
+    ln.on_route[order] = True
+    goal = np.zeros(3, np.float32)
+    if len(steps):
+        goal[:] = [e.xy[steps[-1], 0], e.xy[steps[-1], 1], e.yaw[steps[-1]]]
+    return w.replace(route=r.replace(goal=goal, has_goal=np.bool_(len(steps) > 0)))

@@ -1,0 +1,158 @@
+"""scenarionet.load on every shared ScenarioNet file, plus safety and error handling."""
+
+import os
+import pickle
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from care_jax import geometry as G
+from care_jax import world as W
+from care_jax.data import scenarionet as S
+
+
+def _files(shared_data):
+    files = sorted((shared_data / "womd_scenarionet").glob("*.pkl")) + sorted((shared_data / "nuscenes_scenarionet").glob("*.pkl"))
+    if not files:
+        pytest.skip("no ScenarioNet files in the shared data folder")
+    return files
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    from conftest import shared_data_dir
+
+    d = shared_data_dir()
+    if d is None:
+        pytest.skip("real data folder ../shared/data not found")
+    return {f.name: S.load(f) for f in _files(d)}
+
+
+def _lane_distance(w: W.World, xy: np.ndarray) -> np.ndarray:
+    ln = w.lanes
+    a = ln.centerline[:, :-1].astype(np.float64)
+    ab = ln.centerline[:, 1:] - ln.centerline[:, :-1]
+    ok = ln.point_valid[:, 1:] & ln.point_valid[:, :-1] & ln.valid[:, None]
+    t = np.clip(((xy[:, None, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9)[None], 0, 1)
+    d = np.linalg.norm(a[None] + t[..., None] * ab[None] - xy[:, None, None], axis=-1)
+    return np.where(ok[None], d, np.inf).min((1, 2))
+
+
+@pytest.mark.realdata
+def test_every_file_loads_and_validates(shared_data, loaded):
+    sizes = W.WorldSizes()
+    assert len(loaded) == len(_files(shared_data))
+    for name, w in loaded.items():
+        W.validate_world(w, sizes, name)
+        assert w.ego.valid[sizes.now], name
+        assert np.allclose(w.ego.xy[sizes.now], 0.0, atol=3.0), name  # re-centred near the ego
+        assert w.lanes.valid.sum() > 10 and w.agents.valid.any(1).sum() > 5, name
+        assert w.route.valid.any() and w.route.has_goal, name
+        assert 0 < int(w.num_valid_steps) <= sizes.num_steps
+        assert not w.ego.valid[int(w.num_valid_steps):].any()
+        # successor links point at valid lanes
+        succ = w.lanes.successors[w.lanes.successors >= 0]
+        assert w.lanes.valid[succ].all(), name
+        assert w.source_name() in ("waymo", "nuscenes")
+
+
+@pytest.mark.realdata
+def test_ego_path_on_lane_centrelines(loaded):
+    worst = {}
+    for name, w in loaded.items():
+        d = _lane_distance(w, w.ego.xy[w.ego.valid].astype(np.float64))
+        worst[name] = float(d.max())
+        assert np.median(d) < 1.6, (name, np.median(d))
+    print("worst ego-to-centreline distance per file (m):", {k: round(v, 2) for k, v in worst.items()})
+    assert max(worst.values()) < 3.0, worst
+
+
+@pytest.mark.realdata
+def test_agents_do_not_overlap_ego_at_start(loaded):
+    for name, w in loaded.items():
+        e, a = w.ego, w.agents
+        t0 = int(np.flatnonzero(e.valid)[0])
+        c = e.xy[t0] + e.rear_to_center * np.array([np.cos(e.yaw[t0]), np.sin(e.yaw[t0])], np.float32)
+        A = a.xy.shape[0]
+        b = lambda x: jnp.broadcast_to(jnp.asarray(x), (A,) + np.shape(x))  # noqa: E731
+        hit = np.asarray(G.box_overlap(b(c), b(e.yaw[t0]), b(e.length), b(e.width), a.xy[:, t0], a.yaw[:, t0],
+                                       a.length[:, t0], a.width[:, t0])) & a.valid[:, t0]
+        assert not hit.any(), (name, np.flatnonzero(hit))
+        assert e.length > e.width  # nuScenes' swapped ego box is fixed
+
+
+@pytest.mark.realdata
+def test_headings_agree_with_motion(loaded):
+    for name, w in loaded.items():
+        e = w.ego
+        v = np.diff(e.xy, axis=0) / 0.1
+        ok = e.valid[1:] & e.valid[:-1] & (np.linalg.norm(v, axis=1) > 2.0)
+        if ok.any():
+            err = np.abs(G.wrap_angle(np.arctan2(v[:, 1], v[:, 0]) - e.yaw[:-1]))[ok]
+            assert np.percentile(err, 95) < 0.15, (name, "ego")
+        a = w.agents
+        moving = a.valid & (np.linalg.norm(a.vel, axis=-1) > 2.0) & (a.type[:, None] == W.VEHICLE)
+        err = np.abs(G.wrap_angle(np.arctan2(a.vel[..., 1], a.vel[..., 0]) - a.yaw))[moving]
+        assert np.median(err) < 0.1 and np.percentile(err, 90) < 0.3, (name, "agents")
+        assert np.all(np.abs(a.yaw) <= np.pi + 1e-5) and np.all(np.abs(e.yaw) <= np.pi + 1e-5)
+
+
+@pytest.mark.realdata
+def test_traffic_lights_and_speed_limits(loaded):
+    with_lights = [n for n, w in loaded.items() if (w.lanes.tl_state != W.TL_UNKNOWN).any()]
+    assert len(with_lights) >= 4  # 6 WOMD files carry light states
+    for name, w in loaded.items():
+        sl = w.lanes.speed_limit[w.lanes.has_speed_limit]
+        assert np.all((sl > 2.0) & (sl < 40.0)), name  # m/s, converted from mph
+        if "nuscenes" in name:
+            assert not w.lanes.has_speed_limit.any()  # 100 km/h placeholders dropped
+
+
+@pytest.mark.realdata
+def test_sizes_from_config_and_cropping(shared_data):
+    f = _files(shared_data)[0]
+    small = W.WorldSizes(num_steps=60, max_agents=5, max_lanes=12, lane_points=9, max_route=4)
+    w = S.load(f, small)
+    W.validate_world(w, small)
+    assert w.agents.valid.any(1).sum() == 5 and w.lanes.valid.sum() == 12
+    big = S.load(f)
+    # the kept agents are the nearest ones of the big world
+    d_small = np.nanmin(np.where(w.agents.valid, np.linalg.norm(w.agents.xy - w.ego.xy[None, :60], axis=-1), np.inf), 1)
+    d_big = np.nanmin(np.where(big.agents.valid[:, :60], np.linalg.norm(big.agents.xy[:, :60] - big.ego.xy[None, :60], axis=-1), np.inf), 1)
+    assert d_small.max() <= np.sort(d_big)[5] + 1e-3
+    from configs import common
+
+    W.validate_world(S.load(f, common.get_config()), W.WorldSizes())
+
+
+class _Evil:
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.path}",))
+
+
+def test_refuses_code_execution(tmp_path):
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "evil.pkl"
+    bad.write_bytes(pickle.dumps({"tracks": _Evil(marker)}))
+    with pytest.raises(S.ScenarioNetError, match=r"evil\.pkl.*(posix|os|nt)\.system"):
+        S.load(bad)
+    assert not marker.exists()
+
+
+@pytest.mark.realdata
+def test_truncated_and_malformed_files(tmp_path, shared_data):
+    f = _files(shared_data)[0]
+    cut = tmp_path / "cut.pkl"
+    cut.write_bytes(f.read_bytes()[: 5000])
+    with pytest.raises(S.ScenarioNetError, match="cut.pkl"):
+        S.load(cut)
+    other = tmp_path / "list.pkl"
+    other.write_bytes(pickle.dumps([1, 2, 3]))
+    with pytest.raises(S.ScenarioNetError, match="expected a dict"):
+        S.load(other)
+    with pytest.raises(S.ScenarioNetError, match="cannot read"):
+        S.load(tmp_path / "missing.pkl")
