@@ -1,0 +1,399 @@
+"""Build a training dataset: scenarios -> World -> frames -> ModelInputs -> npz shards + manifest.
+
+    python -m care_jax.data.build --source synthetic --num 50000 --out DIR [--workers 2]
+    python -m care_jax.data.build --source scenarionet --input DIR --out DIR
+    python -m care_jax.data.build --source nuplan --input DB_OR_DIR [--map-root DIR] --out DIR
+
+* Sources are a registry (`register_source`): `list_tasks(args, cfg)` returns cheap picklable
+  tasks (a seed, a file path, ...); `load(task, args, cfg)` yields the Worlds of one task.
+* Frames: world times t = now, now + stride, ... with ego valid at t and the full future
+  (t + future_steps < num_valid_steps); at most `frames_per_scene` of them, evenly spaced.
+* Splits are BY SCENARIO, decided by a hash of (split_seed, scenario name): deterministic and
+  independent of the order or number of workers.
+* Work is cut into jobs of `tasks_per_job` tasks; each job writes one shard per split and then a
+  job record (atomically). An interrupted build resumes: jobs whose record exists and whose shards
+  pass their sha256 are skipped. The manifest is written last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import importlib
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from care_jax import world as W
+from care_jax.data import dataset as D
+from care_jax.data import parallel
+
+# ---------------------------------------------------------------------------------------------
+# options and config
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildOptions:
+    stride: int = 10  # steps between frames of one scenario (10 = 1 s)
+    frames_per_scene: int = 0  # 0 = every frame with a full future
+    val_fraction: float = 0.05
+    test_fraction: float = 0.05
+    split_seed: int = 0
+    tasks_per_job: int = 32
+    workers: int = 1  # does not change the result
+
+    @classmethod
+    def from_config(cls, cfg: Any = None) -> "BuildOptions":
+        if cfg is None:
+            return cls()
+        d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def resolve_config(cfg: Any = None) -> dict:
+    """{'world': {...}, 'features': {...}} from a full config (or None = configs/common)."""
+    if cfg is None:
+        from configs import common
+
+        cfg = common.get_config()
+    get = lambda k: cfg[k] if k in cfg else None  # noqa: E731
+    return {
+        "world": dataclasses.asdict(W.WorldSizes.from_config(get("world"))),
+        "features": dataclasses.asdict(W.FeatureConfig.from_config(get("features"))),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# source registry
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Source:
+    list_tasks: Callable[[dict, dict], list]
+    load: Callable[[Any, dict, dict], Iterable[W.World]]
+
+
+SOURCES: dict[str, Source] = {}
+
+
+def register_source(name: str, list_tasks, load) -> None:
+    """Register a source under `name` (module-level functions: they run in spawned workers)."""
+    SOURCES[name] = Source(list_tasks, load)
+
+
+def _synthetic_tasks(args, cfg):
+    start = int(args.get("seed", 0))
+    return list(range(start, start + int(args["num"])))
+
+
+def _synthetic_load(seed, args, cfg):
+    from care_jax.data import synthetic
+
+    yield synthetic.generate(int(seed), _full_config(cfg))
+
+
+def _files(args, pattern):
+    root = Path(args["input"])
+    if root.is_file():
+        return [str(root)]
+    if not root.is_dir():
+        raise D.DatasetError(f"input {root} does not exist")
+    files = sorted(str(p) for p in root.rglob(pattern))
+    if not files:
+        raise D.DatasetError(f"input {root}: no {pattern} files")
+    limit = args.get("num")
+    return files[: int(limit)] if limit else files
+
+
+def _scenarionet_tasks(args, cfg):
+    return [f for f in _files(args, "*.pkl") if not Path(f).name.startswith("dataset_")]
+
+
+def _scenarionet_load(path, args, cfg):
+    from care_jax.data import scenarionet
+
+    yield scenarionet.load(path, W.WorldSizes(**cfg["world"]))
+
+
+def _nuplan_tasks(args, cfg):
+    return _files(args, "*.db")
+
+
+def _nuplan_load(path, args, cfg):
+    from care_jax.data import nuplan  # written by the nuPlan helper
+
+    yield from nuplan.scenarios(path, map_root=args.get("map_root"), **dict(args.get("filters") or {}))
+
+
+register_source("synthetic", _synthetic_tasks, _synthetic_load)
+register_source("scenarionet", _scenarionet_tasks, _scenarionet_load)
+register_source("nuplan", _nuplan_tasks, _nuplan_load)
+
+
+def _full_config(cfg: dict):
+    import ml_collections
+
+    return ml_collections.ConfigDict({"world": cfg["world"], "features": cfg["features"]})
+
+
+# ---------------------------------------------------------------------------------------------
+# frames, splits, features
+# ---------------------------------------------------------------------------------------------
+
+
+def split_of(name: str, opts: BuildOptions) -> str:
+    h = hashlib.sha256(f"{opts.split_seed}:{name}".encode()).digest()
+    u = int.from_bytes(h[:8], "big") / 2.0**64
+    if u < opts.test_fraction:
+        return "test"
+    if u < opts.test_fraction + opts.val_fraction:
+        return "val"
+    return "train"
+
+
+def frame_times(world: W.World, fcfg: W.FeatureConfig, opts: BuildOptions) -> np.ndarray:
+    sizes = W.world_sizes(world)
+    nvs = int(world.num_valid_steps)
+    ts = np.arange(sizes.now, sizes.num_steps, opts.stride)
+    ts = ts[(ts + fcfg.future_steps < nvs) & np.asarray(world.ego.valid)[np.minimum(ts, sizes.num_steps - 1)]]
+    k = opts.frames_per_scene
+    if k and len(ts) > k:
+        ts = ts[np.unique(np.round(np.linspace(0, len(ts) - 1, k)).astype(int))]
+    return ts.astype(np.int32)
+
+
+_BUILDERS: dict = {}
+
+
+def _featurize(world: W.World, ts: np.ndarray, cfg: dict, opts: BuildOptions) -> dict[str, np.ndarray]:
+    """ModelInputs for the frames ts of one world, as NumPy arrays [len(ts), ...]. The time axis is
+    padded to a fixed length so the jitted builder compiles once per process."""
+    import jax
+
+    from care_jax.data import features
+
+    fcfg = W.FeatureConfig(**cfg["features"])
+    sizes = W.world_sizes(world)
+    pad = max(len(range(sizes.now, sizes.num_steps, opts.stride)), 1)
+    key = (fcfg, pad)
+    if key not in _BUILDERS:
+        _BUILDERS[key] = jax.jit(jax.vmap(lambda w, t: features.build(w, t, fcfg), in_axes=(None, 0)))
+    tpad = np.full((pad,), ts[0] if len(ts) else sizes.now, np.int32)
+    tpad[: len(ts)] = ts
+    out = jax.device_get(_BUILDERS[key](W.to_jax(world), tpad))
+    return {k: np.asarray(getattr(out, k))[: len(ts)] for k in D.FIELDS}
+
+
+# ---------------------------------------------------------------------------------------------
+# jobs
+# ---------------------------------------------------------------------------------------------
+
+
+def _job_record_path(out: Path, job_id: int) -> Path:
+    return out / "jobs" / f"job-{job_id:06d}.json"
+
+
+def job_is_done(out: Path, job_id: int) -> bool:
+    """A job is done when its record exists and every shard it lists passes its checksum."""
+    rec = _job_record_path(out, job_id)
+    if not rec.exists():
+        return False
+    try:
+        r = json.loads(rec.read_text())
+        return all((out / s["file"]).exists() and D.sha256_file(out / s["file"]) == s["sha256"] for s in r["shards"])
+    except (json.JSONDecodeError, KeyError, OSError):
+        return False
+
+
+def run_job(job: dict) -> dict:
+    """Build the shards of one job (runs in a worker process). Returns the job record."""
+    out, job_id, cfg = Path(job["out"]), job["job_id"], job["cfg"]
+    opts = BuildOptions(**job["options"])
+    if job["source"] not in SOURCES:  # registered by a module this (spawned) process has not imported
+        importlib.import_module(job["source_module"])
+    src = SOURCES[job["source"]]
+    fcfg = W.FeatureConfig(**cfg["features"])
+    sizes = W.WorldSizes(**cfg["world"])
+    buckets = {s: {"samples": [], "names": [], "scenario": [], "t": []} for s in D.SPLITS}
+    scenarios, n_frames = {}, 0
+    for task in job["tasks"]:
+        for world in src.load(task, job["source_args"], cfg):
+            world = W.validate_world(W.to_numpy(world), sizes)
+            name = world.scenario_name() or f"{job['source']}:{task}"
+            if name in scenarios:
+                raise D.DatasetError(f"job {job_id}: scenario name {name!r} occurs twice")
+            split = split_of(name, opts)
+            scenarios[name] = split
+            ts = frame_times(world, fcfg, opts)
+            if not len(ts):
+                continue
+            b = buckets[split]
+            b["samples"].append(_featurize(world, ts, cfg, opts))
+            b["scenario"].append(np.full(len(ts), len(b["names"]), np.int32))
+            b["names"].append(name)
+            b["t"].append(ts)
+            n_frames += len(ts)
+    shards = []
+    for split, b in buckets.items():
+        if not b["samples"]:
+            continue
+        arrays = {k: np.concatenate([s[k] for s in b["samples"]]) for k in D.FIELDS}
+        arrays["scenario"] = np.concatenate(b["scenario"])
+        arrays["t"] = np.concatenate(b["t"])
+        rel = f"{split}/job-{job_id:06d}.npz"
+        sha = D.write_shard(out / rel, arrays, b["names"])
+        shards.append({"file": rel, "split": split, "num_samples": int(len(arrays["t"])), "sha256": sha})
+    record = {"job": job_id, "shards": shards, "scenarios": scenarios, "frames": n_frames}
+    D.atomic_write_json(_job_record_path(out, job_id), record)
+    return record
+
+
+def fingerprint(source: str, source_args: dict, cfg: dict, opts: BuildOptions) -> str:
+    o = dataclasses.asdict(opts)
+    o.pop("workers")
+    blob = json.dumps({"format": D.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | None = None,
+                  source_args: dict | None = None, progress: bool = True) -> Path:
+    """Build (or finish building) a dataset in `out`; returns the directory. Idempotent."""
+    if source not in SOURCES:
+        raise ValueError(f"unknown source {source!r}; registered: {sorted(SOURCES)}")
+    out = Path(out)
+    opts = options or BuildOptions()
+    rcfg = resolve_config(cfg)
+    args = dict(source_args or {})
+    fp = fingerprint(source, args, rcfg, opts)
+    stamp = out / "build.json"
+    if stamp.exists():
+        old = json.loads(stamp.read_text()).get("fingerprint")
+        if old != fp:
+            raise D.DatasetError(f"dataset {out}: exists with a different source/config (fingerprint {old[:12]}, "
+                                 f"requested {fp[:12]}); use another --out")
+        if (out / D.MANIFEST).exists():
+            return out
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise D.DatasetError(f"dataset {out}: directory is not empty and holds no build of ours")
+        D.atomic_write_json(stamp, {"fingerprint": fp, "source": source, "source_args": args})
+
+    tasks = SOURCES[source].list_tasks(args, rcfg)
+    n = max(int(opts.tasks_per_job), 1)
+    module = SOURCES[source].load.__module__
+    jobs = [dict(out=str(out), job_id=i, tasks=tasks[k:k + n], source=source, source_module=module, source_args=args,
+                 cfg=rcfg, options=dataclasses.asdict(opts)) for i, k in enumerate(range(0, len(tasks), n))]
+    pending = [j for j in jobs if not job_is_done(out, j["job_id"])]
+    parallel.run_tasks(run_job, pending, workers=opts.workers, progress=f"build {source}" if progress else None)
+
+    records = [json.loads(_job_record_path(out, j["job_id"]).read_text()) for j in jobs]
+    shard_list, split_of_scenario = [], {}
+    for r in records:
+        shard_list += r["shards"]
+        for name, s in r["scenarios"].items():
+            if name in split_of_scenario:
+                raise D.DatasetError(f"dataset {out}: scenario {name!r} appears in two jobs")
+            split_of_scenario[name] = s
+    counts = {}
+    for s in D.SPLITS:
+        sh = [x for x in shard_list if x["split"] == s]
+        counts[s] = {"scenarios": sum(v == s for v in split_of_scenario.values()), "samples": sum(x["num_samples"] for x in sh),
+                     "shards": len(sh)}
+    manifest = {
+        "format": D.FORMAT, "fingerprint": fp, "source": source, "source_args": args, "config": rcfg,
+        "options": dataclasses.asdict(opts), "counts": counts, "shards": shard_list,
+        "scenario_split": split_of_scenario, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    D.atomic_write_json(out / D.MANIFEST, manifest)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# default dataset (used by train.py when no dataset is given)
+# ---------------------------------------------------------------------------------------------
+
+DATA_DEFAULTS = dict(source="synthetic", num_scenes=2000, stride=10, frames_per_scene=4, val_fraction=0.05,
+                     test_fraction=0.05, split_seed=0, seed=0, tasks_per_job=32, workers=1,
+                     cache_dir="~/.cache/care_jax/datasets")
+
+
+def data_config(cfg: Any) -> dict:
+    d = dict(DATA_DEFAULTS)
+    if cfg is not None and "data" in cfg:
+        data = cfg["data"]
+        d.update(data.to_dict() if hasattr(data, "to_dict") else dict(data))
+    return d
+
+
+def default_dataset(cfg: Any = None, cache_dir=None, progress: bool = True) -> Path:
+    """Build once and cache (keyed by a hash of every setting that changes the data) the default
+    synthetic dataset described by cfg.data; returns its directory."""
+    d = data_config(cfg)
+    opts = BuildOptions.from_config(d)
+    args = {"num": int(d["num_scenes"]), "seed": int(d["seed"])}
+    fp = fingerprint(d["source"], args, resolve_config(cfg), opts)
+    root = Path(cache_dir or d["cache_dir"]).expanduser()
+    return build_dataset(d["source"], root / f"{d['source']}-{fp[:16]}", cfg, opts, args, progress)
+
+
+# ---------------------------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------------------------
+
+
+def _load_config(path: str | None):
+    if not path:
+        return None
+    spec = importlib.util.spec_from_file_location("_build_cfg", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m care_jax.data.build", description=__doc__.split("\n\n")[0])
+    p.add_argument("--source", required=True, choices=sorted(SOURCES))
+    p.add_argument("--out", required=True)
+    p.add_argument("--num", type=int, default=None, help="synthetic: number of scenarios; files: at most this many")
+    p.add_argument("--input", default=None, help="scenarionet / nuplan: a file or a directory")
+    p.add_argument("--map-root", default=None, help="nuplan: map GeoPackage root")
+    p.add_argument("--seed", type=int, default=0, help="synthetic: first seed")
+    p.add_argument("--config", default=None, help="a config file with get_config() (default: configs/common.py)")
+    for f in dataclasses.fields(BuildOptions):
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    a = p.parse_args(argv)
+    if a.source == "synthetic":
+        if a.num is None:
+            p.error("--source synthetic needs --num")
+        args = {"num": a.num, "seed": a.seed}
+    else:
+        if a.input is None:
+            p.error(f"--source {a.source} needs --input")
+        args = {"input": str(Path(a.input).resolve())}
+        if a.num:
+            args["num"] = a.num
+        if a.map_root:
+            args["map_root"] = a.map_root
+    opts = BuildOptions(**{f.name: getattr(a, f.name) for f in dataclasses.fields(BuildOptions)})
+    try:
+        out = build_dataset(a.source, a.out, _load_config(a.config), opts, args)
+    except D.DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    m = D.load_manifest(out)
+    print(json.dumps({"out": str(out), "counts": m["counts"]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

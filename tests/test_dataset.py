@@ -1,0 +1,194 @@
+"""Dataset build (stub source), shard format, resumability, splits, loader order/state/sharding."""
+
+import json
+import math
+import operator
+import os
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from care_jax import testing as TW
+from care_jax import world as W
+from care_jax.data import build as B
+from care_jax.data import dataset as D
+from care_jax.data import features as F
+from care_jax.data import loader as LD
+from care_jax.data import parallel
+
+SIZES = W.WorldSizes(num_steps=64, max_agents=6, max_lanes=4, lane_points=9, max_successors=2, max_crosswalks=2,
+                     crosswalk_points=4, max_drivable=2, drivable_points=4, max_route=4)
+FCFG = W.FeatureConfig(num_agents=4, future_steps=20, max_polylines=6, map_radius=50.0)
+CFG = ml_collections.ConfigDict({"world": {k: getattr(SIZES, k) for k in SIZES.__dataclass_fields__},
+                                 "features": {k: getattr(FCFG, k) for k in FCFG.__dataclass_fields__}})
+BUILD = F.make_builder(FCFG)
+OPTS = B.BuildOptions(stride=8, frames_per_scene=3, val_fraction=0.2, test_fraction=0.2, tasks_per_job=5)
+
+
+def stub_world(seed: int) -> W.World:
+    rng = np.random.default_rng(seed)
+    agents = tuple(TW.AgentSpec(float(rng.uniform(-30, 30)), float(rng.choice([0.0, 3.5])), float(rng.uniform(0, 8)))
+                   for _ in range(int(rng.integers(0, 5))))
+    return TW.straight_road(SIZES, agents=agents, ego_speed=float(rng.uniform(2, 10)), scenario_id=f"stub-{seed}")
+
+
+def _stub_tasks(args, cfg):
+    return list(range(int(args["num"])))
+
+
+def _stub_load(seed, args, cfg):
+    yield stub_world(seed)
+
+
+B.register_source("stub", _stub_tasks, _stub_load)
+
+
+def _build(tmp_path, name="ds", num=17, workers=1, opts=OPTS):
+    return B.build_dataset("stub", tmp_path / name, CFG, B.BuildOptions(**{**opts.__dict__, "workers": workers}),
+                           {"num": num}, progress=False)
+
+
+def test_build_manifest_splits_and_contents(tmp_path):
+    out = _build(tmp_path)
+    m = D.load_manifest(out)
+    assert m["source"] == "stub" and m["config"]["world"]["num_steps"] == 64
+    # frames: t = 20, 28, ... with t + 20 < 64 -> 20, 28, 36 (3 frames, capped at 3)
+    total = sum(c["samples"] for c in m["counts"].values())
+    assert total == 17 * 3 and sum(c["scenarios"] for c in m["counts"].values()) == 17
+    assert set(m["scenario_split"]) == {f"stub-{i}" for i in range(17)}
+    assert all(m["scenario_split"][n] == B.split_of(n, OPTS) for n in m["scenario_split"])
+    assert {c["scenarios"] > 0 for c in m["counts"].values()} == {True}  # all three splits used
+    seen = {}
+    for s in m["shards"]:
+        assert D.sha256_file(out / s["file"]) == s["sha256"]
+        z = D.read_shard(out / s["file"], s["sha256"])
+        with np.load(out / s["file"]) as raw:
+            names = list(raw["scenario_names"])
+        for n in names:  # a scenario never straddles splits
+            assert seen.setdefault(n, s["split"]) == s["split"]
+        # the stored samples are exactly features.build of the world at the stored t
+        i = 0
+        w = stub_world(int(names[int(z["scenario"][i])].split("-")[1]))
+        ref = BUILD(w, int(z["t"][i]))
+        for k in D.FIELDS:
+            np.testing.assert_allclose(z[k][i], np.asarray(getattr(ref, k)), atol=1e-5, err_msg=k)
+        assert z["agent_xy"].shape == (s["num_samples"], 4, 21, 2)
+
+
+def test_parallel_build_is_identical_and_resumes(tmp_path):
+    a = D.load_manifest(_build(tmp_path, "a", workers=1))
+    out_b = _build(tmp_path, "b", workers=2)  # spawned workers
+    b = D.load_manifest(out_b)
+    assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]  # byte-identical
+    # simulate an interrupted / damaged build: drop the manifest, delete one shard, corrupt another
+    os.remove(out_b / D.MANIFEST)
+    victims = b["shards"][0], b["shards"][-1]
+    os.remove(out_b / victims[0]["file"])
+    (out_b / victims[1]["file"]).write_bytes(b"garbage")
+    hit_jobs = {v["file"].split("/")[1] for v in victims}
+    untouched = next(s for s in b["shards"] if s["file"].split("/")[1] not in hit_jobs)
+    mtime = os.path.getmtime(out_b / untouched["file"])
+    c = D.load_manifest(_build(tmp_path, "b", workers=1))
+    assert [s["sha256"] for s in c["shards"]] == [s["sha256"] for s in a["shards"]]
+    assert os.path.getmtime(out_b / untouched["file"]) == mtime  # finished job skipped
+    with pytest.raises(D.DatasetError, match="different source/config"):
+        _build(tmp_path, "b", num=5)
+
+
+def _loader(out, **kw):
+    kw = {"batch_size": 4, "seed": 3, "workers": 0, "shards_per_group": 2, "process_index": 0, "process_count": 1, **kw}
+    return LD.Loader(out, "train", **kw)
+
+
+def _ids(batch):  # the world pose of the frame identifies a sample
+    return [tuple(np.round(np.r_[o, a], 4)) for o, a in zip(batch["origin"], batch["angle"])]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return _build(tmp_path_factory.mktemp("loader"), num=30)
+
+
+def test_loader_epoch_covers_split_once_and_is_deterministic(built):
+    ld = _loader(built, num_epochs=2)
+    n = ld.num_samples
+    batches = list(ld)
+    assert len(batches) == 2 * ld.steps_per_epoch == 2 * (n // 4)
+    assert all(b["agent_xy"].shape == (4, 4, 21, 2) for b in batches)
+    e0 = sum((_ids(b) for b in batches[: ld.steps_per_epoch]), [])
+    e1 = sum((_ids(b) for b in batches[ld.steps_per_epoch:]), [])
+    assert len(set(e0)) == len(e0) == 4 * (n // 4)
+    assert e0 != e1  # reshuffled per epoch
+    again = sum((_ids(b) for b in list(_loader(built, num_epochs=1))), [])
+    assert again == e0
+    unshuffled = sum((_ids(b) for b in _loader(built, num_epochs=1, shuffle=False)), [])
+    assert unshuffled != e0 and sorted(unshuffled) == sorted(set(unshuffled))
+    assert isinstance(next(iter(_loader(built, as_inputs=True))), W.ModelInputs)
+
+
+def test_loader_host_sharding(built):
+    full = sum((_ids(b) for b in _loader(built, batch_size=1, num_epochs=1)), [])
+    h0 = sum((_ids(b) for b in _loader(built, batch_size=2, num_epochs=1, process_index=0, process_count=2)), [])
+    h1 = sum((_ids(b) for b in _loader(built, batch_size=2, num_epochs=1, process_index=1, process_count=2)), [])
+    assert not set(h0) & set(h1)
+    assert h0 == full[0::2][: len(h0)] and h1 == full[1::2][: len(h1)]
+
+
+def test_loader_state_resume_is_exact(built):
+    ld = _loader(built)
+    for _ in range(ld.steps_per_epoch + 2):  # into the second epoch
+        next(ld)
+    state = json.loads(json.dumps(ld.get_state()))
+    want = [_ids(next(ld)) for _ in range(3)]
+    fresh = _loader(built)
+    fresh.set_state(state)
+    assert [_ids(next(fresh)) for _ in range(3)] == want
+    with pytest.raises(ValueError, match="batch_size"):
+        _loader(built, batch_size=8).set_state(state)
+
+
+def test_loader_worker_processes_match_inline(built):
+    with _loader(built, workers=2, num_epochs=1) as ld:
+        a = [_ids(b) for b in ld]
+    assert a == [_ids(b) for b in _loader(built, num_epochs=1)]
+
+
+def test_corrupted_shard_is_named(tmp_path):
+    out = _build(tmp_path, num=10)
+    shard = D.shards(out, "train")[0]["file"]
+    data = bytearray(open(shard, "rb").read())
+    data[len(data) // 2] ^= 0xFF
+    open(shard, "wb").write(bytes(data))
+    with pytest.raises(D.DatasetError, match=os.path.basename(shard)):
+        list(_loader(out, num_epochs=1))
+    with pytest.raises(D.DatasetError, match="manifest"):
+        LD.Loader(tmp_path, "train", process_index=0, process_count=1)
+
+
+def test_default_dataset_is_cached(tmp_path):
+    cfg = ml_collections.ConfigDict(CFG.to_dict())
+    cfg.data = dict(source="stub", num_scenes=6, stride=8, frames_per_scene=2, val_fraction=0.0, test_fraction=0.0,
+                    tasks_per_job=3)
+    p1 = B.default_dataset(cfg, cache_dir=tmp_path, progress=False)
+    m1 = os.path.getmtime(p1 / D.MANIFEST)
+    assert B.default_dataset(cfg, cache_dir=tmp_path, progress=False) == p1
+    assert os.path.getmtime(p1 / D.MANIFEST) == m1
+    cfg.data.num_scenes = 7
+    assert B.default_dataset(cfg, cache_dir=tmp_path, progress=False) != p1
+    assert D.load_manifest(p1)["counts"]["train"]["samples"] == 12
+
+
+def test_run_tasks_order_and_errors():
+    assert parallel.run_tasks(operator.neg, range(7), workers=2) == [-i for i in range(7)]
+    assert parallel.run_tasks(math.sqrt, [4, 9], workers=1) == [2.0, 3.0]
+    with pytest.raises(ValueError):
+        parallel.run_tasks(math.sqrt, [4, -1], workers=1)
+    with pytest.raises(ValueError, match="backend"):
+        parallel.run_tasks(math.sqrt, [4], backend="ray")
+
+
+def test_cli_synthetic_requires_num(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        B.main(["--source", "synthetic", "--out", str(tmp_path / "x")])
