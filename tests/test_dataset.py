@@ -77,12 +77,28 @@ def test_build_manifest_splits_and_contents(tmp_path):
         assert z["agent_xy"].shape == (s["num_samples"], 4, 21, 2)
 
 
-def test_parallel_build_is_identical_and_resumes(tmp_path):
-    a = D.load_manifest(_build(tmp_path, "a", workers=1))
-    out_b = _build(tmp_path, "b", workers=2)  # spawned workers
-    b = D.load_manifest(out_b)
-    assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]  # byte-identical
-    # simulate an interrupted / damaged build: drop the manifest, delete one shard, corrupt another
+def test_build_resumes_after_interruption_and_damage(tmp_path, monkeypatch):
+    a = D.load_manifest(_build(tmp_path, "a"))
+    # an interrupted build: jobs 0 and 1 finished, then job 2 dies (as on Ctrl-C); no manifest
+    real = B.run_job
+
+    def dies_at_job_2(job):
+        if job["job_id"] == 2:
+            raise KeyboardInterrupt
+        return real(job)
+
+    monkeypatch.setattr(B, "run_job", dies_at_job_2)
+    out_b = tmp_path / "b"
+    with pytest.raises(KeyboardInterrupt):
+        _build(tmp_path, "b")
+    monkeypatch.setattr(B, "run_job", real)
+    assert not (out_b / D.MANIFEST).exists()
+    assert sorted(p.name for p in (out_b / "jobs").iterdir()) == ["job-000000.json", "job-000001.json"]
+    kept = os.path.getmtime(out_b / "jobs" / "job-000001.json")
+    b = D.load_manifest(_build(tmp_path, "b"))
+    assert [s["sha256"] for s in b["shards"]] == [s["sha256"] for s in a["shards"]]  # byte-identical
+    assert os.path.getmtime(out_b / "jobs" / "job-000001.json") == kept  # not redone
+    # a damaged build: manifest gone, one shard deleted, another corrupted
     os.remove(out_b / D.MANIFEST)
     victims = b["shards"][0], b["shards"][-1]
     os.remove(out_b / victims[0]["file"])
@@ -90,11 +106,18 @@ def test_parallel_build_is_identical_and_resumes(tmp_path):
     hit_jobs = {v["file"].split("/")[1] for v in victims}
     untouched = next(s for s in b["shards"] if s["file"].split("/")[1] not in hit_jobs)
     mtime = os.path.getmtime(out_b / untouched["file"])
-    c = D.load_manifest(_build(tmp_path, "b", workers=1))
+    c = D.load_manifest(_build(tmp_path, "b"))
     assert [s["sha256"] for s in c["shards"]] == [s["sha256"] for s in a["shards"]]
     assert os.path.getmtime(out_b / untouched["file"]) == mtime  # finished job skipped
     with pytest.raises(D.DatasetError, match="different source/config"):
         _build(tmp_path, "b", num=5)
+
+
+@pytest.mark.slow
+def test_parallel_build_is_byte_identical(tmp_path):
+    a = D.load_manifest(_build(tmp_path, "a", workers=1))
+    b = D.load_manifest(_build(tmp_path, "b", workers=2))  # spawned workers
+    assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
 
 
 def _loader(out, **kw):

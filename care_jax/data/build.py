@@ -129,9 +129,14 @@ def _nuplan_tasks(args, cfg):
 
 
 def _nuplan_load(path, args, cfg):
+    import inspect
+
     from care_jax.data import nuplan  # written by the nuPlan helper
 
-    yield from nuplan.scenarios(path, map_root=args.get("map_root"), **dict(args.get("filters") or {}))
+    kw = dict(args.get("filters") or {})
+    if "sizes" in inspect.signature(nuplan.scenarios).parameters:  # pass our padding sizes when accepted
+        kw["sizes"] = W.WorldSizes(**cfg["world"])
+    yield from nuplan.scenarios(path, map_root=args.get("map_root"), **kw)
 
 
 register_source("synthetic", _synthetic_tasks, _synthetic_load)
