@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from care_jax import geometry as G
 from care_jax import testing as TW
@@ -122,3 +123,21 @@ def test_config_from_mapping():
     assert c.prob == 0.25 and c.low[0] == -1.0
     with pytest.raises(ValueError):
         AUG.AugmentConfig.from_config({"probability": 1})
+
+
+RECENTER = jax.jit(AUG.recenter)
+
+
+@settings(max_examples=10, deadline=None)
+@given(x=st.floats(-5, 5), y=st.floats(-5, 5), yaw=st.floats(-3.1, 3.1))
+def test_recenter_round_trip(x, y, yaw):
+    s = _sample()
+    pose = jnp.array([x, y, yaw], jnp.float32)
+    moved = RECENTER(s, pose)
+    # the inverse pose, expressed in the moved frame
+    back_xy = -np.asarray(G.rotate(pose[:2], -yaw))
+    back = RECENTER(moved, jnp.array([back_xy[0], back_xy[1], -yaw], jnp.float32))
+    for name in ("agent_xy", "agent_vel", "agent_hist", "map_points", "map_vectors", "ego_future", "agent_future",
+                 "origin"):
+        np.testing.assert_allclose(np.asarray(getattr(back, name)), np.asarray(getattr(s, name)), atol=2e-3, err_msg=name)
+    np.testing.assert_allclose(np.sin(back.angle), np.sin(s.angle), atol=1e-5)

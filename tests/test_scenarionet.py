@@ -156,3 +156,50 @@ def test_truncated_and_malformed_files(tmp_path, shared_data):
         S.load(other)
     with pytest.raises(S.ScenarioNetError, match="cannot read"):
         S.load(tmp_path / "missing.pkl")
+
+
+@pytest.mark.realdata
+def test_successor_links_are_geometrically_continuous(loaded):
+    for name, w in loaded.items():
+        ln = w.lanes
+        gaps = []
+        for i in np.flatnonzero(ln.valid):
+            last = ln.centerline[i][ln.point_valid[i]][-1]
+            for j in ln.successors[i][ln.successors[i] >= 0]:
+                gaps.append(np.linalg.norm(ln.centerline[j, 0] - last))
+        assert gaps, name
+        # chunk -> next chunk share a point; lane -> exit lane within 0.5 m (2 of 525 WOMD links are not)
+        assert np.mean(np.array(gaps) < 0.6) > 0.97, (name, np.max(gaps))
+
+
+def _light_code(s):
+    if not isinstance(s, str) or "FLASHING_STOP" in s or "UNKNOWN" in s:
+        return W.TL_UNKNOWN
+    return W.TL_RED if "STOP" in s else W.TL_YELLOW if "CAUTION" in s else W.TL_GREEN if "GO" in s else W.TL_UNKNOWN
+
+
+@pytest.mark.realdata
+def test_time_alignment_and_lights_follow_the_file(shared_data, loaded):
+    f = shared_data / "womd_scenarionet" / "sd_waymo_2a1e44d405a6833f.pkl"
+    if not f.exists():
+        pytest.skip("file not present")
+    raw = S.read_raw(f)
+    w = loaded[f.name]
+    cti = int(raw["metadata"]["current_time_index"])  # 10: world index 20 = scene index 10
+    offset = W.WorldSizes().now - cti
+    assert not w.ego.valid[:offset].any() and w.ego.valid[offset: offset + raw["length"]].all()
+    assert int(w.num_valid_steps) == offset + raw["length"]
+    ego = raw["tracks"][raw["metadata"]["sdc_id"]]["state"]
+    step = 50
+    d_world = np.linalg.norm(w.ego.xy[offset + step] - w.ego.xy[offset])
+    d_raw = np.linalg.norm(ego["position"][step, :2] - ego["position"][0, :2])
+    assert abs(d_world - d_raw) < 0.5  # same motion (rear axle vs centre differ only by rotation)
+    checked = 0
+    for key, lt in raw["dynamic_map_states"].items():
+        lane = int(lt["lane"])
+        rows = np.flatnonzero(w.lanes.lane_id == lane)
+        for r in rows:
+            want = np.array([_light_code(s) for s in lt["state"]["object_state"]])
+            np.testing.assert_array_equal(w.lanes.tl_state[r, offset: offset + len(want)], want)
+            checked += 1
+    assert checked > 0
