@@ -58,17 +58,26 @@ class BuildOptions:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
+SOURCE_SECTIONS = ("synthetic", "nuplan", "scenarionet")
+
+
 def resolve_config(cfg: Any = None) -> dict:
-    """{'world': {...}, 'features': {...}} from a full config (or None = configs/common)."""
+    """{'world': {...}, 'features': {...}, + source sections present} from a full config
+    (None = configs/common)."""
     if cfg is None:
         from configs import common
 
         cfg = common.get_config()
     get = lambda k: cfg[k] if k in cfg else None  # noqa: E731
-    return {
+    out = {
         "world": dataclasses.asdict(W.WorldSizes.from_config(get("world"))),
         "features": dataclasses.asdict(W.FeatureConfig.from_config(get("features"))),
     }
+    for section in SOURCE_SECTIONS:  # source settings change the data: keep them (and hash them)
+        if get(section) is not None:
+            v = get(section)
+            out[section] = v.to_dict() if hasattr(v, "to_dict") else dict(v)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -147,7 +156,7 @@ register_source("nuplan", _nuplan_tasks, _nuplan_load)
 def _full_config(cfg: dict):
     import ml_collections
 
-    return ml_collections.ConfigDict({"world": cfg["world"], "features": cfg["features"]})
+    return ml_collections.ConfigDict(cfg)
 
 
 # ---------------------------------------------------------------------------------------------
