@@ -215,3 +215,20 @@ def test_run_tasks_order_and_errors():
 def test_cli_synthetic_requires_num(tmp_path, capsys):
     with pytest.raises(SystemExit):
         B.main(["--source", "synthetic", "--out", str(tmp_path / "x")])
+
+
+@pytest.mark.realdata
+def test_cli_scenarionet_end_to_end(tmp_path, shared_data, capsys):
+    cfg_file = tmp_path / "small.py"
+    cfg_file.write_text(
+        "import ml_collections\n"
+        f"def get_config():\n    return ml_collections.ConfigDict({CFG.to_dict()!r})\n")
+    args = ["--source", "scenarionet", "--input", str(shared_data / "womd_scenarionet"), "--num", "2",
+            "--out", str(tmp_path / "sn"), "--config", str(cfg_file), "--tasks-per-job", "1", "--stride", "10"]
+    assert B.main(args) == 0
+    m = D.load_manifest(tmp_path / "sn")
+    assert sum(c["scenarios"] for c in m["counts"].values()) == 2 and m["config"]["world"]["num_steps"] == 64
+    assert sum(c["samples"] for c in m["counts"].values()) > 0
+    assert B.main(args) == 0  # a second run finds the finished dataset
+    assert B.main(["--source", "scenarionet", "--input", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 1
+    assert "does not exist" in capsys.readouterr().err

@@ -65,9 +65,12 @@ def resolve_config(cfg: Any = None) -> dict:
     """{'world': {...}, 'features': {...}, + source sections present} from a full config
     (None = configs/common)."""
     if cfg is None:
-        from configs import common
+        try:
+            from configs import common
 
-        cfg = common.get_config()
+            cfg = common.get_config()
+        except ImportError:  # installed without the configs/ folder: the dataclass defaults
+            cfg = {}
     get = lambda k: cfg[k] if k in cfg else None  # noqa: E731
     out = {
         "world": dataclasses.asdict(W.WorldSizes.from_config(get("world"))),
@@ -289,6 +292,7 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
     rcfg = resolve_config(cfg)
     args = dict(source_args or {})
     fp = fingerprint(source, args, rcfg, opts)
+    tasks = SOURCES[source].list_tasks(args, rcfg)  # before writing anything: bad input fails cleanly
     stamp = out / "build.json"
     if stamp.exists():
         old = json.loads(stamp.read_text()).get("fingerprint")
@@ -302,7 +306,6 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
             raise D.DatasetError(f"dataset {out}: directory is not empty and holds no build of ours")
         D.atomic_write_json(stamp, {"fingerprint": fp, "source": source, "source_args": args})
 
-    tasks = SOURCES[source].list_tasks(args, rcfg)
     n = max(int(opts.tasks_per_job), 1)
     module = SOURCES[source].load.__module__
     jobs = [dict(out=str(out), job_id=i, tasks=tasks[k:k + n], source=source, source_module=module, source_args=args,
@@ -401,7 +404,7 @@ def main(argv=None) -> int:
     opts = BuildOptions(**{f.name: getattr(a, f.name) for f in dataclasses.fields(BuildOptions)})
     try:
         out = build_dataset(a.source, a.out, _load_config(a.config), opts, args)
-    except D.DatasetError as e:
+    except ValueError as e:  # DatasetError, ScenarioNetError, InvalidWorldError: one clear line
         print(f"error: {e}", file=sys.stderr)
         return 1
     m = D.load_manifest(out)
