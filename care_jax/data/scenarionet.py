@@ -37,7 +37,6 @@ Conversion choices (documented in docs/data.md; format notes in research/scenari
 
 from __future__ import annotations
 
-import collections
 import io
 import math
 import pickle
