@@ -1,0 +1,550 @@
+"""nuPlan logs (+ maps) -> World, without the devkit.
+
+Public names
+------------
+  scenarios(db_path, map_root=None, sizes=None, **filters)  -> iterator of World (one per window)
+  iter_records(...)                                          -> iterator of ScenarioRecord (world + info)
+  read_log(db_path, rate_hz=10)                              -> NuPlanLog (whole log, ego + boxes)
+  split_scenarios(split_name, nuplan_root, cfg=None)         -> iterator of World of val14 / test14-*
+  convert_log(db_path, map_root, out_dir, cfg=None)          -> summary dict (a dataset build task)
+  load_worlds(npz_path)                                      -> (stacked World, list of info dicts)
+  ScenarioFilter, select_scenarios, NuPlanError
+
+Scenario windows (as the devkit builds them)
+-------------------------------------------
+Candidates are lidar_pc rows ("tokens"). A tagged row gives a scenario of its tag type (several tags:
+the lexicographic MAX among the allowed types, as the devkit's SQL); with no type filter every row
+of a valid scene is a candidate and untagged rows are of type "unknown". Valid scenes are those
+with two scenes before and after in name order (`row_num >= 3 AND row_num < count - 1`).
+Filters, in the devkit's order: `num_scenarios_per_type` (equisampling: every len//n-th, truncated
+to n; deterministic, `shuffle: false`), then `timestamp_threshold_s` (per type, in time order, a
+scenario is dropped if it starts within the threshold of the last kept one).
+`remove_invalid_goals` drops candidates whose scene has no goal ego pose.
+
+The window of a scenario token at time t starts at t - 3 s and lasts 15 s: the lidar_pc rows with
+timestamps in [t - 3 s, t + 12 s] (both inclusive), every 2nd row (20 Hz -> 10 Hz); usually 151
+iterations. Goal and route come from the TOKEN's scene.
+
+World time layout
+-----------------
+World index `sizes.history_steps - 1` (20) is iteration 0 of the window (t - 3 s). Indices 0..19 are
+the 2 s of history before it (rows r0 - 40, r0 - 38, ..., r0 - 2, as the devkit's past sampling),
+index 20 + k is iteration k. With the default 171 steps the World holds history + iterations
+0..150. Steps with no log data (before the log starts, after the window ends) are invalid;
+`num_valid_steps` = 20 + number of window iterations (capped at num_steps).
+
+Frames: world coordinates are the map CRS (UTM metres) MINUS a per-scenario origin (the ego rear
+axle at index 20, rounded to 1 m) so that float32 keeps centimetre precision; the origin is in
+`ScenarioRecord.info["origin"]`. Headings are unchanged (UTM grid). Ego = rear axle (nuPlan's
+ego_pose), ego velocity rotated to the world frame, accel = acceleration_x, steer = 0 (the devkit
+builds logged states with zero steering). Agents = box centres; static objects have zero
+velocity. Track ids are the index of the track token in the log's sorted track list (stable across
+windows of one log; `info["track_tokens"]` maps them back).
+
+Agents kept (max_agents): tracks present at index 20 first, nearest to the ego there first; then
+the others by their closest approach to the ego. Lanes kept (max_lanes): lanes and connectors whose
+centre line is within `map_radius` (100 m) of the ego path (valid steps), nearest first.
+Without a map (map_root None) lanes/crosswalks/drivable/route lanes are empty (valid False), but
+ego, agents and the goal are filled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import jax
+import numpy as np
+
+from care_jax import world as W
+from care_jax.data import nuplan_map as NM
+from care_jax.data.nuplan_db import LogTables, NuPlanError, read_tables
+
+__all__ = [
+    "NuPlanError", "ScenarioFilter", "ScenarioRecord", "NuPlanLog", "scenarios", "iter_records", "read_log",
+    "split_scenarios", "convert_log", "load_worlds", "select_scenarios", "candidates", "SPLITS",
+]
+
+ROW_INTERVAL_US = 50_000  # 20 Hz lidar_pc rows
+SUBSAMPLE = 2  # -> 10 Hz
+WINDOW_OFFSET_US = -3_000_000  # window starts 3 s before the tagged token
+WINDOW_DURATION_US = 15_000_000
+
+CHALLENGE_TYPES = W.SCENARIO_TYPES[:-1]  # the 14 nuPlan challenge types
+SPLIT_DIR = Path(__file__).with_name("splits")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioFilter:
+    """The devkit's ScenarioFilter fields that matter here (None = filter off), plus `all_scenes`."""
+
+    scenario_types: tuple | None = None
+    scenario_tokens: tuple | None = None
+    log_names: tuple | None = None
+    map_names: tuple | None = None
+    num_scenarios_per_type: int | None = None
+    timestamp_threshold_s: float | None = None
+    remove_invalid_goals: bool = False
+    all_scenes: bool = False  # ours: True keeps the first/last 2 scenes (the devkit drops them)
+    shuffle: bool = False  # only False (deterministic equisampling) is supported
+
+    def __post_init__(self):
+        if self.shuffle:
+            raise ValueError("ScenarioFilter.shuffle=True (random sampling) is not supported; use equisampling")
+        for name in ("scenario_types", "scenario_tokens", "log_names", "map_names"):
+            v = getattr(self, name)
+            if isinstance(v, str):
+                object.__setattr__(self, name, (v,))
+            elif v is not None:
+                object.__setattr__(self, name, tuple(v))
+        if self.num_scenarios_per_type is not None and self.num_scenarios_per_type < 1:
+            raise ValueError(f"num_scenarios_per_type must be >= 1, got {self.num_scenarios_per_type}")
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> "ScenarioFilter":
+        return W._dataclass_from(cls, cfg)
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    db_index: int  # position of the log in the list given to select_scenarios
+    row: int  # lidar_pc row of the scenario token
+    token: str
+    timestamp: int
+    scenario_type: str
+
+
+@dataclasses.dataclass
+class ScenarioRecord:
+    world: W.World
+    info: dict
+
+
+# ----------------------------------------------------------------------------------------------
+# Candidates and filters
+# ----------------------------------------------------------------------------------------------
+
+
+def valid_scene_mask(t: LogTables) -> np.ndarray:
+    """[S] bool: scenes with at least two scenes before and after (in name order), as the devkit."""
+    S = len(t.scene_name)
+    rank = np.arange(1, S + 1)
+    return (rank >= 3) & (rank < S - 1)
+
+
+def candidates(t: LogTables, f: ScenarioFilter, db_index: int = 0) -> list[Candidate]:
+    """The devkit's get_scenarios_from_db rows for one log, in timestamp order."""
+    if f.log_names is not None and t.log_name not in f.log_names:
+        return []
+    if f.map_names is not None and t.map_name not in f.map_names:
+        return []
+    ok_scene = np.ones(len(t.scene_name), bool) if f.all_scenes else valid_scene_mask(t)
+    if f.remove_invalid_goals:
+        ok_scene &= np.all(np.isfinite(t.scene_goal), axis=1)
+    row_ok = (t.scene >= 0) & ok_scene[np.maximum(t.scene, 0)] if len(ok_scene) else np.zeros(t.num_rows, bool)
+    if f.scenario_tokens is not None:
+        allowed = set(f.scenario_tokens)
+        row_ok &= np.array([tok in allowed for tok in t.token])
+    types = set(f.scenario_types) if f.scenario_types is not None else None
+    best: dict[int, str] = {}
+    for r, ty in zip(t.tag_row.tolist(), t.tag_type):
+        if types is not None and ty not in types:
+            continue
+        if ty > best.get(r, ""):
+            best[r] = ty
+    if types is None:
+        rows = np.flatnonzero(row_ok)
+        return [Candidate(db_index, int(r), t.token[r], int(t.timestamp[r]), best.get(int(r), "unknown")) for r in rows]
+    rows = sorted(r for r in best if row_ok[r])
+    return [Candidate(db_index, r, t.token[r], int(t.timestamp[r]), best[r]) for r in rows]
+
+
+def apply_filters(cands: list[Candidate], f: ScenarioFilter) -> list[Candidate]:
+    """Per-type equisampling cap, then the per-type timestamp threshold (devkit order)."""
+    by_type: dict[str, list[Candidate]] = {}
+    for c in cands:
+        by_type.setdefault(c.scenario_type, []).append(c)
+    out = []
+    for ty, lst in by_type.items():
+        if f.num_scenarios_per_type is not None:
+            step = max(len(lst) // f.num_scenarios_per_type, 1)
+            lst = lst[::step][: f.num_scenarios_per_type]
+        if f.timestamp_threshold_s is not None and lst:
+            lst = sorted(lst, key=lambda c: c.timestamp)
+            kept, next_t = [], lst[0].timestamp * 1e-6
+            for c in lst:
+                if c.timestamp * 1e-6 >= next_t:
+                    kept.append(c)
+                    next_t = c.timestamp * 1e-6 + f.timestamp_threshold_s
+            lst = kept
+        out.extend(lst)
+    return sorted(out, key=lambda c: (c.db_index, c.timestamp, c.scenario_type))
+
+
+def select_scenarios(tables: list[LogTables], f: ScenarioFilter) -> list[Candidate]:
+    """Candidates of several logs with the filters applied over all of them (as the devkit)."""
+    cands = [c for i, t in enumerate(tables) for c in candidates(t, f, i)]
+    return apply_filters(cands, f)
+
+
+def window_rows(t: LogTables, anchor_ts: int, sizes: W.WorldSizes) -> tuple[np.ndarray, int]:
+    """[T] lidar_pc row per World step (-1 = no data) and the number of window iterations."""
+    start = anchor_ts + WINDOW_OFFSET_US
+    end = start + WINDOW_DURATION_US
+    r0 = int(np.searchsorted(t.timestamp, start, side="left"))
+    r_end = int(np.searchsorted(t.timestamp, end, side="right")) - 1
+    n_iter = max(0, (r_end - r0) // SUBSAMPLE + 1) if r_end >= r0 else 0
+    H = sizes.now
+    k = np.arange(sizes.num_steps) - H
+    rows = r0 + SUBSAMPLE * k
+    ok = (rows >= 0) & (rows < t.num_rows) & (k < n_iter)
+    return np.where(ok, rows, -1), n_iter
+
+
+# ----------------------------------------------------------------------------------------------
+# World building
+# ----------------------------------------------------------------------------------------------
+
+
+def _scenario_type_code(name: str) -> int:
+    return W.SCENARIO_TYPES.index(name) if name in W.SCENARIO_TYPES else W.SCENARIO_UNKNOWN
+
+
+def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuPlanMap | None = None,
+                map_radius: float = 100.0) -> ScenarioRecord:
+    rows, n_iter = window_rows(t, cand.timestamp, sizes)
+    T, H = sizes.num_steps, sizes.now
+    valid = rows >= 0
+    if not valid[H]:
+        raise NuPlanError(f"{t.path}: scenario {cand.token}: the window start has no lidar_pc row")
+    w = W.empty_world(sizes)
+    rr = np.where(valid, rows, 0)
+    origin = np.round(t.ego_xy[rows[H]])
+    e = w.ego
+    e.xy[:] = np.where(valid[:, None], t.ego_xy[rr] - origin, 0.0)
+    e.yaw[:] = np.where(valid, t.ego_yaw[rr], 0.0)
+    e.vel[:] = np.where(valid[:, None], t.ego_vel[rr], 0.0)
+    e.accel[:] = np.where(valid, t.ego_accel[rr], 0.0)
+    e.valid[:] = valid
+
+    # agents: boxes on the window's rows
+    step_of_row = np.full(t.num_rows, -1, np.int64)
+    step_of_row[rows[valid]] = np.flatnonzero(valid)
+    sel = step_of_row[t.box_row] >= 0 if len(t.box_row) else np.zeros((0,), bool)
+    b_step = step_of_row[t.box_row[sel]]
+    b_track = t.box_track[sel]
+    tracks = np.unique(b_track)
+    A = sizes.max_agents
+    chosen = np.zeros((0,), np.int64)
+    if len(tracks):
+        bxy = t.box_xy[sel]
+        dist = np.linalg.norm(bxy - t.ego_xy[rows[b_step]], axis=1)
+        at_now = np.zeros(len(tracks), bool)
+        d_now = np.full(len(tracks), np.inf)
+        d_min = np.full(len(tracks), np.inf)
+        ti = np.searchsorted(tracks, b_track)
+        np.minimum.at(d_min, ti, dist)
+        now = b_step == H
+        at_now[ti[now]] = True
+        d_now[ti[now]] = dist[now]
+        order = np.lexsort((tracks, d_min, d_now, ~at_now))
+        chosen = tracks[order[:A]]
+        slot = {int(tr): i for i, tr in enumerate(chosen)}
+        a = w.agents
+        for i, tr in enumerate(chosen):
+            a.track_id[i] = tr
+            a.type[i] = t.track_type[tr]
+        keep = np.isin(b_track, chosen)
+        s_idx = np.array([slot[int(x)] for x in b_track[keep]], np.int64)
+        st = b_step[keep]
+        src = np.flatnonzero(sel)[keep]
+        a.xy[s_idx, st] = t.box_xy[src] - origin
+        a.yaw[s_idx, st] = t.box_yaw[src]
+        a.vel[s_idx, st] = t.box_vel[src]
+        a.length[s_idx, st] = t.box_length[src]
+        a.width[s_idx, st] = t.box_width[src]
+        a.valid[s_idx, st] = True
+
+    # goal (the token's scene)
+    scene = int(t.scene[cand.row])
+    goal = t.scene_goal[scene] if scene >= 0 else np.full(3, np.nan)
+    has_goal = bool(np.all(np.isfinite(goal)))
+    route_rb = t.scene_roadblocks[scene] if scene >= 0 else []
+    w = w.replace(route=w.route.replace(
+        goal=(np.array([goal[0] - origin[0], goal[1] - origin[1], goal[2]], np.float32) if has_goal
+              else np.zeros(3, np.float32)),
+        has_goal=np.bool_(has_goal)))
+
+    lane_index = {}
+    if nmap is not None:
+        w, obj_index = NM.fill_map(w, nmap, t.ego_xy[rows[valid]], origin, route_rb, sizes, radius=map_radius)
+        lane_index = {(int(nmap.obj_type[k]), int(nmap.obj_id[k])): j for k, j in obj_index.items()}
+        # traffic lights: status rows name lane connectors
+        if len(t.tl_row):
+            tl_sel = step_of_row[t.tl_row] >= 0
+            for r, cid, status in zip(t.tl_row[tl_sel], t.tl_connector[tl_sel], t.tl_status[tl_sel]):
+                j = lane_index.get((W.LANE_CONNECTOR, int(cid)))
+                if j is not None:
+                    w.lanes.tl_state[j, step_of_row[r]] = status
+
+    name = f"{t.log_name}/{cand.token}"
+    w = w.replace(
+        scenario_id=W.encode_id(name),
+        scenario_type=np.int32(_scenario_type_code(cand.scenario_type)),
+        source=np.int32(W.SOURCES.index("nuplan")),
+        num_valid_steps=np.int32(min(T, H + n_iter)),
+    )
+    w = _cast_like_empty(w, sizes)
+    W.validate_world(w, sizes, name)
+    info = {
+        "log_name": t.log_name, "token": cand.token, "scenario_type": cand.scenario_type,
+        "timestamp_us": cand.timestamp, "origin": origin.tolist(), "map_name": t.map_name,
+        "num_iterations": n_iter, "row_timestamps_us": np.where(valid, t.timestamp[rr], -1),
+        "track_tokens": [t.track_token[int(i)] for i in chosen], "route_roadblock_ids": list(route_rb),
+        "has_map": nmap is not None,
+    }
+    return ScenarioRecord(world=w, info=info)
+
+
+def _cast_like_empty(w: W.World, sizes: W.WorldSizes) -> W.World:
+    ref = W.empty_world(sizes)
+    return jax.tree_util.tree_map(lambda x, r: np.asarray(x, dtype=np.asarray(r).dtype), w, ref)
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API
+# ----------------------------------------------------------------------------------------------
+
+
+def _filter_of(filters: dict | ScenarioFilter | None) -> ScenarioFilter:
+    if isinstance(filters, ScenarioFilter):
+        return filters
+    return ScenarioFilter(**(filters or {}))
+
+
+def _open_map(t: LogTables, map_root) -> NM.NuPlanMap | None:
+    if map_root is None:
+        return None
+    nmap = NM.load_map(NM.find_map(map_root, t.map_name))
+    NM.check_log_crs(nmap, t.ego_xy, t.ego_epsg, t.path)
+    return nmap
+
+
+def iter_records(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_radius: float = 100.0,
+                 filter: ScenarioFilter | None = None, **filters) -> Iterator[ScenarioRecord]:
+    """ScenarioRecords (World + info) of one log; filters are ScenarioFilter fields."""
+    sizes = W.WorldSizes.from_config(sizes)
+    f = filter if filter is not None else _filter_of(filters)
+    t = read_tables(db_path)
+    nmap = _open_map(t, map_root)
+    for c in apply_filters(candidates(t, f), f):
+        yield build_world(t, c, sizes, nmap, map_radius)
+
+
+def scenarios(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_radius: float = 100.0,
+              **filters) -> Iterator[W.World]:
+    """One World per scenario window of the log `db_path` (see the module docstring)."""
+    for rec in iter_records(db_path, map_root, sizes, map_radius, **filters):
+        yield rec.world
+
+
+@dataclasses.dataclass
+class NuPlanLog:
+    """A whole log at `rate_hz` (ego dense, boxes as a sparse table)."""
+
+    log_name: str
+    map_name: str
+    timestamp_us: np.ndarray  # [N] int64
+    tokens: list  # [N]
+    ego_xy: np.ndarray  # [N, 2] float64 map CRS (rear axle)
+    ego_yaw: np.ndarray  # [N]
+    ego_vel: np.ndarray  # [N, 2] world frame
+    ego_accel: np.ndarray  # [N]
+    box_step: np.ndarray  # [B] index into the N steps
+    box_track: np.ndarray  # [B] track index
+    box_xy: np.ndarray  # [B, 2]
+    box_yaw: np.ndarray
+    box_vel: np.ndarray  # [B, 2]
+    box_length: np.ndarray
+    box_width: np.ndarray
+    track_tokens: list  # [M]
+    track_type: np.ndarray  # [M] AGENT_TYPES
+    tags: list  # (step, type) for tags on the kept rows
+    scene_names: list
+
+    def dense_agents(self):
+        """(xy [M, N, 2], yaw [M, N], valid [M, N]) — memory M*N, for short logs."""
+        M, N = len(self.track_tokens), len(self.timestamp_us)
+        xy = np.zeros((M, N, 2)); yaw = np.zeros((M, N)); valid = np.zeros((M, N), bool)
+        xy[self.box_track, self.box_step] = self.box_xy
+        yaw[self.box_track, self.box_step] = self.box_yaw
+        valid[self.box_track, self.box_step] = True
+        return xy, yaw, valid
+
+
+def read_log(db_path, rate_hz: int = 10) -> NuPlanLog:
+    """The whole log: every 20/rate_hz-th lidar_pc row from the first (10 Hz: rows 0, 2, 4, ...)."""
+    if rate_hz not in (20, 10, 5, 4, 2, 1):
+        raise ValueError(f"rate_hz must divide 20 Hz, got {rate_hz}")
+    t = read_tables(db_path)
+    step = 20 // rate_hz
+    rows = np.arange(0, t.num_rows, step)
+    step_of_row = np.full(t.num_rows, -1, np.int64)
+    step_of_row[rows] = np.arange(len(rows))
+    keep = step_of_row[t.box_row] >= 0
+    return NuPlanLog(
+        log_name=t.log_name, map_name=t.map_name, timestamp_us=t.timestamp[rows], tokens=[t.token[r] for r in rows],
+        ego_xy=t.ego_xy[rows], ego_yaw=t.ego_yaw[rows], ego_vel=t.ego_vel[rows], ego_accel=t.ego_accel[rows],
+        box_step=step_of_row[t.box_row[keep]], box_track=t.box_track[keep], box_xy=t.box_xy[keep],
+        box_yaw=t.box_yaw[keep], box_vel=t.box_vel[keep], box_length=t.box_length[keep],
+        box_width=t.box_width[keep], track_tokens=list(t.track_token), track_type=t.track_type,
+        tags=[(int(step_of_row[r]), ty) for r, ty in zip(t.tag_row.tolist(), t.tag_type) if step_of_row[r] >= 0],
+        scene_names=list(t.scene_name),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Splits
+# ----------------------------------------------------------------------------------------------
+
+
+def read_token_list(name: str) -> tuple[str, ...]:
+    path = SPLIT_DIR / f"{name}.txt"
+    toks = [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    return tuple(toks)
+
+
+def _split_filter(name: str) -> tuple[ScenarioFilter, tuple[str, ...]]:
+    """(filter, data sub-folders searched under nuplan-v1.1/splits) of a named split."""
+    if name == "val14":
+        return ScenarioFilter(scenario_types=CHALLENGE_TYPES, scenario_tokens=read_token_list("val14"),
+                              num_scenarios_per_type=100, timestamp_threshold_s=15, remove_invalid_goals=True), \
+            ("val", "trainval")
+    if name == "test14-hard":
+        return ScenarioFilter(scenario_types=CHALLENGE_TYPES, scenario_tokens=read_token_list("test14-hard"),
+                              timestamp_threshold_s=15, remove_invalid_goals=True), ("test",)
+    if name == "test14-random":
+        return ScenarioFilter(scenario_types=CHALLENGE_TYPES, num_scenarios_per_type=20, timestamp_threshold_s=15,
+                              remove_invalid_goals=True), ("test",)
+    raise ValueError(f"unknown nuPlan split {name!r}; expected one of {sorted(SPLITS)}")
+
+
+SPLITS = ("val14", "test14-hard", "test14-random")
+
+
+def _split_dbs(nuplan_root: Path, folders) -> tuple[list[Path], Path]:
+    """Log files of the split folders (devkit layout: <root>/nuplan-v1.1/splits/<folder>/*.db)."""
+    bases = [nuplan_root / "nuplan-v1.1" / "splits", nuplan_root / "nuplan-v1.1", nuplan_root / "splits"]
+    for base in bases:
+        for folder in folders:
+            d = base / folder
+            dbs = sorted(d.glob("*.db"))
+            if dbs:
+                return dbs, d
+    tried = [str(b / f) for b in bases for f in folders]
+    raise NuPlanError(f"{nuplan_root}: no .db logs for this split; looked in {tried}")
+
+
+def _maps_root(nuplan_root: Path) -> Path | None:
+    env = os.environ.get("NUPLAN_MAPS_ROOT")
+    for cand in ([Path(env)] if env else []) + [nuplan_root / "maps"]:
+        if cand.is_dir():
+            return cand
+    return None
+
+
+def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[W.World]:
+    """Worlds of a named split from a nuPlan installation laid out as the devkit documents.
+
+    `nuplan_root` holds `nuplan-v1.1/splits/{trainval,val,test}/*.db` and `maps/` (or
+    $NUPLAN_MAPS_ROOT). val14 and test14-hard use the shipped token lists (care_jax/data/splits/);
+    test14-random is the PlanTF definition: the 14 types, 20 per type by equisampling over the test
+    logs, 15 s timestamp threshold, invalid goals removed. `cfg` may give `world` (WorldSizes fields),
+    `map_radius` and `maps_root`; a split needs maps.
+    """
+    cfg = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg or {}))
+    sizes = W.WorldSizes.from_config(cfg.get("world"))
+    f, folders = _split_filter(split_name)
+    root = Path(nuplan_root)
+    maps = cfg.get("maps_root") or _maps_root(root)
+    if maps is None:
+        raise NuPlanError(f"{root}: nuPlan maps not found (expected {root / 'maps'} or $NUPLAN_MAPS_ROOT)")
+    dbs, _ = _split_dbs(root, folders)
+    tables = [read_tables(p) for p in dbs]
+    chosen = select_scenarios(tables, f)
+    if f.scenario_tokens is not None:
+        missing = len(set(f.scenario_tokens)) - len({c.token for c in chosen})
+        if missing and not chosen:
+            raise NuPlanError(f"{root}: none of the {len(f.scenario_tokens)} {split_name} tokens found in {len(dbs)} logs")
+    maps_cache: dict[int, NM.NuPlanMap] = {}
+    for c in chosen:
+        t = tables[c.db_index]
+        if c.db_index not in maps_cache:
+            maps_cache[c.db_index] = _open_map(t, maps)
+        yield build_world(t, c, sizes, maps_cache[c.db_index], cfg.get("map_radius", 100.0)).world
+
+
+# ----------------------------------------------------------------------------------------------
+# Dataset build task
+# ----------------------------------------------------------------------------------------------
+
+
+def _flatten(worlds: list[W.World]) -> dict:
+    stacked = W.stack_worlds(worlds)
+    leaves = jax.tree_util.tree_flatten_with_path(stacked)[0]
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in leaves}
+
+
+def load_worlds(path) -> tuple[W.World, list[dict]]:
+    """Read a convert_log output back: (stacked World [n, ...], per-scenario info dicts)."""
+    import json
+
+    with np.load(path, allow_pickle=False) as z:
+        infos = json.loads(bytes(z["__info__"]).decode())
+        ref = W.empty_world(W.WorldSizes(**infos["sizes"]))
+        paths = jax.tree_util.tree_flatten_with_path(ref)
+        leaves = [z[jax.tree_util.keystr(p)] for p, _ in paths[0]]
+    return jax.tree_util.tree_unflatten(paths[1], leaves), infos["scenarios"]
+
+
+def convert_log(db_path, map_root, out_dir, cfg: Any = None) -> dict:
+    """Convert one log to `<out_dir>/<log_name>.npz` (stacked worlds + info), atomically.
+
+    cfg (mapping / ConfigDict, all optional): `world` (WorldSizes fields), `filter` (ScenarioFilter
+    fields), `map_radius`. Returns a summary dict: log, path, num_scenarios, num_frames (valid World
+    steps), seconds, has_map.
+    """
+    import json
+
+    t0 = time.perf_counter()
+    cfg = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg or {}))
+    sizes = W.WorldSizes.from_config(cfg.get("world"))
+    f = ScenarioFilter.from_config(cfg.get("filter"))
+    recs = list(iter_records(db_path, map_root, sizes, cfg.get("map_radius", 100.0), filter=f))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_name = Path(db_path).stem
+    out = out_dir / f"{log_name}.npz"
+    infos = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.info.items()} for r in recs]
+    frames = int(sum(int(np.sum(np.asarray(r.world.ego.valid))) for r in recs))
+    if recs:
+        arrays = _flatten([r.world for r in recs])
+        arrays["__info__"] = np.frombuffer(json.dumps({"sizes": dataclasses.asdict(sizes), "scenarios": infos}).encode(),
+                                           np.uint8)
+        fd, tmp = tempfile.mkstemp(prefix=f".{log_name}.", suffix=".npz.tmp", dir=out_dir)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, out)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+    return {
+        "log": log_name, "path": str(out) if recs else None, "num_scenarios": len(recs), "num_frames": frames,
+        "seconds": time.perf_counter() - t0, "has_map": map_root is not None,
+    }
