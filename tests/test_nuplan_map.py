@@ -257,7 +257,7 @@ def write_log(path, duration_s: float = 24.0, speed: float = 10.0, x0: float = -
     for i in range(n):
         tt = (ts[i] - t0) * 1e-6
         rows = [("car", x0 + 20 + 8 * tt, 0.0, 0.0, 8.0, 0.0),
-                ("cone", 110.0, 2.0, 0.3, 0.0, 0.0)]
+                ("cone", 110.0, 2.0, 0.3, 0.5, 0.0)]  # a static object: the reader must zero its velocity
         if 5 <= tt <= 15:
             rows.append(("ped", 60.0, 6.0 + 1.2 * (tt - 5), np.pi / 2, 0.0, 1.2))
         for k, x, y, yaw, vx, vy in rows:
