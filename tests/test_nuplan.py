@@ -418,12 +418,16 @@ def test_split_scenarios_from_installation(nuplan_root):
     # 14 types, 20 per type, 15 s threshold, invalid goals removed: rows 200 and 260
     assert [w.scenario_name().split("/")[1] for w in ws] == [meta["tokens"][200], meta["tokens"][260]]
     assert all(np.asarray(w.lanes.valid).any() for w in ws)
-    with pytest.raises(NuPlanError, match="none of the 272 test14-hard tokens"):
+    with pytest.raises(NuPlanError, match="none of the 272 test14-hard tokens found"):
         list(N.split_scenarios("test14-hard", root))
     with pytest.raises(NuPlanError, match="no .db logs"):
         list(N.split_scenarios("val14", root))
     with pytest.raises(ValueError, match="unknown nuPlan split"):
         list(N.split_scenarios("val15", root))
+    db = root / "nuplan-v1.1" / "splits" / "test" / "synthetic_log.db"
+    assert N._has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not N._has_any_token(db, ["00" * 8])
+    light = read_tables(db, light=True)
+    assert len(light.box_row) == 0 and len(light.tl_row) == 0 and light.num_rows == len(meta["tokens"])
 
 
 def test_shipped_token_lists():

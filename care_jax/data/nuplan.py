@@ -474,18 +474,36 @@ def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[W
     if maps is None:
         raise NuPlanError(f"{root}: nuPlan maps not found (expected {root / 'maps'} or $NUPLAN_MAPS_ROOT)")
     dbs, _ = _split_dbs(root, folders)
-    tables = [read_tables(p) for p in dbs]
-    chosen = select_scenarios(tables, f)
-    if f.scenario_tokens is not None:
-        missing = len(set(f.scenario_tokens)) - len({c.token for c in chosen})
-        if missing and not chosen:
-            raise NuPlanError(f"{root}: none of the {len(f.scenario_tokens)} {split_name} tokens found in {len(dbs)} logs")
-    maps_cache: dict[int, NM.NuPlanMap] = {}
-    for c in chosen:
-        t = tables[c.db_index]
-        if c.db_index not in maps_cache:
-            maps_cache[c.db_index] = _open_map(t, maps)
-        yield build_world(t, c, sizes, maps_cache[c.db_index], cfg.get("map_radius", 100.0)).world
+    if f.scenario_tokens is not None:  # cheap pre-scan: only logs holding one of the tokens
+        dbs = [p for p in dbs if _has_any_token(p, f.scenario_tokens)]
+        if not dbs:
+            raise NuPlanError(f"{root}: none of the {len(f.scenario_tokens)} {split_name} tokens found in the "
+                              f"logs of {', '.join(folders)}")
+    light = [read_tables(p, light=True) for p in dbs]  # selection needs no boxes
+    chosen = select_scenarios(light, f)
+    del light
+    for i in sorted({c.db_index for c in chosen}):
+        t = read_tables(dbs[i])
+        nmap = _open_map(t, maps)
+        for c in (c for c in chosen if c.db_index == i):
+            yield build_world(t, c, sizes, nmap, cfg.get("map_radius", 100.0)).world
+
+
+def _has_any_token(path, tokens) -> bool:
+    from care_jax.data.nuplan_db import _query, check_schema, connect
+
+    con = connect(path)
+    try:
+        check_schema(con, path, {"lidar_pc": ("token",)})
+        blobs = [bytes.fromhex(t) for t in tokens]
+        for i in range(0, len(blobs), 900):
+            chunk = blobs[i:i + 900]
+            hit = _query(con, path, f"SELECT 1 FROM lidar_pc WHERE token IN ({','.join('?' * len(chunk))}) LIMIT 1", chunk)
+            if hit:
+                return True
+        return False
+    finally:
+        con.close()
 
 
 # ----------------------------------------------------------------------------------------------

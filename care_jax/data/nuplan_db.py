@@ -187,11 +187,14 @@ def _f(rows, i, dtype=np.float64):
     return np.array([np.nan if r[i] is None else r[i] for r in rows], dtype)
 
 
-def read_tables(path: str | os.PathLike) -> LogTables:
-    """Read one nuPlan log database into NumPy arrays (see LogTables)."""
+def read_tables(path: str | os.PathLike, light: bool = False) -> LogTables:
+    """Read one nuPlan log database into NumPy arrays (see LogTables).
+
+    light=True skips the boxes and traffic lights (enough to select scenarios: rows, ego, scenes, tags).
+    """
     path = str(path)
     try:
-        return _read_tables(path)
+        return _read_tables(path, light)
     except NuPlanError:
         raise
     except (TypeError, ValueError, KeyError, IndexError, OverflowError, struct.error, MemoryError) as e:
@@ -199,7 +202,7 @@ def read_tables(path: str | os.PathLike) -> LogTables:
         raise NuPlanError(f"{path}: unexpected content in the log database ({type(e).__name__}: {e})") from None
 
 
-def _read_tables(path: str) -> LogTables:
+def _read_tables(path: str, light: bool) -> LogTables:
     con = connect(path)
     try:
         check_schema(con, path)
@@ -258,11 +261,11 @@ def _read_tables(path: str) -> LogTables:
 
         tags = _query(con, path, "SELECT lidar_pc_token, type FROM scenario_tag")
         tag_pairs = sorted((row_of[bytes(r[0])], str(r[1])) for r in tags if r[1] is not None and bytes(r[0]) in row_of)
-        tls = _query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
+        tls = [] if light else _query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
         tl = [(row_of[bytes(r[0])], int(r[1]), _TL_CODES.get(str(r[2]).lower(), W.TL_UNKNOWN))
               for r in tls if r[1] is not None and bytes(r[0]) in row_of]
 
-        boxes = _query(
+        boxes = [] if light else _query(
             con, path,
             """SELECT lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, lb.vx, lb.vy,
                       lb.length, lb.width
