@@ -203,7 +203,8 @@ def test_candidates_and_filters_follow_the_devkit(nuplan_root):
     assert [(x.row, x.scenario_type) for x in c] == [(200, "following_lane_with_lead")]
     # 15 s threshold per type: 300 (5 s after 200) dropped
     kept = N.apply_filters(N.candidates(t, f), N.ScenarioFilter(timestamp_threshold_s=15))
-    assert [x.row for x in kept] == [200, 260]
+    assert sorted(x.row for x in kept) == [200, 260]
+    assert [x.token for x in kept] == sorted(x.token for x in kept)  # the devkit's list is token-sorted
     # tokens filter
     c = N.candidates(t, N.ScenarioFilter(scenario_types=N.CHALLENGE_TYPES, scenario_tokens=[meta["tokens"][260]]))
     assert [x.row for x in c] == [260]
@@ -231,12 +232,27 @@ def test_equisampling_and_threshold_exact():
         N.ScenarioFilter(shuffle=True)
 
 
+def test_limit_total_scenarios_drops_unknown_first():
+    mk = lambda i, ty: N.Candidate(0, i, f"{i:016x}", i * 1_000_000, ty)  # noqa: E731
+    cands = [mk(i, "unknown") for i in range(10)] + [mk(10 + i, "changing_lane") for i in range(4)]
+    out = N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=8))
+    # 14 -> 8: remove 6 unknown by equisampling 10 -> 4 (every 2nd, truncated), keep all 4 known
+    assert sorted(c.row for c in out) == [0, 2, 4, 6, 10, 11, 12, 13]
+    out = N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=2))
+    assert sorted(c.row for c in out) == [10, 12]  # all unknown gone, then every 2nd known
+    out = N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=0.5))
+    assert len(out) == 7 and sum(c.scenario_type == "changing_lane" for c in out) == 4
+    assert len(N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=100))) == 14
+    with pytest.raises(ValueError, match="fraction"):
+        N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=1.5))
+
+
 def test_window_layout_and_world_with_map(nuplan_root):
     _, db, maps, meta = nuplan_root
     t = read_tables(db)
     recs = list(N.iter_records(db, maps, scenario_types=N.CHALLENGE_TYPES, timestamp_threshold_s=15))
-    assert [r.info["token"] for r in recs] == [meta["tokens"][200], meta["tokens"][260]]
-    rec = recs[0]
+    assert [r.info["token"] for r in recs] == sorted([meta["tokens"][200], meta["tokens"][260]])
+    rec = next(r for r in recs if r.info["token"] == meta["tokens"][200])
     w, info = rec.world, rec.info
     H = 20
     ts = meta["timestamps"]
@@ -416,7 +432,7 @@ def test_split_scenarios_from_installation(nuplan_root):
     root, _, _, meta = nuplan_root
     ws = list(N.split_scenarios("test14-random", root))
     # 14 types, 20 per type, 15 s threshold, invalid goals removed: rows 200 and 260
-    assert [w.scenario_name().split("/")[1] for w in ws] == [meta["tokens"][200], meta["tokens"][260]]
+    assert [w.scenario_name().split("/")[1] for w in ws] == sorted([meta["tokens"][200], meta["tokens"][260]])
     assert all(np.asarray(w.lanes.valid).any() for w in ws)
     with pytest.raises(NuPlanError, match="none of the 272 test14-hard tokens found"):
         list(N.split_scenarios("test14-hard", root))
@@ -438,3 +454,22 @@ def test_shipped_token_lists():
         assert len(tok) == 16 and int(tok, 16) >= 0
     # tokens quoted in research/nuplan.md (reactive-agent bug reports) are in Test14-hard
     assert "4fde9018255c5f96" in hard and "6f2ce5e5530b5e3c" in hard
+
+
+def test_plan_logs_global_selection_then_per_log_conversion(tmp_path):
+    paths = []
+    for seed in range(2):
+        p = tmp_path / f"log{seed}.db"
+        write_log(str(p), seed=seed)
+        paths.append(p)
+    f = N.ScenarioFilter(scenario_types=N.CHALLENGE_TYPES, num_scenarios_per_type=2)
+    plan = N.plan_logs(paths, f)
+    # globally: 4 stopping_with_lead (2 per log) -> every 2nd -> 2; 2 high_magnitude_speed -> 2
+    all_chosen = N.select_scenarios([read_tables(p) for p in paths], f)
+    assert len(all_chosen) == 4
+    got = []
+    for path, per_log in plan:
+        s = N.convert_log(path, None, tmp_path / "out", {"filter": per_log, "compress": True})
+        _, infos = N.load_worlds(s["path"])
+        got += [i["token"] for i in infos]
+    assert sorted(got) == sorted(c.token for c in all_chosen)

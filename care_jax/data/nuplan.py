@@ -17,8 +17,10 @@ the lexicographic MAX among the allowed types, as the devkit's SQL); with no typ
 of a valid scene is a candidate and untagged rows are of type "unknown". Valid scenes are those
 with two scenes before and after in name order (`row_num >= 3 AND row_num < count - 1`).
 Filters, in the devkit's order: `num_scenarios_per_type` (equisampling: every len//n-th, truncated
-to n; deterministic, `shuffle: false`), then `timestamp_threshold_s` (per type, in time order, a
-scenario is dropped if it starts within the threshold of the last kept one).
+to n; deterministic, `shuffle: false`), `limit_total_scenarios` (int = count, float = fraction;
+'unknown' scenarios are removed first), then `timestamp_threshold_s` (per type, in time order, a
+scenario is dropped if it starts within the threshold of the last kept one). Like the devkit's
+scenario list, the result is sorted by token.
 `remove_invalid_goals` drops candidates whose scene has no goal ego pose.
 
 The window of a scenario token at time t starts at t - 3 s and lasts 15 s: the lidar_pc rows with
@@ -66,7 +68,7 @@ from care_jax.data.nuplan_db import LogTables, NuPlanError, read_tables
 
 __all__ = [
     "NuPlanError", "ScenarioFilter", "ScenarioRecord", "NuPlanLog", "scenarios", "iter_records", "read_log",
-    "split_scenarios", "convert_log", "load_worlds", "select_scenarios", "candidates", "SPLITS",
+    "split_scenarios", "convert_log", "plan_logs", "load_worlds", "select_scenarios", "candidates", "SPLITS",
 ]
 
 ROW_INTERVAL_US = 50_000  # 20 Hz lidar_pc rows
@@ -87,6 +89,7 @@ class ScenarioFilter:
     log_names: tuple | None = None
     map_names: tuple | None = None
     num_scenarios_per_type: int | None = None
+    limit_total_scenarios: int | float | None = None
     timestamp_threshold_s: float | None = None
     remove_invalid_goals: bool = False
     all_scenes: bool = False  # ours: True keeps the first/last 2 scenes (the devkit drops them)
@@ -163,16 +166,55 @@ def candidates(t: LogTables, f: ScenarioFilter, db_index: int = 0) -> list[Candi
     return [Candidate(db_index, r, t.token[r], int(t.timestamp[r]), best[r]) for r in rows]
 
 
+def _equisample(lst: list, n: int) -> list:
+    step = max(len(lst) // n, 1)
+    return lst[::step][:n]
+
+
+def _limit_total(by_type: dict, limit) -> dict:
+    """The devkit's limit_total_scenarios with shuffle off: drop 'unknown' scenarios first (by
+    equisampling), then equisample the token-sorted list of the rest."""
+    total = sum(len(v) for v in by_type.values())
+    if isinstance(limit, bool) or not isinstance(limit, (int, float)):
+        raise ValueError(f"limit_total_scenarios must be an int or a float, got {limit!r}")
+    if isinstance(limit, int):
+        if limit <= 0:
+            raise ValueError(f"limit_total_scenarios must be > 0, got {limit}")
+        required = limit
+        if required >= total:
+            return by_type
+    else:
+        if not 0.0 < limit < 1.0:
+            raise ValueError(f"limit_total_scenarios as a fraction must be in (0, 1), got {limit}")
+        required = int(np.ceil(limit * total))
+    if total == 0 or required == 0:
+        return {}
+    if "unknown" in by_type:
+        n_unknown = len(by_type["unknown"])
+        if total - required < n_unknown:
+            out = dict(by_type)
+            out["unknown"] = _equisample(by_type["unknown"], n_unknown - (total - required))
+            return out
+        by_type = {k: v for k, v in by_type.items() if k != "unknown"}
+    lst = _equisample(sorted((c for v in by_type.values() for c in v), key=lambda c: c.token), required)
+    out: dict = {}
+    for c in lst:
+        out.setdefault(c.scenario_type, []).append(c)
+    return out
+
+
 def apply_filters(cands: list[Candidate], f: ScenarioFilter) -> list[Candidate]:
-    """Per-type equisampling cap, then the per-type timestamp threshold (devkit order)."""
+    """The devkit's filters in its order: per-type equisampling cap, total limit, per-type timestamp
+    threshold. The result is sorted by token, as the devkit's scenario list."""
     by_type: dict[str, list[Candidate]] = {}
     for c in cands:
         by_type.setdefault(c.scenario_type, []).append(c)
+    if f.num_scenarios_per_type is not None:
+        by_type = {ty: _equisample(lst, f.num_scenarios_per_type) for ty, lst in by_type.items()}
+    if f.limit_total_scenarios is not None:
+        by_type = _limit_total(by_type, f.limit_total_scenarios)
     out = []
     for ty, lst in by_type.items():
-        if f.num_scenarios_per_type is not None:
-            step = max(len(lst) // f.num_scenarios_per_type, 1)
-            lst = lst[::step][: f.num_scenarios_per_type]
         if f.timestamp_threshold_s is not None and lst:
             lst = sorted(lst, key=lambda c: c.timestamp)
             kept, next_t = [], lst[0].timestamp * 1e-6
@@ -182,7 +224,7 @@ def apply_filters(cands: list[Candidate], f: ScenarioFilter) -> list[Candidate]:
                     next_t = c.timestamp * 1e-6 + f.timestamp_threshold_s
             lst = kept
         out.extend(lst)
-    return sorted(out, key=lambda c: (c.db_index, c.timestamp, c.scenario_type))
+    return sorted(out, key=lambda c: (c.token, c.db_index))
 
 
 def select_scenarios(tables: list[LogTables], f: ScenarioFilter) -> list[Candidate]:
@@ -291,7 +333,7 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
                 if j is not None:
                     w.lanes.tl_state[j, step_of_row[r]] = status
 
-    name = f"{t.log_name}/{cand.token}"
+    name = f"{t.log_name[-(W.ID_BYTES - 17):]}/{cand.token}"  # the token always fits in ID_BYTES
     w = w.replace(
         scenario_id=W.encode_id(name),
         scenario_type=np.int32(_scenario_type_code(cand.scenario_type)),
@@ -511,12 +553,6 @@ def _has_any_token(path, tokens) -> bool:
 # ----------------------------------------------------------------------------------------------
 
 
-def _flatten(worlds: list[W.World]) -> dict:
-    stacked = W.stack_worlds(worlds)
-    leaves = jax.tree_util.tree_flatten_with_path(stacked)[0]
-    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in leaves}
-
-
 def load_worlds(path) -> tuple[W.World, list[dict]]:
     """Read a convert_log output back: (stacked World [n, ...], per-scenario info dicts)."""
     import json
@@ -533,8 +569,10 @@ def convert_log(db_path, map_root, out_dir, cfg: Any = None) -> dict:
     """Convert one log to `<out_dir>/<log_name>.npz` (stacked worlds + info), atomically.
 
     cfg (mapping / ConfigDict, all optional): `world` (WorldSizes fields), `filter` (ScenarioFilter
-    fields), `map_radius`. Returns a summary dict: log, path, num_scenarios, num_frames (valid World
-    steps), seconds, has_map.
+    fields, applied to this log alone; see plan_logs for filters over many logs), `map_radius`,
+    `compress` (np.savez_compressed; default False). Nothing is written when the log has no
+    scenario or when anything fails (the file appears complete or not at all). Returns a summary:
+    log, path, num_scenarios, num_frames (valid World steps), seconds, has_map.
     """
     import json
 
@@ -542,27 +580,54 @@ def convert_log(db_path, map_root, out_dir, cfg: Any = None) -> dict:
     cfg = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg or {}))
     sizes = W.WorldSizes.from_config(cfg.get("world"))
     f = ScenarioFilter.from_config(cfg.get("filter"))
-    recs = list(iter_records(db_path, map_root, sizes, cfg.get("map_radius", 100.0), filter=f))
+    t = read_tables(db_path)
+    nmap = _open_map(t, map_root)
+    chosen = apply_filters(candidates(t, f), f)
+    ref_paths, treedef = jax.tree_util.tree_flatten_with_path(W.empty_world(sizes))
+    keys = [jax.tree_util.keystr(p) for p, _ in ref_paths]
+    arrays = {k: np.zeros((len(chosen),) + np.shape(v), np.asarray(v).dtype) for k, (_, v) in zip(keys, ref_paths)}
+    infos, frames = [], 0
+    for i, c in enumerate(chosen):
+        rec = build_world(t, c, sizes, nmap, cfg.get("map_radius", 100.0))
+        for k, leaf in zip(keys, jax.tree_util.tree_leaves(rec.world)):
+            arrays[k][i] = leaf
+        frames += int(np.sum(rec.world.ego.valid))
+        infos.append({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in rec.info.items()})
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     log_name = Path(db_path).stem
     out = out_dir / f"{log_name}.npz"
-    infos = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.info.items()} for r in recs]
-    frames = int(sum(int(np.sum(np.asarray(r.world.ego.valid))) for r in recs))
-    if recs:
-        arrays = _flatten([r.world for r in recs])
-        arrays["__info__"] = np.frombuffer(json.dumps({"sizes": dataclasses.asdict(sizes), "scenarios": infos}).encode(),
-                                           np.uint8)
+    if chosen:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        arrays["__info__"] = np.frombuffer(
+            json.dumps({"sizes": dataclasses.asdict(sizes), "scenarios": infos}).encode(), np.uint8)
         fd, tmp = tempfile.mkstemp(prefix=f".{log_name}.", suffix=".npz.tmp", dir=out_dir)
         try:
             with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
+                (np.savez_compressed if cfg.get("compress") else np.savez)(fh, **arrays)
             os.replace(tmp, out)
         except BaseException:
             if os.path.exists(tmp):
                 os.unlink(tmp)
             raise
     return {
-        "log": log_name, "path": str(out) if recs else None, "num_scenarios": len(recs), "num_frames": frames,
-        "seconds": time.perf_counter() - t0, "has_map": map_root is not None,
+        "log": log_name, "path": str(out) if chosen else None, "num_scenarios": len(chosen), "num_frames": frames,
+        "seconds": time.perf_counter() - t0, "has_map": nmap is not None,
     }
+
+
+def plan_logs(db_paths, filter: ScenarioFilter | dict | None = None) -> list[tuple[str, dict]]:
+    """Apply a filter over many logs at once (per-type caps, total limit and thresholds are global in
+    the devkit) and return one (db_path, per-log filter dict) per log with scenarios; the per-log
+    filter names the chosen tokens, so `convert_log(path, map_root, out, {"filter": f, ...})` on
+    each (e.g. as parallel build tasks) converts exactly the globally selected scenarios."""
+    f = _filter_of(filter)
+    paths = [str(p) for p in db_paths]
+    chosen = select_scenarios([read_tables(p, light=True) for p in paths], f)
+    out = []
+    for i, p in enumerate(paths):
+        toks = sorted(c.token for c in chosen if c.db_index == i)
+        if toks:
+            per_log = dataclasses.replace(f, scenario_tokens=tuple(toks), num_scenarios_per_type=None,
+                                          limit_total_scenarios=None, timestamp_threshold_s=None)
+            out.append((p, {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(per_log).items()}))
+    return out
