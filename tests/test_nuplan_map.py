@@ -490,3 +490,37 @@ def test_polygon_points_caps_vertices():
     pts = NM.polygon_points(circle, 16)
     assert 3 <= len(pts) <= 16
     assert shapely.Polygon(pts).area == pytest.approx(circle.area, rel=0.05)
+
+
+def test_roadblock_graph_direction(tmp_path):
+    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
+    assert m.rb_out[("rb", 100)] == [("rbc", 300)] and m.rb_out[("rbc", 300)] == [("rb", 200)]
+    assert m.rb_in[("rb", 200)] == [("rbc", 300)] and m.rb_out[("rb", 200)] == []
+    lanes_of = {n: sorted(int(m.obj_id[k]) for k in ks) for n, ks in m.rb_lanes.items()}
+    assert lanes_of[("rb", 100)] == [10, 11] and lanes_of[("rbc", 300)] == [30, 31] and lanes_of[("rb", 400)] == [40]
+
+
+@pytest.mark.parametrize("route,ego,yaw,expected", [
+    (["200"], (50.0, 0.0), 0.0, ["100", "300", "200"]),  # starts off-route: backward BFS splices 100, 300
+    (["100", "200"], (50.0, 0.0), 0.0, ["100", "300", "200"]),  # unlinked blocks: the connector is inserted
+    (["100", "300", "200"], (50.0, 0.0), 0.0, ["100", "300", "200"]),  # already fine
+    (["100", "300", "200"], (50.0, -20.0), np.pi, ["100", "300", "200"]),  # on lane 40: no path, unchanged
+    (["300", "200", "300"], (110.0, 0.0), 0.0, ["300", "200"]),  # a loop through the same connector is cut
+    (["200"], (50.0, 0.0), np.pi, ["100", "300", "200"]),  # heading off: the nearest roadblock is the start
+    (["9999", "200"], (50.0, 0.0), 0.0, ["100", "300", "200"]),  # unknown ids are dropped
+])
+def test_route_correction(tmp_path, route, ego, yaw, expected):
+    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
+    assert NM.correct_route(m, route, BASE + np.array(ego), yaw) == expected
+
+
+def test_route_correction_in_world(tmp_path):
+    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
+    sizes = W.WorldSizes()
+    path = BASE + np.stack([np.linspace(10, 200, 40), np.zeros(40)], -1)
+    route = NM.correct_route(m, ["200"], path[0], 0.0)
+    w, _ = NM.fill_map(W.empty_world(sizes), m, path, BASE, route, sizes)
+    on = {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)}
+    assert on == {10, 11, 30, 31, 20}
+    w, _ = NM.fill_map(W.empty_world(sizes), m, path, BASE, ["200"], sizes)
+    assert {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)} == {20}

@@ -46,6 +46,8 @@ windows of one log; `info["track_tokens"]` maps them back).
 Agents kept (max_agents): tracks present at index 20 first, nearest to the ego there first; then
 the others by their closest approach to the ego. Lanes kept (max_lanes): lanes and connectors whose
 centre line is within `map_radius` (100 m) of the ego path (valid steps), nearest first.
+With a map, the scene's route roadblocks are repaired as PlanTF does (nuplan_map.correct_route;
+`route_correction=False` keeps them raw) and lanes of route roadblocks are on_route.
 Without a map (map_root None) lanes/crosswalks/drivable/route lanes are empty (valid False), but
 ego, agents and the goal are filled.
 """
@@ -257,7 +259,7 @@ def _scenario_type_code(name: str) -> int:
 
 
 def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuPlanMap | None = None,
-                map_radius: float = 100.0) -> ScenarioRecord:
+                map_radius: float = 100.0, route_correction: bool = True) -> ScenarioRecord:
     rows, n_iter = window_rows(t, cand.timestamp, sizes)
     T, H = sizes.num_steps, sizes.now
     valid = rows >= 0
@@ -322,8 +324,11 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
         has_goal=np.bool_(has_goal)))
 
     lane_index = {}
+    route_used = list(route_rb)
     if nmap is not None:
-        w, obj_index = NM.fill_map(w, nmap, t.ego_xy[rows[valid]], origin, route_rb, sizes, radius=map_radius)
+        if route_correction and route_rb:
+            route_used = NM.correct_route(nmap, route_rb, t.ego_xy[rows[H]], t.ego_yaw[rows[H]])
+        w, obj_index = NM.fill_map(w, nmap, t.ego_xy[rows[valid]], origin, route_used, sizes, radius=map_radius)
         lane_index = {(int(nmap.obj_type[k]), int(nmap.obj_id[k])): j for k, j in obj_index.items()}
         # traffic lights: status rows name lane connectors
         if len(t.tl_row):
@@ -347,6 +352,7 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
         "timestamp_us": cand.timestamp, "origin": origin.tolist(), "map_name": t.map_name,
         "num_iterations": n_iter, "row_timestamps_us": np.where(valid, t.timestamp[rr], -1),
         "track_tokens": [t.track_token[int(i)] for i in chosen], "route_roadblock_ids": list(route_rb),
+        "route_used": route_used,
         "has_map": nmap is not None,
     }
     return ScenarioRecord(world=w, info=info)
@@ -377,20 +383,25 @@ def _open_map(t: LogTables, map_root) -> NM.NuPlanMap | None:
 
 
 def iter_records(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_radius: float = 100.0,
-                 filter: ScenarioFilter | None = None, **filters) -> Iterator[ScenarioRecord]:
-    """ScenarioRecords (World + info) of one log; filters are ScenarioFilter fields."""
+                 filter: ScenarioFilter | None = None, route_correction: bool = True,
+                 **filters) -> Iterator[ScenarioRecord]:
+    """ScenarioRecords (World + info) of one log; filters are ScenarioFilter fields.
+
+    route_correction: repair the scene's roadblock list from the ego's start (PlanTF's
+    route_roadblock_correction) before marking on-route lanes; needs a map.
+    """
     sizes = W.WorldSizes.from_config(sizes)
     f = filter if filter is not None else _filter_of(filters)
     t = read_tables(db_path)
     nmap = _open_map(t, map_root)
     for c in apply_filters(candidates(t, f), f):
-        yield build_world(t, c, sizes, nmap, map_radius)
+        yield build_world(t, c, sizes, nmap, map_radius, route_correction)
 
 
 def scenarios(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_radius: float = 100.0,
-              **filters) -> Iterator[W.World]:
+              route_correction: bool = True, **filters) -> Iterator[W.World]:
     """One World per scenario window of the log `db_path` (see the module docstring)."""
-    for rec in iter_records(db_path, map_root, sizes, map_radius, **filters):
+    for rec in iter_records(db_path, map_root, sizes, map_radius, route_correction=route_correction, **filters):
         yield rec.world
 
 
@@ -528,7 +539,7 @@ def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[W
         t = read_tables(dbs[i])
         nmap = _open_map(t, maps)
         for c in (c for c in chosen if c.db_index == i):
-            yield build_world(t, c, sizes, nmap, cfg.get("map_radius", 100.0)).world
+            yield build_world(t, c, sizes, nmap, cfg.get("map_radius", 100.0), cfg.get("route_correction", True)).world
 
 
 def _has_any_token(path, tokens) -> bool:
@@ -570,6 +581,7 @@ def convert_log(db_path, map_root, out_dir, cfg: Any = None) -> dict:
 
     cfg (mapping / ConfigDict, all optional): `world` (WorldSizes fields), `filter` (ScenarioFilter
     fields, applied to this log alone; see plan_logs for filters over many logs), `map_radius`,
+    `route_correction` (default True),
     `compress` (np.savez_compressed; default False). Nothing is written when the log has no
     scenario or when anything fails (the file appears complete or not at all). Returns a summary:
     log, path, num_scenarios, num_frames (valid World steps), seconds, has_map.
@@ -588,7 +600,7 @@ def convert_log(db_path, map_root, out_dir, cfg: Any = None) -> dict:
     arrays = {k: np.zeros((len(chosen),) + np.shape(v), np.asarray(v).dtype) for k, (_, v) in zip(keys, ref_paths)}
     infos, frames = [], 0
     for i, c in enumerate(chosen):
-        rec = build_world(t, c, sizes, nmap, cfg.get("map_radius", 100.0))
+        rec = build_world(t, c, sizes, nmap, cfg.get("map_radius", 100.0), cfg.get("route_correction", True))
         for k, leaf in zip(keys, jax.tree_util.tree_leaves(rec.world)):
             arrays[k][i] = leaf
         frames += int(np.sum(rec.world.ego.valid))

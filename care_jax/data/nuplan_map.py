@@ -211,6 +211,13 @@ class NuPlanMap:
     obj_predecessors: list
     tree: shapely.STRtree  # over the centre lines
     extent: tuple  # (minx, miny, maxx, maxy) of the lane objects
+    # roadblock graph: nodes ("rb", lane_group fid) / ("rbc", lane_group_connector fid)
+    rb_nodes: list = dataclasses.field(default_factory=list)
+    rb_polygon: dict = dataclasses.field(default_factory=dict)  # node -> shapely polygon
+    rb_out: dict = dataclasses.field(default_factory=dict)  # node -> [node]
+    rb_in: dict = dataclasses.field(default_factory=dict)
+    rb_lanes: dict = dataclasses.field(default_factory=dict)  # node -> [lane object index]
+    rb_tree: object = None  # STRtree over rb_polygon, in rb_nodes order
 
     def index_of(self, fid: int, obj_type: int) -> int | None:
         return self._lookup.get((int(obj_type), int(fid)))
@@ -435,7 +442,28 @@ def _build_graph(path, epsg, stored, layers) -> NuPlanMap:
         extent = (*allc.min(0), *allc.max(0))
     else:
         extent = (0.0, 0.0, 0.0, 0.0)
+    # roadblock graph (devkit: roadblock.outgoing = connectors with from_lane_group_fid == it;
+    # connector.outgoing = [to_lane_group_fid]; incoming the other way round)
+    groups, gconns = layers["lane_groups_polygons"], layers["lane_group_connectors"]
+    rb_polygon = {("rb", _int_or(f)): g for f, g in zip(groups.col("fid"), groups.geometry)}
+    rb_polygon.update({("rbc", _int_or(f)): g for f, g in zip(gconns.col("fid"), gconns.geometry)})
+    rb_out = {n: [] for n in rb_polygon}
+    rb_in = {n: [] for n in rb_polygon}
+    for f, a, b in zip(gconns.col("fid"), gconns.col("from_lane_group_fid"), gconns.col("to_lane_group_fid")):
+        c, ra, rb_ = ("rbc", _int_or(f)), ("rb", _int_or(a)), ("rb", _int_or(b))
+        if ra in rb_polygon:
+            rb_out[ra].append(c); rb_in[c].append(ra)
+        if rb_ in rb_polygon:
+            rb_out[c].append(rb_); rb_in[rb_].append(c)
+    rb_lanes = {n: [] for n in rb_polygon}
+    for k, (ty, r) in enumerate(zip(types, rb)):
+        node = ("rb" if ty == W.LANE else "rbc", int(r))
+        if node in rb_lanes:
+            rb_lanes[node].append(k)
+    rb_nodes = list(rb_polygon)
     return NuPlanMap(
+        rb_nodes=rb_nodes, rb_polygon=rb_polygon, rb_out=rb_out, rb_in=rb_in, rb_lanes=rb_lanes,
+        rb_tree=shapely.STRtree(np.array([rb_polygon[n] for n in rb_nodes], dtype=object)) if rb_nodes else None,
         path=path, epsg=epsg, stored_srs=stored, layers=layers,
         obj_id=np.array(ids, np.int64), obj_type=np.array(types, np.int32), obj_roadblock=np.array(rb, np.int64),
         obj_lane_index=np.array(lidx, np.int64), obj_speed=np.array(speed, np.float64),
@@ -489,6 +517,123 @@ def check_log_crs(m: NuPlanMap, ego_xy: np.ndarray, ego_epsg: np.ndarray, log_pa
             f"{log_path}: ego pose ({x[i]:.1f}, {y[i]:.1f}) lies outside map {m.path} "
             f"(extent x {minx:.0f}..{maxx:.0f}, y {miny:.0f}..{maxy:.0f} in EPSG:{m.epsg}); wrong map or CRS?"
         )
+
+
+# ----------------------------------------------------------------------------------------------
+# Route correction (PlanTF / PDM `route_roadblock_correction`, re-implemented on our graph)
+# ----------------------------------------------------------------------------------------------
+
+
+def _resolve_node(m: NuPlanMap, rid: str):
+    """A route id names a roadblock if one has that fid, else a roadblock connector (devkit order)."""
+    try:
+        i = int(rid)
+    except ValueError:
+        return None
+    for node in (("rb", i), ("rbc", i)):
+        if node in m.rb_polygon:
+            return node
+    return None
+
+
+def _path_heading(c: np.ndarray) -> np.ndarray:
+    d = np.diff(c, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.concatenate([h, h[-1:]]) if len(h) else np.zeros(len(c))
+
+
+def _start_candidates(m: NuPlanMap, route_nodes: set, xy: np.ndarray, yaw: float,
+                      heading_thresh: float = np.pi / 4, dist_thresh: float = 3.0):
+    """(best start node, all candidate nodes), as PlanTF's get_current_roadblock_candidates."""
+    pt = shapely.Point(float(xy[0]), float(xy[1]))
+    geoms = m.rb_tree.geometries
+    idx = m.rb_tree.query(shapely.box(xy[0] - 1.0, xy[1] - 1.0, xy[0] + 1.0, xy[1] + 1.0), predicate="intersects")
+    cands = [m.rb_nodes[i] for i in sorted(idx)]
+    if not cands:  # the nearest roadblock and the nearest roadblock connector
+        for kind in ("rb", "rbc"):
+            ks = [i for i, n in enumerate(m.rb_nodes) if n[0] == kind]
+            if ks:
+                cands.append(m.rb_nodes[min(ks, key=lambda i: (geoms[i].distance(pt), i))])
+    on, on_d, off, off_d, all_d = [], [], [], [], []
+    for node in cands:
+        best = np.inf
+        for k in m.rb_lanes.get(node, []):
+            c = m.obj_center[k]
+            d = np.linalg.norm(c - xy[None], axis=1)
+            j = int(np.argmin(d))
+            herr = abs((_path_heading(c)[j] - yaw + np.pi) % (2 * np.pi) - np.pi)
+            best = min(best, d[j])
+            if herr < heading_thresh and d[j] < dist_thresh:
+                (on if node in route_nodes else off).append(node)
+                (on_d if node in route_nodes else off_d).append(d[j])
+        all_d.append(best)
+    if on:
+        return on[int(np.argmin(on_d))], on
+    if off:
+        return off[int(np.argmin(off_d))], off
+    if cands:
+        return cands[int(np.argmin(all_d))], cands
+    return None, []
+
+
+def _bfs(m: NuPlanMap, start, targets, max_depth: int, forward: bool):
+    """Shortest path start -> any target within max_depth nodes (start = depth 1), in driving order."""
+    targets = set(targets)
+    edges = m.rb_out if forward else m.rb_in
+    parent = {start: None}
+    frontier, depth = [start], 1
+    while frontier and depth <= max_depth:
+        for node in frontier:
+            if node in targets:
+                path = [node]
+                while parent[path[-1]] is not None:
+                    path.append(parent[path[-1]])
+                return path[::-1] if forward else path
+        nxt = []
+        for node in frontier:
+            for n in edges.get(node, []):
+                if n not in parent:
+                    parent[n] = node
+                    nxt.append(n)
+        frontier, depth = nxt, depth + 1
+    return None
+
+
+def correct_route(m: NuPlanMap, route_ids, xy: np.ndarray, yaw: float, depth_backward: int = 15,
+                  depth_forward: int = 30) -> list[str]:
+    """PlanTF's route_roadblock_correction: splice in a path from the ego's roadblock when it starts
+    off-route, link consecutive route blocks that are not connected, cut the route at a loop."""
+    route = [n for n in (_resolve_node(m, r) for r in route_ids) if n is not None]
+    if not route or m.rb_tree is None:
+        return [str(r) for r in route_ids]
+    start, cands = _start_candidates(m, set(route), np.asarray(xy, np.float64), float(yaw))
+    if start is not None and start not in route:
+        path = _bfs(m, route[0], cands, depth_backward, forward=False)
+        if path is not None:
+            route = path[:-1] + route
+        else:
+            path = _bfs(m, start, route[:3], depth_forward, forward=True)
+            if path is not None:
+                end = route.index(path[-1])
+                route = path + route[end + 1:]
+    fixed = [route[0]]
+    for a, b in zip(route[:-1], route[1:]):
+        if a not in m.rb_in.get(b, []):
+            path = _bfs(m, a, [b], depth_forward, forward=True)
+            if path is not None and len(path) >= 3:
+                fixed.extend(path[1:-1])
+        fixed.append(b)
+    route = fixed
+    seen = []
+    for i, node in enumerate(route):  # loops only happen at intersections: roadblock connectors
+        if node[0] != "rbc":
+            continue
+        poly = m.rb_polygon[node]
+        if any(poly.intersection(p).area > 1.0 for p in seen):
+            route = route[:i]
+            break
+        seen.append(poly)
+    return [str(n[1]) for n in route]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -552,8 +697,9 @@ def fill_map(world: W.World, m: NuPlanMap, path_xy: np.ndarray, origin: np.ndarr
              sizes: W.WorldSizes, radius: float = 100.0) -> tuple[W.World, dict]:
     """Write the cropped lanes, crosswalks, drivable polygons and the route into a NumPy world.
 
-    Coordinates are written relative to `origin` (float64 map CRS metres). Returns the world and
-    {lane fid/type -> world index}.
+    Coordinates are written relative to `origin` (float64 map CRS metres); `route_roadblocks` is the
+    (already corrected, if wanted) list of roadblock ids. Returns the world and {lane object index ->
+    world lane index}.
     """
     L, P = sizes.max_lanes, sizes.lane_points
     keep = crop_lanes(m, path_xy, radius, L)
@@ -576,7 +722,10 @@ def fill_map(world: W.World, m: NuPlanMap, path_xy: np.ndarray, origin: np.ndarr
         ln.successors[j, : len(succ)] = succ
 
     route = [str(r) for r in route_roadblocks]
-    rank = {int(r): i for i, r in enumerate(route) if r.lstrip("-").isdigit()}
+    rank: dict = {}
+    for i, r in enumerate(route):
+        if r.lstrip("-").isdigit():
+            rank.setdefault(int(r), i)
     on = [(rank[int(m.obj_roadblock[k])], int(m.obj_lane_index[k]), j) for k, j in world_index.items()
           if int(m.obj_roadblock[k]) in rank]
     for _, _, j in on:
