@@ -318,12 +318,12 @@ def test_utm_matches_independent_formula_and_meridian_arc():
     e, n = NM.lonlat_to_utm(lon, lat, 32617)
     e_ref, n_ref = _snyder_utm(lon, lat, 17)
     assert np.max(np.hypot(e - e_ref, n - n_ref)) < 0.05  # Snyder's series is good to cm within 2.5 deg
-    # on the central meridian northing = k0 * meridian arc, integrated numerically
-    from scipy.integrate import quad
-
+    # on the central meridian northing = k0 * meridian arc, integrated numerically (Simpson)
     a, f = 6378137.0, 1 / 298.257223563
     e2 = f * (2 - f)
-    arc = quad(lambda p: a * (1 - e2) / (1 - e2 * math.sin(p) ** 2) ** 1.5, 0, math.radians(40.0), epsabs=1e-9)[0]
+    p = np.linspace(0.0, math.radians(40.0), 20001)
+    g = a * (1 - e2) / (1 - e2 * np.sin(p) ** 2) ** 1.5
+    arc = (p[1] - p[0]) / 3 * (g[0] + g[-1] + 4 * g[1:-1:2].sum() + 2 * g[2:-1:2].sum())
     e40, n40 = NM.lonlat_to_utm(np.array([-81.0]), np.array([40.0]), 32617)
     assert abs(n40[0] - 0.9996 * arc) < 1e-3 and abs(e40[0] - 500000) < 1e-6
     # inverse
