@@ -114,10 +114,25 @@ def grid_features(n: int = 21, block: float = 100.0):
     return f
 
 
-def timed(fn):
-    t0 = time.perf_counter()
-    out = fn()
-    return out, time.perf_counter() - t0
+REPEAT = 3
+
+
+CPU_TIMES: dict = {}
+
+
+def timed(fn, repeat: int | None = None, key: str | None = None):
+    """(result, best wall time of `repeat` runs): the minimum is the least noisy on a shared machine.
+    The best CPU time of this process is kept in CPU_TIMES[key] (per-core cost, unaffected by other jobs
+    taking turns on the cores)."""
+    best, best_cpu, out = float("inf"), float("inf"), None
+    for _ in range(repeat or REPEAT):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    if key:
+        CPU_TIMES[key] = best_cpu
+    return out, best
 
 
 def main():
@@ -126,9 +141,13 @@ def main():
                                      "/work/shared/data"] if c and Path(c).is_dir()), "")
     ap.add_argument("--shared-data", default=default)
     ap.add_argument("--grid", type=int, default=21, help="intersections per side of the synthetic city map")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per measurement; the best is reported")
     args = ap.parse_args()
+    global REPEAT
+    REPEAT = args.repeat
     sizes = W.WorldSizes()
-    print(f"cpu: 1 process (os.cpu_count()={os.cpu_count()}), WorldSizes default ({sizes.num_steps} steps)")
+    print(f"cpu: 1 process (os.cpu_count()={os.cpu_count()}, load average {os.getloadavg()[0]:.1f}), "
+          f"WorldSizes default ({sizes.num_steps} steps), best of {REPEAT} runs")
 
     dbs = sorted(Path(args.shared_data, "nuplan_db").glob("*/*.db"))
     rows = []
@@ -136,11 +155,14 @@ def main():
         tot_s, tot_w, tot_f, tot_read = 0.0, 0, 0, 0.0
         for db in dbs:
             _, t_read = timed(lambda: read_tables(db))
-            recs, t_all = timed(lambda: list(N.iter_records(db, all_scenes=True)))
+            recs, t_all = timed(lambda: list(N.iter_records(db, all_scenes=True)), key=db.name)
             frames = sum(int(np.asarray(r.world.ego.valid).sum()) for r in recs)
             tot_s += t_all; tot_w += len(recs); tot_f += frames; tot_read += t_read
+            tot_cpu = CPU_TIMES.get("__real__", 0.0) + CPU_TIMES[db.name]
+            CPU_TIMES["__real__"] = tot_cpu
             print(f"  {db.name}: read {t_read:.2f} s; {len(recs)} scenarios, {frames} frames in {t_all:.2f} s")
-        rows.append(("real logs, no map (every row a token)", tot_w / tot_s, tot_f / tot_s))
+        rows.append(("real logs, no map (every row a token)", tot_w / tot_s, tot_f / tot_s,
+                     tot_w / CPU_TIMES["__real__"]))
         print(f"  read_tables total {tot_read:.2f} s for {len(dbs)} logs")
     else:
         print(f"no real logs under {args.shared_data}/nuplan_db: skipping part 1")
@@ -148,29 +170,37 @@ def main():
     from test_nuplan_map import EPSG, write_log, write_map  # the test writers (nuPlan layouts)
 
     with tempfile.TemporaryDirectory() as d:
-        feats, t_gen = timed(lambda: grid_features(args.grid))
+        feats, t_gen = timed(lambda: grid_features(args.grid), 1)
         n_obj = len(feats["lanes_polygons"]) + len(feats["lane_connectors"])
         gpkg = Path(d) / "maps" / "us-pa-pittsburgh-hazelwood" / "9.17.1937" / "map.gpkg"
         gpkg.parent.mkdir(parents=True)
-        _, t_write = timed(lambda: write_map(str(gpkg), geographic=True, features=feats))
+        _, t_write = timed(lambda: write_map(str(gpkg), geographic=True, features=feats), 1)
         NM._load_map_cached.cache_clear()
-        m, t_load = timed(lambda: NM.load_map(gpkg))
+        m, t_load = timed(lambda: NM._load_map(str(gpkg)))  # uncached load
+        NM.load_map(gpkg)  # and fill the cache used below
         print(f"  synthetic map: {n_obj} lanes+connectors, {sum(len(v) for v in feats.values())} features, "
               f"{gpkg.stat().st_size / 1e6:.1f} MB; load (WKB + UTM + graph) {t_load:.2f} s")
         db = Path(d) / "synthetic_log.db"
         write_log(str(db), duration_s=60.0, x0=-10.0, epsg=EPSG,
                   tags={r: ["stopping_with_lead"] for r in range(100, 1100, 20)})
         for label, mr in (("synthetic log, no map", None), ("synthetic log + city map", Path(d) / "maps")):
-            recs, t = timed(lambda: list(N.iter_records(db, mr, scenario_types=N.CHALLENGE_TYPES, all_scenes=True)))
+            def run():
+                NM.load_map(gpkg)._resampled.clear()  # cold lane cache on every run (reuse only within it)
+                return list(N.iter_records(db, mr, scenario_types=N.CHALLENGE_TYPES, all_scenes=True))
+
+            recs, t = timed(run, key=label)
             frames = sum(int(np.asarray(r.world.ego.valid).sum()) for r in recs)
             lanes = np.mean([int(np.asarray(r.world.lanes.valid).sum()) for r in recs])
             print(f"  {label}: {len(recs)} scenarios in {t:.2f} s (mean {lanes:.0f} lanes per world)")
-            rows.append((label, len(recs) / t, frames / t))
+            rows.append((label, len(recs) / t, frames / t, len(recs) / CPU_TIMES[label]))
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
     print()
-    print(f"| input | scenarios/s/core | frames/s/core | x devkit caching ({DEVKIT_SAMPLES_PER_S_PER_CORE:.2f} samples/s/core) |")
-    print("|---|---|---|---|")
-    for label, sps, fps in rows:
-        print(f"| {label} | {sps:.0f} | {fps:.0f} | {sps / DEVKIT_SAMPLES_PER_S_PER_CORE:.0f}x |")
+    print(f"| input | scenarios/s (wall, 1 process) | frames/s (wall) | scenarios per CPU-second | "
+          f"x devkit caching ({DEVKIT_SAMPLES_PER_S_PER_CORE:.2f} samples/s/core), wall / CPU |")
+    print("|---|---|---|---|---|")
+    for label, sps, fps, spc in rows:
+        print(f"| {label} | {sps:.0f} | {fps:.0f} | {spc:.0f} | "
+              f"{sps / DEVKIT_SAMPLES_PER_S_PER_CORE:.0f}x / {spc / DEVKIT_SAMPLES_PER_S_PER_CORE:.0f}x |")
 
 
 if __name__ == "__main__":

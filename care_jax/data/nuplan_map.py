@@ -224,6 +224,15 @@ class NuPlanMap:
 
     def __post_init__(self):
         self._lookup = {(int(t), int(i)): k for k, (t, i) in enumerate(zip(self.obj_type, self.obj_id))}
+        self._resampled: dict = {}
+
+    def resampled(self, k: int, num: int):
+        """(centre, left, right) of lane object k resampled to `num` points (cached)."""
+        key = (k, num)
+        if key not in self._resampled:
+            self._resampled[key] = (resample(self.obj_center[k], num), resample(self.obj_left[k], num),
+                                    resample(self.obj_right[k], num))
+        return self._resampled[key]
 
     @property
     def num_objects(self) -> int:
@@ -707,9 +716,10 @@ def fill_map(world: W.World, m: NuPlanMap, path_xy: np.ndarray, origin: np.ndarr
     world_index = {}
     for j, k in enumerate(keep):
         world_index[int(k)] = j
-        ln.centerline[j] = resample(m.obj_center[k], P) - origin
-        ln.left[j] = resample(m.obj_left[k], P) - origin
-        ln.right[j] = resample(m.obj_right[k], P) - origin
+        c, lft, rgt = m.resampled(int(k), P)
+        ln.centerline[j] = c - origin
+        ln.left[j] = lft - origin
+        ln.right[j] = rgt - origin
         ln.point_valid[j] = True
         ln.valid[j] = True
         ln.lane_type[j] = m.obj_type[k]
