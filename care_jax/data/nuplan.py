@@ -345,8 +345,7 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
         source=np.int32(W.SOURCES.index("nuplan")),
         num_valid_steps=np.int32(min(T, H + n_iter)),
     )
-    w = _cast_like_empty(w, sizes)
-    W.validate_world(w, sizes, name)
+    W.validate_world(w, sizes, name)  # shapes, dtypes, finiteness
     info = {
         "log_name": t.log_name, "token": cand.token, "scenario_type": cand.scenario_type,
         "timestamp_us": cand.timestamp, "origin": origin.tolist(), "map_name": t.map_name,
@@ -356,11 +355,6 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
         "has_map": nmap is not None,
     }
     return ScenarioRecord(world=w, info=info)
-
-
-def _cast_like_empty(w: W.World, sizes: W.WorldSizes) -> W.World:
-    ref = W.empty_world(sizes)
-    return jax.tree_util.tree_map(lambda x, r: np.asarray(x, dtype=np.asarray(r).dtype), w, ref)
 
 
 # ----------------------------------------------------------------------------------------------
