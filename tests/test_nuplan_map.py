@@ -524,3 +524,37 @@ def test_route_correction_in_world(tmp_path):
     assert on == {10, 11, 30, 31, 20}
     w, _ = NM.fill_map(W.empty_world(sizes), m, path, BASE, ["200"], sizes)
     assert {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)} == {20}
+
+
+_FUZZ = iter(range(10**9))
+
+
+@pytest.fixture(scope="module")
+def small_map_bytes(tmp_path_factory):
+    p = tmp_path_factory.mktemp("fzmap") / "map.gpkg"
+    write_map(str(p))
+    return p.read_bytes()
+
+
+@given(st.lists(st.tuples(st.integers(0, 10**9), st.integers(0, 255)), min_size=1, max_size=8))
+@settings(max_examples=30, deadline=None)
+def test_fuzz_corrupted_map_only_nuplan_error(tmp_path_factory, small_map_bytes, edits):
+    data = bytearray(small_map_bytes)
+    for pos, val in edits:
+        data[pos % len(data)] = val
+    p = tmp_path_factory.getbasetemp() / f"corrupt_map_{next(_FUZZ)}.gpkg"
+    p.write_bytes(bytes(data))
+    try:
+        m = NM.load_map(p)
+    except NuPlanError:
+        return
+    assert m.epsg == EPSG
+
+
+@given(st.binary(max_size=2048))
+@settings(max_examples=20, deadline=None)
+def test_fuzz_random_bytes_map(tmp_path_factory, data):
+    p = tmp_path_factory.getbasetemp() / f"random_map_{next(_FUZZ)}.gpkg"
+    p.write_bytes(data)
+    with pytest.raises(NuPlanError):
+        NM.load_map(p)
