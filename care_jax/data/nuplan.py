@@ -7,8 +7,9 @@ Public names
   read_log(db_path, rate_hz=10)                              -> NuPlanLog (whole log, ego + boxes)
   split_scenarios(split_name, nuplan_root, cfg=None)         -> iterator of World of val14 / test14-*
   convert_log(db_path, map_root, out_dir, cfg=None)          -> summary dict (a dataset build task)
+  plan_logs(db_paths, filter)                                -> [(db_path, per-log filter)] for global filters
   load_worlds(npz_path)                                      -> (stacked World, list of info dicts)
-  ScenarioFilter, select_scenarios, NuPlanError
+  ScenarioFilter, candidates, apply_filters, select_scenarios, read_token_list, NuPlanError
 
 Scenario windows (as the devkit builds them)
 -------------------------------------------
