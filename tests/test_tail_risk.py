@@ -115,7 +115,8 @@ _ecdf = jax.jit(TR.ecdf)
 
 
 @settings(max_examples=20, deadline=None)
-@given(st.lists(st.floats(-5, 5, width=32), min_size=1, max_size=20), st.integers(0, 2**20))
+# subnormals excluded: XLA on CPU flushes them to zero, NumPy does not
+@given(st.lists(st.floats(-5, 5, width=32, allow_subnormal=False), min_size=1, max_size=20), st.integers(0, 2**20))
 def test_ecdf_matches_numpy(vals, seed):
     x = np.zeros(20, np.float32)  # fixed padded length: one compilation
     x[: len(vals)] = vals
