@@ -231,3 +231,20 @@ def test_cli_scenarionet_end_to_end(tmp_path, shared_data, capsys):
     assert B.main(args) == 0  # a second run finds the finished dataset
     assert B.main(["--source", "scenarionet", "--input", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_cli_ray_build_equals_local_build(tmp_path, shared_data):
+    pytest.importorskip("ray")
+    cfg_file = tmp_path / "small.py"
+    cfg_file.write_text(
+        "import ml_collections\n"
+        f"def get_config():\n    return ml_collections.ConfigDict({CFG.to_dict()!r})\n")
+    common = ["--source", "scenarionet", "--input", str(shared_data / "womd_scenarionet"), "--num", "3",
+              "--config", str(cfg_file), "--tasks-per-job", "1", "--stride", "10"]
+    assert B.main(common + ["--out", str(tmp_path / "local"), "--workers", "2"]) == 0
+    assert B.main(common + ["--out", str(tmp_path / "ray"), "--ray"]) == 0  # a local Ray instance
+    a, b = D.load_manifest(tmp_path / "local"), D.load_manifest(tmp_path / "ray")
+    assert a["shards"] and [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
+    assert a["scenario_split"] == b["scenario_split"]

@@ -23,6 +23,7 @@ import hashlib
 import importlib
 import importlib.util
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -48,6 +49,7 @@ class BuildOptions:
     split_seed: int = 0
     tasks_per_job: int = 32
     workers: int = 1  # does not change the result
+    backend: str = "process"  # "process" (local) or "ray"; does not change the result
 
     @classmethod
     def from_config(cls, cfg: Any = None) -> "BuildOptions":
@@ -277,6 +279,7 @@ def run_job(job: dict) -> dict:
 def fingerprint(source: str, source_args: dict, cfg: dict, opts: BuildOptions) -> str:
     o = dataclasses.asdict(opts)
     o.pop("workers")
+    o.pop("backend")
     blob = json.dumps({"format": D.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
@@ -311,7 +314,7 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
     jobs = [dict(out=str(out), job_id=i, tasks=tasks[k:k + n], source=source, source_module=module, source_args=args,
                  cfg=rcfg, options=dataclasses.asdict(opts)) for i, k in enumerate(range(0, len(tasks), n))]
     pending = [j for j in jobs if not job_is_done(out, j["job_id"])]
-    parallel.run_tasks(run_job, pending, workers=opts.workers, progress=f"build {source}" if progress else None)
+    parallel.run_tasks(run_job, pending, workers=opts.workers, backend=opts.backend, progress=f"build {source}" if progress else None)
 
     records = [json.loads(_job_record_path(out, j["job_id"]).read_text()) for j in jobs]
     shard_list, split_of_scenario = [], {}
@@ -388,7 +391,10 @@ def main(argv=None) -> int:
     p.add_argument("--config", default=None, help="a config file with get_config() (default: configs/common.py)")
     for f in dataclasses.fields(BuildOptions):
         p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    p.add_argument("--ray", action="store_true", help="run the conversion on Ray ($RAY_ADDRESS or a local instance)")
     a = p.parse_args(argv)
+    if a.ray or os.environ.get("RAY_ADDRESS"):
+        a.backend = "ray"
     if a.source == "synthetic":
         if a.num is None:
             p.error("--source synthetic needs --num")

@@ -11,7 +11,7 @@ import concurrent.futures as cf
 import multiprocessing as mp
 from typing import Any, Callable, Iterable, Iterator
 
-BACKENDS = ("inline", "process")
+BACKENDS = ("inline", "process", "ray")
 
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int = 1, backend: str = "process",
@@ -19,7 +19,8 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int = 1, 
     """[fn(task) for task in tasks], computed by `workers` processes; results in task order.
 
     `fn` and the tasks must be picklable (a module-level function). workers <= 1 or
-    backend="inline" runs in this process. `progress`: a tqdm description, or None for no bar.
+    backend="inline" runs in this process; backend="ray" runs them on Ray (care_jax.data.ray_backend:
+    the cluster at $RAY_ADDRESS, else a local instance). `progress`: a tqdm description, or None for no bar.
     The first failing task's exception is re-raised (remaining tasks are cancelled).
     """
     tasks = list(tasks)
@@ -34,6 +35,11 @@ def iter_tasks(fn, tasks, workers: int = 1, backend: str = "process", progress: 
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
     tasks = list(tasks)
+    if backend == "ray":  # a Ray cluster ($RAY_ADDRESS) or a local instance; results in task order
+        from care_jax.data.ray_backend import run_tasks_ray
+
+        yield from enumerate(run_tasks_ray(fn, tasks))
+        return
     bar = _bar(len(tasks), progress)
     try:
         if workers <= 1 or backend == "inline" or len(tasks) <= 1:
