@@ -28,12 +28,19 @@ def standin_cls(world, log, reactive):
     return {"score": jnp.where(hit, 0.0, prog), "no_ego_at_fault_collisions": 1.0 - hit, "ego_progress": prog}
 
 
-def standin_ols(plans, expert):
+def standin_ols(world, log):
+    plans, expert = runner.ols_inputs(world, log, runner.ols_frames(log.plans.shape[0] - 1))
     err = jnp.mean(jnp.linalg.norm(plans[..., :2] - expert[..., :2], axis=-1))
     return {"score": jnp.maximum(0.0, 1.0 - err / 8.0), "ade": err}
 
 
 FNS = runner.MetricFns(cls=standin_cls, ols=standin_ols)
+
+
+def test_default_metrics_are_the_project_metrics():
+    pytest.importorskip("care_jax.metrics.closed_loop")
+    fns = runner.default_metric_fns()
+    assert fns.ols is runner.nuplan_ols
 
 
 def worlds():
@@ -43,6 +50,17 @@ def worlds():
     return [a, b, a.replace(scenario_id=W.encode_id("road_c"))]
 
 
+def test_runner_and_report_fast(tmp_path):
+    """One planner, one mode, two scenarios (the default-run version of the test below)."""
+    cfg = SimConfig(num_steps=STEPS)
+    r = runner.evaluate_planner(PL.LogReplayPlanner(), worlds()[:2], ("ols",), FNS, cfg, BUILD, batch_size=2)
+    assert [x["id"] for x in r["per_scenario"]] == ["road_a", "curve_b"]
+    assert r["overall"]["ols"]["score"] > 0.999 and r["overall"]["ols"]["num_scenarios"] == 2
+    md = report.write_report({"log_replay": {"toy": r}}, tmp_path / "report.md")
+    assert "| log_replay | 100.00 |" in md
+
+
+@pytest.mark.slow
 def test_runner_scores_reference_planners_and_log_replay_wins(tmp_path):
     cfg = SimConfig(num_steps=STEPS)
     res = {}

@@ -108,6 +108,7 @@ def test_constant_velocity_drifts_from_a_curved_log_and_plans_are_in_the_ego_fra
     np.testing.assert_allclose(np.asarray(log.plans[0, :, :, 1]), 0.0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_batched_rollout_equals_single_rollouts_and_reactive_agents_react():
     w1 = curved_world()
     w2 = TT.straight_road(ego_speed=0.0, agents=(TT.AgentSpec(x=-60.0, y=0.0, vx=10.0),))
@@ -126,6 +127,7 @@ def test_batched_rollout_equals_single_rollouts_and_reactive_agents_react():
     assert np.asarray(one.ego_xy[0, :, 0]).max() < 0.05  # ego stays (log replay of a standing ego)
 
 
+@pytest.mark.slow
 def test_rule_based_planner_follows_the_route_and_stops_for_a_stopped_car():
     w = TT.straight_road(ego_speed=8.0, agents=(TT.AgentSpec(x=70.0, y=0.0, vx=0.0),), speed_limit=10.0)
     cfg = RO.SimConfig(num_steps=100)
@@ -147,6 +149,7 @@ def test_sim_config_from_mapping_rejects_unknown_fields():
                    RO.SimConfig(num_steps=151), build_fn=BUILD)
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_log_replay_on_real_scenarionet_scenes(shared_data):
     """Real recorded scenes: log replay follows the log closely. Skips until the ScenarioNet reader

@@ -2,7 +2,7 @@
 
 `evaluate_planner(planner, worlds, modes)` runs, for each batch of scenarios and each mode,
   * `ols`:    the ego replays the log (nuPlan's log_play_back controller), the planner is called every
-              step, and its plans are compared with the log (metric_fns.ols);
+              step, and its plans are compared with the log (metric_fns.ols(world, log));
   * `nr_cls`: closed loop, agents replayed from the log (metric_fns.cls(world, log, reactive=False));
   * `r_cls`:  closed loop, IDM vehicles (metric_fns.cls(world, log, reactive=True)),
 and returns per-scenario metric dicts, means (overall and per scenario type) and per-step clearance
@@ -33,21 +33,31 @@ OLS_HORIZON = 8  # s, at 1 Hz
 
 @dataclasses.dataclass(frozen=True)
 class MetricFns:
-    """cls(world, log, reactive) -> dict of per-scenario scalars; ols(plans [Fr, 8, 3], expert
-    [Fr, 8, 3]) -> dict. Both jit/vmap-able, unbatched."""
+    """cls(world, log, reactive) -> dict of per-scenario scalars; ols(world, log) -> dict (log of an
+    open-loop run: the ego followed the log). Both jit/vmap-able, unbatched."""
 
     cls: Callable
     ols: Callable
 
 
+def nuplan_ols(world: W.World, log: SimLog) -> dict:
+    """nuPlan OLS from an open-loop SimLog: frames every 10 steps (1 Hz); frames whose 8 s expert
+    future is not in the world are masked (care_jax.metrics.open_loop.ols_from_plans)."""
+    from care_jax.metrics import open_loop
+
+    S = log.plans.shape[0]
+    frames = jnp.arange(0, S, 10)
+    t = W.world_sizes(world).now + frames
+    return open_loop.ols_from_plans(world, log.plans[frames], t, log.valid[frames])
+
+
 def default_metric_fns() -> MetricFns:
     try:
-        from care_jax.metrics import closed_loop, open_loop
+        from care_jax.metrics import closed_loop, open_loop  # noqa: F401
     except ImportError as e:
-        raise RuntimeError("care_jax.metrics (open_loop.ols, closed_loop.score_scenario) is not available; "
-                           "pass metric_fns explicitly") from e
-    return MetricFns(cls=lambda w, log, reactive: closed_loop.score_scenario(w, log, reactive),
-                     ols=lambda p, e: open_loop.ols(p, e))
+        raise RuntimeError("care_jax.metrics (open_loop.ols_from_plans, closed_loop.score_scenario) is not "
+                           "available; pass metric_fns explicitly") from e
+    return MetricFns(cls=lambda w, log, reactive: closed_loop.score_scenario(w, log, reactive), ols=nuplan_ols)
 
 
 def ols_frames(num_steps: int, future_steps: int = 80) -> np.ndarray:
@@ -132,13 +142,12 @@ def evaluate_planner(planner: Planner, worlds: Iterable[W.World], modes: Sequenc
     metric_fns = metric_fns or default_metric_fns()
     sim_cfg = sim_cfg or SimConfig()
     build_fn = build_fn or default_build_fn()
-    frames = ols_frames(sim_cfg.num_steps)
     fns = {}
     for m in modes:
         cfg = dataclasses.replace(sim_cfg, reactive=(m == "r_cls"), open_loop=(m == "ols"))
         roll = make_rollout(planner, cfg, build_fn)
         if m == "ols":
-            score = jax.jit(jax.vmap(lambda w, log: (metric_fns.ols(*ols_inputs(w, log, frames)), clearance(w, log))))
+            score = jax.jit(jax.vmap(lambda w, log: (metric_fns.ols(w, log), clearance(w, log))))
         else:
             score = jax.jit(jax.vmap(lambda w, log, r=(m == "r_cls"): (metric_fns.cls(w, log, r), clearance(w, log))))
         fns[m] = (roll, score)
