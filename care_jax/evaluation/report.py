@@ -14,21 +14,27 @@ from care_jax.evaluation.runner import MODES, tail_risk_curves
 
 MODE_TITLES = {"ols": "OLS", "nr_cls": "NR-CLS", "r_cls": "R-CLS"}
 # Table 2 columns: (title, substrings to look for in the closed-loop metric names, in order)
+# (exact names from care_jax.metrics.closed_loop first, then nuPlan's names, then substrings)
 TABLE2 = (
-    ("Collisions", ("no_ego_at_fault_collisions", "at_fault", "collision")),
-    ("TTC", ("time_to_collision", "ttc")),
-    ("Drivable", ("drivable",)),
-    ("Comfort", ("comfort",)),
-    ("Progress", ("ego_progress", "progress")),
-    ("Speed", ("speed_limit", "speed")),
+    ("Collisions", ("no_at_fault_collisions", "no_ego_at_fault_collisions")),
+    ("TTC", ("ttc_within_bound", "time_to_collision_within_bound")),
+    ("Drivable", ("drivable_area_compliance",)),
+    ("Comfort", ("comfortable", "ego_is_comfortable")),
+    ("Progress", ("progress", "ego_progress_along_expert_route")),
+    ("Speed", ("speed_limit_compliance",)),
 )
 
 
 def find_metric(keys, patterns):
+    """The metric named exactly like one of `patterns` (in order), else the first key containing one
+    (only 0..1 scores are meant: raw values such as min_ttc are not matched exactly)."""
     keys = sorted(keys)
     for p in patterns:
+        if p in keys:
+            return p
+    for p in patterns:
         for k in keys:
-            if p in k:
+            if p in k and not k.startswith(("min_", "max_", "num_")):
                 return k
     return None
 

@@ -48,7 +48,9 @@ def nuplan_ols(world: W.World, log: SimLog) -> dict:
     S = log.plans.shape[0]
     frames = jnp.arange(0, S, 10)
     t = W.world_sizes(world).now + frames
-    return open_loop.ols_from_plans(world, log.plans[frames], t, log.valid[frames])
+    d = dict(open_loop.ols_from_plans(world, log.plans[frames], t, log.valid[frames]))
+    d["score"] = d["ols"]
+    return d
 
 
 def default_metric_fns() -> MetricFns:
