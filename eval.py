@@ -70,6 +70,13 @@ def main(argv=None) -> int:
                     raise SystemExit(f"eval.py: {e}") from e
     if not planners:
         raise SystemExit("eval.py: nothing to evaluate: give --ckpt and/or --planner")
+    seen = set()
+    for p in planners:  # unique row names (two runs may both end in .../best)
+        base, k = p.name, 1
+        while p.name in seen:
+            k += 1
+            p.name = f"{base}#{k}"
+        seen.add(p.name)
     config = next((getattr(p, "config", None) for p in planners if getattr(p, "config", None) is not None), None)
     if config is None:
         from configs.common import get_config
