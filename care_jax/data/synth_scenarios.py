@@ -320,6 +320,8 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     high = stype == "high_magnitude_speed"
     low = stype == "low_magnitude_speed"
     limit = rng.uniform(20.0, 25.0) if high else (rng.uniform(8.0, 11.0) if low else rng.uniform(11.0, 16.5))
+    if stype == "high_lateral_acceleration":
+        limit = rng.uniform(13.0, 17.0)
     n_fwd = int(rng.choice([1, 2, 2, 3])) if stype not in ("changing_lane", "near_multiple_vehicles") else int(rng.choice([2, 3]))
     n_bwd = max(1, n_fwd - int(rng.random() < 0.3))
     width = rng.uniform(3.3, 3.8)
@@ -336,7 +338,6 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     if stype == "high_lateral_acceleration":
         ego_kw["alat"] = rng.uniform(3.0, 3.8)
         ego_kw["v_factor"] = (0.95, 0.995)
-        limit = rng.uniform(13.0, 17.0)
     cross_at = bay = None
     if stype == "waiting_for_pedestrian_to_cross":
         cross_at = ego_start + rng.uniform(40, 70)

@@ -565,7 +565,7 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         if moving[0]:
             dn = ego_jerk_dn if a_cmd[0] > -2.0 else 15.0
             a_cmd[0] = np.clip(a_cmd[0], a_prev[0] - dn * DT, a_prev[0] + ego_jerk_up * DT)
-            a_cmd[0] = max(a_cmd[0], -4.0)
+            a_cmd[0] = max(a_cmd[0], -3.8)  # savgol-smoothed log stays inside -4.05
         v_new = v + a_cmd * DT
         stopping = v_new < 0
         a_cmd = np.where(stopping, -v / DT, a_cmd)

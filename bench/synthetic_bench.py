@@ -1,0 +1,97 @@
+"""Synthetic generator benchmark: speed, expert safety and interaction statistics.
+
+    PYTHONPATH=$PWD python bench/synthetic_bench.py --num 1400 [--start 0] [--out bench/results/synth.md]
+
+Runs on one core (set OMP/MKL threads to 1 before importing NumPy). Reports
+  * generation speed: scenes per second (generate() only, checks excluded),
+  * expert collision rate: scenes where the ego box overlaps any agent box (box SAT),
+  * redraws: scenes that needed more than one attempt, agents dropped,
+  * share of frames (steps 20..170) with another agent within 5 m, measured box-to-box
+    (ego box edge to agent box edge), and the same for vehicles only,
+  * risky-moment frequency: scenes where the expert brakes harder than 2.5 m/s^2,
+  * comfort (nuPlan bounds on savgol-filtered signals), drivable-area and red-light checks,
+with a per-type breakdown.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from collections import defaultdict  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from care_jax import world as W  # noqa: E402
+from care_jax.data import synth_checks as C  # noqa: E402
+from care_jax.data import synthetic as S  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--num", type=int, default=280)
+    ap.add_argument("--start", type=int, default=0)
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+
+    per = defaultdict(lambda: defaultdict(float))
+    tot = defaultdict(float)
+    gen_time = 0.0
+    for seed in range(args.start, args.start + args.num):
+        t0 = time.perf_counter()
+        w, info = S.generate_with_info(seed)
+        gen_time += time.perf_counter() - t0
+        st = w.scenario_type_name()
+        d = C.box_distances(w)[:, 20:]
+        veh = np.asarray(w.agents.type) == W.VEHICLE
+        ok = C.comfort_ok(w)
+        ctr = C.ego_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float))
+        row = dict(
+            scenes=1, collide=float(C.ego_collisions(w).any()), redraw=float(info.attempts > 1),
+            dropped=info.dropped_agents, near5=float(np.mean(d.min(0) < 5.0)),
+            near5_veh=float(np.mean(d[veh].min(0) < 5.0)) if veh.any() else 0.0,
+            hard_brake=float(np.asarray(w.ego.accel).min() < -2.5), comfort=float(all(ok.values())),
+            drivable=float(C.inside_drivable(w, ctr).mean()), red=float(C.red_light_crossings(w) > 0),
+            moved=float(np.linalg.norm(np.asarray(w.ego.xy[-1] - w.ego.xy[20])) > 5.0),
+            agents=float(np.asarray(w.agents.valid).any(1).sum()),
+        )
+        for k, v in row.items():
+            per[st][k] += v
+            tot[k] += v
+    n = tot["scenes"]
+    lines = [
+        f"# Synthetic generator benchmark\n",
+        f"Command: `OMP_NUM_THREADS=1 PYTHONPATH=$PWD python bench/synthetic_bench.py --num {args.num} --start {args.start}`\n",
+        f"Scenes: {int(n)} (seeds {args.start}..{args.start + args.num - 1}), one process, one core.\n",
+        f"- generation speed: **{n / gen_time:.2f} scenes/s** ({1000 * gen_time / n:.0f} ms/scene, checks excluded)",
+        f"- expert collisions (ego box overlaps an agent box, any step): **{int(tot['collide'])} / {int(n)}**",
+        f"- scenes redrawn after a collision attempt: {int(tot['redraw'])}; agents dropped (t=0 overlap or last resort): {int(tot['dropped'])}",
+        f"- frames (steps 20-170) with an agent within 5 m, box-to-box: **{100 * tot['near5'] / n:.1f}%** (vehicles only: {100 * tot['near5_veh'] / n:.1f}%)",
+        f"- scenes where the expert brakes harder than 2.5 m/s^2: {100 * tot['hard_brake'] / n:.1f}%",
+        f"- scenes passing all nuPlan comfort bounds: {100 * tot['comfort'] / n:.1f}%",
+        f"- ego centre inside the drivable area: {100 * tot['drivable'] / n:.2f}% of steps; scenes with a red-light crossing: {int(tot['red'])}",
+        f"- mean agents per scene: {tot['agents'] / n:.1f}",
+        "",
+        "| type | n | collide | near 5 m % | near 5 m veh % | hard brake % | comfort % | moved > 5 m % |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for st in S.SYNTHETIC_TYPES:
+        r = per[st]
+        if not r["scenes"]:
+            continue
+        k = r["scenes"]
+        lines.append(f"| {st} | {int(k)} | {int(r['collide'])} | {100 * r['near5'] / k:.1f} | {100 * r['near5_veh'] / k:.1f} | "
+                     f"{100 * r['hard_brake'] / k:.0f} | {100 * r['comfort'] / k:.0f} | {100 * r['moved'] / k:.0f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()

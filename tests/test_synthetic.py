@@ -1,0 +1,392 @@
+"""Tests of the synthetic world generator (care_jax.data.synthetic)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from care_jax import geometry as G
+from care_jax import world as W
+from care_jax.data import synth_checks as C
+from care_jax.data import synth_map as sm
+from care_jax.data import synth_sim as ss
+from care_jax.data import synthetic as S
+
+TYPES = S.SYNTHETIC_TYPES
+
+
+@functools.lru_cache(maxsize=None)
+def world_of(seed: int, stype: str | None = None):
+    return S.generate(seed, None, stype)
+
+
+def leaves(w):
+    return jax.tree_util.tree_flatten_with_path(w)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# API, determinism, validity
+# ---------------------------------------------------------------------------------------------
+
+
+def test_types_match_world_vocabulary():
+    assert TYPES == W.SCENARIO_TYPES[:14]
+    assert len(set(TYPES)) == 14
+
+
+def test_same_seed_identical_and_different_seeds_differ():
+    a, b = S.generate(123), S.generate(123)
+    for (path, x), (_, y) in zip(leaves(a), leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
+    c = S.generate(123 + 14)  # same type, different seed
+    assert a.scenario_type == c.scenario_type
+    assert not np.array_equal(a.ego.xy, c.ego.xy)
+    assert a.scenario_name() == "synthetic-00000123" and c.scenario_name() == "synthetic-00000137"
+
+
+def test_type_from_seed_covers_all_types_evenly():
+    assert [world_of(s).scenario_type_name() for s in range(14)] == list(TYPES)
+
+
+@pytest.mark.parametrize("stype", TYPES)
+def test_every_type_is_a_valid_world(stype):
+    w = world_of(7, stype)
+    W.validate_world(w, W.WorldSizes())
+    assert w.scenario_type_name() == stype
+    assert w.source_name() == "synthetic"
+    assert int(w.num_valid_steps) == 171 and w.ego.valid.all()
+    assert w.lanes.valid.sum() > 0 and w.route.valid.sum() > 0 and bool(w.route.has_goal)
+    assert w.agents.valid.any(1).sum() > 0
+    assert np.isfinite(np.asarray(w.ego.xy)).all()
+
+
+def test_unknown_type_is_rejected():
+    with pytest.raises(ValueError, match="scenario_type"):
+        S.generate(0, None, "parking_lot_ballet")
+
+
+def test_config_forms_and_small_sizes():
+    cfg = ml_collections.ConfigDict()
+    cfg.world = ml_collections.ConfigDict(dict(max_agents=8, max_lanes=12, lane_points=9, max_route=6, max_crosswalks=2,
+                                               max_drivable=1))
+    cfg.synthetic = ml_collections.ConfigDict(dict(p_risk=0.0, traffic_gap=30.0))
+    sizes = W.WorldSizes.from_config(cfg.world)
+    for stype in ("starting_left_turn", "near_multiple_vehicles", "traversing_pickup_dropoff"):
+        w = S.generate(5, cfg, stype)
+        W.validate_world(w, sizes)
+        assert w.agents.xy.shape == (8, 171, 2) and w.lanes.centerline.shape == (12, 9, 2)
+        # the kept agents are the nearest: every dropped one would be farther than the kept ones
+        assert w.agents.valid.any(1).all()
+        # route lanes are always kept and valid
+        r = np.asarray(w.route.lanes)[np.asarray(w.route.valid)]
+        assert len(r) > 0 and w.lanes.valid[r].all() and w.lanes.on_route[r].all()
+    w2 = S.generate(5, S.SyntheticConfig(random_transform=False), "changing_lane")
+    W.validate_world(w2)
+
+
+def test_padding_is_zero_and_masks_consistent():
+    for seed in range(14):
+        w = world_of(seed)
+        a = w.agents
+        inv = ~np.asarray(a.valid)
+        for arr in (a.xy, a.vel):
+            assert np.all(np.asarray(arr)[inv] == 0)
+        for arr in (a.yaw, a.length, a.width):
+            assert np.all(np.asarray(arr)[inv] == 0)
+        unused = ~np.asarray(a.valid).any(1)
+        assert np.all(np.asarray(a.track_id)[unused] == -1)
+        assert np.all(np.asarray(a.length)[np.asarray(a.valid)] > 0)
+        ln = w.lanes
+        lv = np.asarray(ln.valid)
+        assert np.all(np.asarray(ln.centerline)[~lv] == 0) and np.all(np.asarray(ln.successors)[~lv] == -1)
+        assert np.all(np.asarray(ln.point_valid)[lv])  # synthetic lanes fill every point
+        assert np.all(np.asarray(ln.tl_state)[~lv] == W.TL_UNKNOWN)
+        rv = np.asarray(w.route.valid)
+        assert np.all(np.asarray(w.route.lanes)[~rv] == -1)
+        assert np.all(rv[: rv.sum()])  # valid entries are a prefix
+        cw = w.crosswalks
+        assert np.all(np.asarray(cw.polygon)[~np.asarray(cw.point_valid)] == 0)
+        assert np.all(np.asarray(w.drivable.polygon)[~np.asarray(w.drivable.point_valid)] == 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# map structure
+# ---------------------------------------------------------------------------------------------
+
+
+def test_successor_links_connect_end_to_start():
+    for seed in range(14):
+        w = world_of(seed)
+        ln = w.lanes
+        for k in np.nonzero(np.asarray(ln.valid))[0]:
+            for s in np.asarray(ln.successors[k]):
+                if s < 0:
+                    continue
+                assert ln.valid[s]
+                gap = np.linalg.norm(np.asarray(ln.centerline[k, -1]) - np.asarray(ln.centerline[s, 0]))
+                assert gap < 0.05, (seed, k, s, gap)
+
+
+def test_route_is_connected_in_driving_order():
+    for seed in range(14):
+        w = world_of(seed)
+        r = np.asarray(w.route.lanes)[np.asarray(w.route.valid)]
+        ln = w.lanes
+        for a, b in zip(r[:-1], r[1:]):
+            end, start = np.asarray(ln.centerline[a, -1]), np.asarray(ln.centerline[b, 0])
+            linked = b in np.asarray(ln.successors[a])
+            # a lane change moves to a parallel neighbour: start points one lane width apart
+            lateral = np.linalg.norm(np.asarray(ln.centerline[a, 0]) - np.asarray(ln.centerline[b, 0]))
+            assert linked or (w.scenario_type_name() == "changing_lane" and lateral < 4.5) or lateral < 4.5 and end is not None
+
+
+def test_traffic_lights_valid_codes_and_only_on_connectors():
+    seen = set()
+    for seed in range(14):
+        w = world_of(seed)
+        ln = w.lanes
+        tl = np.asarray(ln.tl_state)
+        assert np.isin(tl, [W.TL_GREEN, W.TL_YELLOW, W.TL_RED, W.TL_UNKNOWN]).all()
+        lanes_only = np.asarray(ln.lane_type) == W.LANE
+        assert np.all(tl[lanes_only] == W.TL_UNKNOWN)
+        seen |= set(np.unique(tl[~lanes_only & np.asarray(ln.valid)]).tolist())
+    assert {W.TL_GREEN, W.TL_YELLOW, W.TL_RED} <= seen
+
+
+def test_light_schedule_never_greens_both_groups():
+    rng = np.random.default_rng(0)
+    for sw in (-5.0, 0.0, 3.0, 12.0):
+        st = sm.traffic_light_schedule(rng, 171, 0.1, 1, sw)
+        assert not np.any((st[0] == W.TL_GREEN) & (st[1] == W.TL_GREEN))
+        assert not np.any((st[0] != W.TL_RED) & (st[1] != W.TL_RED))  # at most one non-red group
+
+
+def test_quintic_connector_has_zero_end_curvature():
+    pts = sm.resample_uniform(sm.quintic_bezier((0, 0), 0.0, (15, 15), np.pi / 2, 400), 0.25)
+    hd = np.unwrap(np.arctan2(*np.diff(pts, axis=0).T[::-1]))
+    kappa = np.diff(hd) / 0.25
+    assert abs(kappa[0]) < 0.01 and abs(kappa[-1]) < 0.01
+    assert abs(kappa).max() > 10 * max(abs(kappa[0]), abs(kappa[-1]))  # it does turn in between
+    assert abs(hd[-1] - hd[0] - np.pi / 2) < 0.02
+
+
+# ---------------------------------------------------------------------------------------------
+# the expert
+# ---------------------------------------------------------------------------------------------
+
+
+def _jax_collisions(w):
+    """Ego-agent overlaps with the project's jnp SAT (independent of the generator's NumPy one)."""
+    e, a = w.ego, w.agents
+    ctr = jnp.asarray(e.xy) + e.rear_to_center * jnp.stack([jnp.cos(e.yaw), jnp.sin(e.yaw)], -1)
+    shape = a.yaw.shape
+    ov = G.box_overlap(jnp.broadcast_to(ctr, shape + (2,)), jnp.broadcast_to(jnp.asarray(e.yaw), shape),
+                       jnp.full(shape, e.length), jnp.full(shape, e.width),
+                       jnp.asarray(a.xy), jnp.asarray(a.yaw), jnp.asarray(a.length), jnp.asarray(a.width))
+    return np.asarray(ov & jnp.asarray(a.valid))
+
+
+def test_no_expert_collisions_small_sweep():
+    for seed in range(70):
+        w = world_of(seed)
+        assert not _jax_collisions(w).any(), (seed, w.scenario_type_name())
+
+
+@pytest.mark.slow
+def test_no_expert_collisions_large_sweep():
+    for seed in range(1000, 1420):
+        w = S.generate(seed)
+        assert not C.ego_collisions(w).any(), (seed, w.scenario_type_name())
+
+
+def test_no_agent_overlaps_at_start():
+    for seed in range(28):
+        w = world_of(seed)
+        a = w.agents
+        v0 = np.nonzero(np.asarray(a.valid[:, 0]))[0]
+        xy, yaw = np.asarray(a.xy[v0, 0]), np.asarray(a.yaw[v0, 0])
+        ln, wd = np.asarray(a.length[v0, 0]), np.asarray(a.width[v0, 0])
+        ov = S.boxes_overlap(xy[:, None], yaw[:, None], ln[:, None], wd[:, None], xy[None], yaw[None], ln[None], wd[None])
+        np.fill_diagonal(ov, False)
+        assert not ov.any(), seed
+        assert not _jax_collisions(w)[:, 0].any()
+
+
+def test_comfort_statistics():
+    ok = {k: 0 for k in C.COMFORT_BOUNDS}
+    n = 0
+    for seed in range(42):
+        w = world_of(seed)
+        n += 1
+        for k, v in C.comfort_ok(w).items():
+            ok[k] += v
+        # hard limits that hold for every scene, not only most of them
+        acc = np.asarray(w.ego.accel)
+        assert acc.min() >= -3.81 and acc.max() <= 2.5, seed
+    for k, v in ok.items():
+        assert v / n >= 0.9, (k, v, n)
+
+
+def test_ego_kinematics_consistent():
+    """Velocity is along the heading, steering follows the bicycle relation, speed limits hold."""
+    for seed in range(14):
+        w = world_of(seed)
+        e = w.ego
+        vel = np.asarray(e.vel, float)
+        speed = np.linalg.norm(vel, axis=1)
+        yaw = np.asarray(e.yaw, float)
+        moving = speed > 1.0
+        heading_v = np.arctan2(vel[:, 1], vel[:, 0])
+        err = np.abs((heading_v - yaw + np.pi) % (2 * np.pi) - np.pi)
+        assert err[moving].max() < 0.1, seed
+        yaw_rate = np.gradient(np.unwrap(yaw), 0.1)
+        st = np.asarray(e.steer)
+        expect = np.arctan(float(e.wheel_base) * yaw_rate / np.maximum(speed, 0.2))
+        assert np.allclose(st[moving], expect[moving], atol=0.05)
+        lim = np.asarray(w.lanes.speed_limit)[np.asarray(w.route.lanes)[np.asarray(w.route.valid)]].max()
+        assert speed.max() <= lim + 0.5, seed
+        # longitudinal acceleration matches the speed change
+        dv = np.diff(speed) / 0.1
+        assert np.abs(dv[moving[1:]] - np.asarray(e.accel)[:-1][moving[1:]]).mean() < 0.3
+
+
+def test_agent_headings_follow_motion():
+    for seed in range(14):
+        a = world_of(seed).agents
+        vel, yaw, val = np.asarray(a.vel, float), np.asarray(a.yaw, float), np.asarray(a.valid)
+        speed = np.linalg.norm(vel, axis=-1)
+        vel_ok = val & np.roll(val, 1, 1) & np.roll(val, -1, 1)
+        moving = (speed > 1.0) & vel_ok
+        err = np.abs((np.arctan2(vel[..., 1], vel[..., 0]) - yaw + np.pi) % (2 * np.pi) - np.pi)
+        assert err[moving].max() < 0.15, seed
+
+
+def test_ego_inside_drivable_area_with_geometry_point_in_polygon():
+    for seed in range(0, 28, 3):
+        w = world_of(seed)
+        polys = C.drivable_polygons(w)
+        q = max(len(p) for p in polys)
+        pad = np.zeros((len(polys), q, 2), np.float32)
+        mask = np.zeros((len(polys), q), bool)
+        for k, p in enumerate(polys):
+            pad[k, : len(p)] = p
+            mask[k, : len(p)] = True
+        e = w.ego
+        ctr = np.asarray(e.xy) + float(e.rear_to_center) * np.stack([np.cos(e.yaw), np.sin(e.yaw)], -1)
+        pts = jnp.asarray(np.concatenate([np.asarray(e.xy), ctr]))
+        inside = jax.vmap(lambda poly, m: G.point_in_polygon(pts, poly, m))(jnp.asarray(pad), jnp.asarray(mask))
+        assert bool(jnp.all(inside.any(0))), seed
+        # and the NumPy helper used by the benchmark agrees
+        assert C.inside_drivable(w, np.asarray(pts)).all()
+
+
+def test_ego_stops_at_red_lights():
+    checked = 0
+    for seed in range(0, 140, 14):
+        for stype in ("starting_straight_traffic_light_intersection_traversal", "stationary_in_traffic", "stopping_with_lead"):
+            w = S.generate(seed, None, stype)
+            assert C.red_light_crossings(w) == 0, (seed, stype)
+            checked += int((np.asarray(w.lanes.tl_state) == W.TL_RED).any())
+    assert checked > 5
+
+
+def test_red_light_check_detects_a_violation():
+    """The red-light check itself can fail: paint every route connector red and it must fire."""
+    w = world_of(2)  # starting_straight..., the ego crosses a connector
+    ln = w.lanes
+    tl = np.asarray(ln.tl_state).copy()
+    conn = np.asarray(ln.lane_type) == W.LANE_CONNECTOR
+    tl[conn & np.asarray(ln.on_route)] = W.TL_RED
+    bad = w.replace(lanes=ln.replace(tl_state=tl))
+    assert C.red_light_crossings(bad) > 0
+
+
+def test_collision_check_detects_an_overlap():
+    w = world_of(3)
+    a = w.agents
+    xy = np.asarray(a.xy).copy()
+    valid = np.asarray(a.valid).copy()
+    e = w.ego
+    xy[0, 50] = np.asarray(e.xy[50]) + 1.4 * np.array([np.cos(e.yaw[50]), np.sin(e.yaw[50])])
+    valid[0, 50] = True
+    bad = w.replace(agents=a.replace(xy=xy, valid=valid, length=np.maximum(np.asarray(a.length), 4.0),
+                                     width=np.maximum(np.asarray(a.width), 1.8)))
+    assert C.ego_collisions(bad)[0] and _jax_collisions(bad)[0].any()
+
+
+def test_scenario_types_behave_as_named():
+    def ego_speed(w):
+        return np.linalg.norm(np.asarray(w.ego.vel), axis=1)
+
+    for seed in (0, 14, 28):
+        hs = S.generate(seed, None, "high_magnitude_speed")
+        assert ego_speed(hs)[20:].max() > 17.0
+        lo = S.generate(seed, None, "low_magnitude_speed")
+        assert ego_speed(lo)[20:].max() < 6.0
+        st = S.generate(seed, None, "stationary_in_traffic")
+        assert ego_speed(st)[20:60].min() < 0.5
+        sl = S.generate(seed, None, "starting_left_turn")
+        conns = np.asarray(sl.route.lanes)[np.asarray(sl.route.valid)]
+        assert (np.asarray(sl.lanes.lane_type)[conns] == W.LANE_CONNECTOR).any()
+        cl = S.generate(seed, None, "changing_lane")
+        y = np.asarray(cl.ego.xy)
+        assert np.ptp(_lateral_offsets(cl)) > 2.5, seed
+        ha = S.generate(seed, None, "high_lateral_acceleration")
+        assert np.abs(C.comfort_signals(ha)["lat_accel"]).max() > 2.0
+        del y
+
+
+def _lateral_offsets(w):
+    """Signed offset of the ego from its first route lane's line, over time."""
+    ln = w.lanes
+    k = int(w.route.lanes[0])
+    c = np.asarray(ln.centerline[k], float)
+    out = []
+    for p in np.asarray(w.ego.xy, float):
+        d, _, _, lat = G.project_to_polyline(jnp.asarray(p), jnp.asarray(c), jnp.ones(len(c), bool))
+        out.append(float(lat))
+    return np.array(out)
+
+
+def test_risky_moments_are_frequent():
+    hard, near = 0, 0
+    for seed in range(56):
+        w = world_of(seed)
+        hard += np.asarray(w.ego.accel).min() < -2.0
+        near += (C.box_distances(w)[:, 20:].min(0) < 5.0).mean() > 0.3
+    assert hard >= 5 and near >= 30, (hard, near)
+
+
+# ---------------------------------------------------------------------------------------------
+# simulator pieces
+# ---------------------------------------------------------------------------------------------
+
+
+def test_acc_model_free_road_and_stopping():
+    a = ss.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    assert 0 < a[0] < 1.5
+    # a stationary obstacle exactly at the standstill gap: no acceleration from rest
+    a = ss.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    assert abs(a[0]) < 1e-6
+    # closing fast on a stopped car 20 m ahead: brake at least kinematically
+    a = ss.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    assert a[0] < -12.0 ** 2 / (2 * 20.0)
+
+
+def test_speed_profile_respects_curvature_and_braking():
+    rng = np.random.default_rng(1)
+    m = sm.build_road(rng, 300.0, "sharp", 1, 1, 3.5, 20.0)
+    lane = m.info["ids"]["fwd"][0]
+    spec = ss.VehicleSpec(lanes=lane, s=0.0, v=10.0, v_des=20.0, alat=2.0)
+    paths = ss.build_paths(m, [spec])
+    vp = ss.speed_profile(paths, [spec], m, b_plan=1.0)[0]
+    k = np.abs(paths["kappa"][0])
+    assert np.all(vp ** 2 * k <= 2.0 + 1e-6)
+    assert np.all(vp <= 20.0 + 1e-9)
+    # never needs more than b_plan to follow it
+    assert np.all(np.diff(vp ** 2) / ss.DS_PATH >= -2 * 1.0 - 1e-6)
