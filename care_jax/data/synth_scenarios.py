@@ -408,15 +408,20 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
         for kk, chain in enumerate(ids[direction]):
             taken = list(taken_ego) if (direction == "fwd" and kk == k) else []
             sp_v = rng.uniform(2.0, 6.0) if slow else (rng.uniform(0.5, 3.0) if low else None)
-            lo = 5.0
-            hi = total - 30.0
+            # only where traffic can meet the ego within the scenario (keeps the simulation small)
+            reach_f = max(150.0, ego.v_des * 17.0 + 60.0)
+            reach_b = max(150.0, (ego.v_des + limit) * 15.0)
+            if direction == "fwd":
+                lo, hi = max(5.0, ego_c - 90.0), min(total - 30.0, ego_c + reach_f)
+            else:
+                lo, hi = max(5.0, total - ego_c - reach_b), min(total - 30.0, total - ego_c + 60.0)
             if direction == "fwd" and kk == k:
                 lo = (lead.s + 40.0) if lead is not None else ego_c + 40.0
             out = fill_stream(rng, m, chain, lo, hi, limit, dens * (1.0 if direction == "fwd" else 1.3), taken, speed=sp_v)
             if direction == "fwd" and kk == k and not want_lead:
                 out = [o for o in out if o.s > ego_c + 60.0]
             if direction == "fwd" and kk == k:  # followers behind the ego
-                out += fill_stream(rng, m, chain, 5.0, ego_c - 12.0, limit, dens, taken, speed=sp_v)
+                out += fill_stream(rng, m, chain, max(5.0, ego_c - 90.0), ego_c - 12.0, limit, dens, taken, speed=sp_v)
             if low or slow:
                 for o in out:
                     o.v_des = min(o.v_des, rng.uniform(2.0, 7.0))

@@ -163,7 +163,7 @@ def path_lookup(paths, s: np.ndarray, key: str):
     """Linear interpolation of a per-sample path quantity at coordinates s [N] or [N, T]."""
     arr = paths[key]
     mm = arr.shape[1]
-    x = np.clip(s / DS_PATH, 0, mm - 1.001)
+    x = np.minimum(np.maximum(s / DS_PATH, 0.0), mm - 1.001)
     i0 = np.floor(x).astype(np.int64)
     f = x - i0
     rows = np.arange(arr.shape[0]).reshape((-1,) + (1,) * (s.ndim - 1))
@@ -391,6 +391,10 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
     PQ_h = np.zeros((P, T))
     rows = np.arange(n)
     eye = np.eye(n, dtype=bool)
+    m_last = paths["lane"].shape[1] - 1
+    c_vprof = np.where(np.arange(n) == 0, 0.0, c_off)  # ego: profile at the rear axle
+    lc_any = bool(has_lc.any() or np.any(lat0 != 0))
+    zeros_i = np.zeros(n, np.int64)
     ego_jerk_up, ego_jerk_dn = ego_params.get("jerk_up", 2.0), ego_params.get("jerk_dn", 4.0)
 
     for t in range(T):
@@ -402,12 +406,15 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         front, rear = sc + L / 2, sc - L / 2
         alive = sc < paths["length"] + 5.0
         # --- occupancy: up to two lane slots per vehicle
-        idx = np.clip(np.rint(sc / DS_PATH).astype(np.int64), 0, paths["lane"].shape[1] - 1)
+        idx = np.minimum(np.maximum((sc * (1.0 / DS_PATH) + 0.5).astype(np.int64), 0), m_last)
         base = paths["lane"][rows, idx]
         ub = paths["u"][rows, idx]
         wb = lane_w[base]
-        k_lo = np.clip(np.rint((d - W / 2 - 0.3) / wb), -1, 1).astype(np.int64)
-        k_hi = np.clip(np.rint((d + W / 2 + 0.3) / wb), -1, 1).astype(np.int64)
+        if lc_any:
+            k_lo = np.minimum(np.maximum(np.rint((d - W / 2 - 0.3) / wb), -1), 1).astype(np.int64)
+            k_hi = np.minimum(np.maximum(np.rint((d + W / 2 + 0.3) / wb), -1), 1).astype(np.int64)
+        else:
+            k_lo = k_hi = zeros_i
 
         def slot_lane(k):
             ln = np.where(k == 0, base, np.where(k > 0, lane_left[base], lane_right[base]))
@@ -426,14 +433,13 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         rel = sj - sc[:, None, None]
         gap = rel - (L[:, None, None] + L[None, :, None]) / 2
         vis = ((sd == k_lo[:, None, None]) | (sd == k_hi[:, None, None])) & ~eye[..., None] & (rel > 0)
-        v0 = np.where(rows == 0, path_lookup(paths, s, "vprof"), path_lookup(paths, sc, "vprof"))
-        a_free = acc_accel(v, v0, np.full(n, 1e4), v, 0.0, a_max, b_comf, s0g, hw)
-        a_cmd = a_free.copy()
+        v0 = path_lookup(paths, s + c_vprof, "vprof")
+        # candidate obstacles (vehicle index, bumper gap, lead speed, lead accel); the free road
+        # is a lead at 10 km; one ACC evaluation over all of them at the end of the step
+        c_i, c_g, c_v, c_a = [rows], [np.full(n, 1e4)], [v], [np.zeros(n)]
         if vis.any():
             ii, jj, _ = np.nonzero(vis)
-            g = gap[vis]
-            acc = acc_accel(v[ii], v0[ii], g, v[jj], a_prev[jj], a_max[ii], b_comf[ii], s0g[ii], hw[ii])
-            np.minimum.at(a_cmd, ii, acc)
+            c_i.append(ii), c_g.append(gap[vis]), c_v.append(v[jj]), c_a.append(a_prev[jj])
         stop_gap = np.full(n, np.inf)
         held = np.zeros(n, bool)  # waiting at a red light: not about to enter any zone
         # --- traffic lights
@@ -468,9 +474,7 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
             lead_z = zones["aligned"] & j_in & (rel_z > 0) & ~i_out & alive[zj]
             if lead_z.any():
                 ii, jj = zi[lead_z], zj[lead_z]
-                g = rel_z[lead_z] - (L[ii] + L[jj]) / 2
-                acc = acc_accel(v[ii], v0[ii], g, v[jj], a_prev[jj], a_max[ii], b_comf[ii], s0g[ii], hw[ii])
-                np.minimum.at(a_cmd, ii, acc)
+                c_i.append(ii), c_g.append(rel_z[lead_z] - (L[ii] + L[jj]) / 2), c_v.append(v[jj]), c_a.append(a_prev[jj])
         # --- pedestrians
         ped_pause = np.zeros(P, bool)
         if pedz is not None:
@@ -521,15 +525,21 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         # stationary obstacles (stop lines, pedestrians, events): stop about 0.5 m before
         has_stop = np.isfinite(stop_gap)
         if has_stop.any():
-            acc = acc_accel(v, v0, np.where(has_stop, stop_gap + s0g - 0.5, 1e4), 0.0, 0.0, a_max, b_comf, s0g, hw)
-            # a scripted stop may be harder than the vehicle's comfort: follow the kinematic need
-            kin = -v ** 2 / (2 * np.maximum(stop_gap - 0.3, 0.3))
-            acc = np.where(active_ev & (stop_gap == np.maximum(ev_point - front, 0.0)), np.minimum(acc, kin), acc)
-            a_cmd = np.where(has_stop, np.minimum(a_cmd, acc), a_cmd)
+            c_i.append(rows[has_stop]), c_g.append(stop_gap[has_stop] + s0g[has_stop] - 0.5)
+            c_v.append(np.zeros(int(has_stop.sum()))), c_a.append(np.zeros(int(has_stop.sum())))
+        ci = np.concatenate(c_i)
+        acc = acc_accel(v[ci], v0[ci], np.concatenate(c_g), np.concatenate(c_v), np.concatenate(c_a),
+                        a_max[ci], b_comf[ci], s0g[ci], hw[ci])
+        a_cmd = np.full(n, np.inf)
+        np.minimum.at(a_cmd, ci, acc)
+        if active_ev.any():  # a scripted stop may be harder than comfort: follow the kinematic need
+            ev_gap = np.maximum(ev_point - front, 0.0)
+            kin = -v ** 2 / (2 * np.maximum(ev_gap - 0.3, 0.3))
+            a_cmd = np.where(active_ev & (stop_gap == ev_gap), np.minimum(a_cmd, kin), a_cmd)
         if debug is not None:
             q = ego_params.get("debug_index", 0)
             lead_dbg = [(int(j_), round(float(gap[q, j_, k_]), 1)) for j_, k_ in zip(*np.nonzero(vis[q]))][:3]
-            debug.append(dict(t=t, leads=lead_dbg, a_free=a_free[q], a_veh=a_cmd[q], stop_gap=stop_gap[q], v=v[q],
+            debug.append(dict(t=t, leads=lead_dbg, a_cmd=a_cmd[q], stop_gap=stop_gap[q], v=v[q],
                               zone_block=None if zones is None else [(int(zj[b]), float(dist_i[b])) for b in np.nonzero(blocked & (zi == q))[0]]))
         # --- lane-change triggers (gap acceptance in the target slot)
         pend = has_lc & (lc_state == 0) & (time >= lc_tmin)
@@ -561,10 +571,10 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
             lc_state = np.where(act & (x >= 1.0), 2, lc_state)
         # --- integrate
         a_cmd = np.where(moving, a_cmd, 0.0)
-        a_cmd = np.clip(a_cmd, -b_max, 2.5)
+        a_cmd = np.minimum(np.maximum(a_cmd, -b_max), 2.5)
         if moving[0]:
             dn = ego_jerk_dn if a_cmd[0] > -2.0 else 15.0
-            a_cmd[0] = np.clip(a_cmd[0], a_prev[0] - dn * DT, a_prev[0] + ego_jerk_up * DT)
+            a_cmd[0] = min(max(a_cmd[0], a_prev[0] - dn * DT), a_prev[0] + ego_jerk_up * DT)
             a_cmd[0] = max(a_cmd[0], -3.8)  # savgol-smoothed log stays inside -4.05
         v_new = v + a_cmd * DT
         stopping = v_new < 0
