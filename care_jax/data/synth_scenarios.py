@@ -385,11 +385,14 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
         lead.v_des = max(2.0, min(lead.v_des, ego.v_des * rng.uniform(0.6, 0.95)))
         if low:
             lead.v_des = rng.uniform(1.5, 4.0)
+        fast = stype in ("high_magnitude_speed", "high_lateral_acceleration")
+        if fast:  # keep the ego near its desired speed: a lead that is about as fast
+            lead.v_des = min(limit * 1.02, ego.v_des * rng.uniform(0.92, 1.02))
         if stype == "stopping_with_lead":
             lead.stop_t, lead.stop_b, lead.stop_hold = rng.uniform(2.5, 6.0), rng.uniform(1.5, 3.5), 60.0
         elif stype == "stationary_in_traffic":
             lead.stop_t, lead.stop_b, lead.stop_hold = 0.0, 3.0, rng.uniform(5.0, 12.0)
-        elif rng.random() < opts.p_risk:  # lead braking hard
+        elif not fast and rng.random() < opts.p_risk:  # lead braking hard
             lead.stop_t, lead.stop_b, lead.stop_hold = rng.uniform(2.5, 9.0), rng.uniform(3.0, 4.5), rng.uniform(0.5, 4.0)
         vehicles.append(lead)
         taken_ego.append((s_l, dims[0] / 2))

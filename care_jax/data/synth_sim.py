@@ -462,7 +462,10 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
             j_out = rear[zj] > zones["sj1"] + 0.5
             i_out = rear[zi] > zones["si1"] + 0.5
             j_right = (com_j & ~com_i) | (~com_i & ~com_j & zones["prio"])
-            t_arr = np.where(held[zj], np.inf, np.maximum(zones["sj0"] - front[zj], 0.0) / np.maximum(v[zj], 0.3))
+            # j is not arriving if it waits at a red light or is braking to a stop before the zone
+            aj = a_prev[zj]
+            j_stops = (aj < -0.5) & (v[zj] ** 2 / (2 * np.maximum(-aj, 0.5)) < dist_j - 1.0)
+            t_arr = np.where(held[zj] | j_stops, np.inf, np.maximum(zones["sj0"] - front[zj], 0.0) / np.maximum(v[zj], 0.3))
             near = dist_i < v[zi] ** 2 / (2 * 1.5) + 15.0  # decide only when within reach
             t_clr = clear_time(zones["si1"] + L[zi] / 2 - sc[zi], v[zi]) + np.where(zi == 0, 2.0, 1.2)
             blocked = near & j_right & ~j_out & ~i_out & (t_arr < t_clr) & ~zones["diverge"] & alive[zj] & alive[zi]
