@@ -392,6 +392,19 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
     rows = np.arange(n)
     eye = np.eye(n, dtype=bool)
     m_last = paths["lane"].shape[1] - 1
+    # pairs (i, j) where a lane j can occupy (its path lanes and their neighbours) is in i's frame
+    occ_mask = np.zeros((n, nl), bool)
+    for j, sp in enumerate(specs):
+        for lid in sp.lanes:
+            occ_mask[j, lid] = True
+            if has_lc[j] or lat0[j] != 0:
+                for nb in (m.lanes[lid].left, m.lanes[lid].right):
+                    if nb >= 0:
+                        occ_mask[j, nb] = True
+    frame_mask = np.isfinite(pos[:, :nl])
+    possible = (frame_mask.astype(np.float32) @ occ_mask.T.astype(np.float32)) > 0
+    np.fill_diagonal(possible, False)
+    pi, pj = np.nonzero(possible)
     c_vprof = np.where(np.arange(n) == 0, 0.0, c_off)  # ego: profile at the rear axle
     lc_any = bool(has_lc.any() or np.any(lat0 != 0))
     zeros_i = np.zeros(n, np.int64)
@@ -426,20 +439,22 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         l2 = np.where(k_hi == k_lo, -1, l2)
         occ_l = np.stack([l1, l2], 1)  # [N, 2]
         occ_u = np.stack([u1, u2], 1)
-        # --- positions of everybody's occupied lanes in everybody's path frame: [N(i), N(j), 2]
+        # --- positions of the occupied lanes of j in the path frame of i, for the pairs that can
+        # ever share a lane (precomputed): [Np, 2]
         cols = np.where(occ_l >= 0, occ_l, nl)
-        sj = pos[:, cols] + occ_u[None] * scale[:, cols]
-        sd = side[:, cols]
-        rel = sj - sc[:, None, None]
-        gap = rel - (L[:, None, None] + L[None, :, None]) / 2
-        vis = ((sd == k_lo[:, None, None]) | (sd == k_hi[:, None, None])) & ~eye[..., None] & (rel > 0)
+        cp = cols[pj]
+        sj = pos[pi[:, None], cp] + occ_u[pj] * scale[pi[:, None], cp]
+        sd = side[pi[:, None], cp]
+        rel = sj - sc[pi][:, None]
+        vis = ((sd == k_lo[pi][:, None]) | (sd == k_hi[pi][:, None])) & (rel > 0)
         v0 = path_lookup(paths, s + c_vprof, "vprof")
         # candidate obstacles (vehicle index, bumper gap, lead speed, lead accel); the free road
         # is a lead at 10 km; one ACC evaluation over all of them at the end of the step
         c_i, c_g, c_v, c_a = [rows], [np.full(n, 1e4)], [v], [np.zeros(n)]
         if vis.any():
-            ii, jj, _ = np.nonzero(vis)
-            c_i.append(ii), c_g.append(gap[vis]), c_v.append(v[jj]), c_a.append(a_prev[jj])
+            pk, _ = np.nonzero(vis)
+            ii, jj = pi[pk], pj[pk]
+            c_i.append(ii), c_g.append(rel[vis] - (L[ii] + L[jj]) / 2), c_v.append(v[jj]), c_a.append(a_prev[jj])
         stop_gap = np.full(n, np.inf)
         held = np.zeros(n, bool)  # waiting at a red light: not about to enter any zone
         # --- traffic lights
@@ -541,8 +556,7 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
             a_cmd = np.where(active_ev & (stop_gap == ev_gap), np.minimum(a_cmd, kin), a_cmd)
         if debug is not None:
             q = ego_params.get("debug_index", 0)
-            lead_dbg = [(int(j_), round(float(gap[q, j_, k_]), 1)) for j_, k_ in zip(*np.nonzero(vis[q]))][:3]
-            debug.append(dict(t=t, leads=lead_dbg, a_cmd=a_cmd[q], stop_gap=stop_gap[q], v=v[q],
+            debug.append(dict(t=t, a_cmd=a_cmd[q], stop_gap=stop_gap[q], v=v[q],
                               zone_block=None if zones is None else [(int(zj[b]), float(dist_i[b])) for b in np.nonzero(blocked & (zi == q))[0]]))
         # --- lane-change triggers (gap acceptance in the target slot)
         pend = has_lc & (lc_state == 0) & (time >= lc_tmin)
