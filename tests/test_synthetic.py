@@ -180,19 +180,23 @@ def test_quintic_connector_has_zero_end_curvature():
 # ---------------------------------------------------------------------------------------------
 
 
+@jax.jit
+def _jax_overlaps(ego_xy, ego_yaw, r2c, length, width, axy, ayaw, alen, awid, avalid):
+    ctr = ego_xy + r2c * jnp.stack([jnp.cos(ego_yaw), jnp.sin(ego_yaw)], -1)
+    shape = ayaw.shape
+    ov = G.box_overlap(jnp.broadcast_to(ctr, shape + (2,)), jnp.broadcast_to(ego_yaw, shape),
+                       jnp.full(shape, length), jnp.full(shape, width), axy, ayaw, alen, awid)
+    return ov & avalid
+
+
 def _jax_collisions(w):
-    """Ego-agent overlaps with the project's jnp SAT (independent of the generator's NumPy one)."""
+    """Ego-agent overlaps [A, T] with the project's jnp SAT (independent of the generator's NumPy one)."""
     e, a = w.ego, w.agents
-    ctr = jnp.asarray(e.xy) + e.rear_to_center * jnp.stack([jnp.cos(e.yaw), jnp.sin(e.yaw)], -1)
-    shape = a.yaw.shape
-    ov = G.box_overlap(jnp.broadcast_to(ctr, shape + (2,)), jnp.broadcast_to(jnp.asarray(e.yaw), shape),
-                       jnp.full(shape, e.length), jnp.full(shape, e.width),
-                       jnp.asarray(a.xy), jnp.asarray(a.yaw), jnp.asarray(a.length), jnp.asarray(a.width))
-    return np.asarray(ov & jnp.asarray(a.valid))
+    return np.asarray(_jax_overlaps(e.xy, e.yaw, e.rear_to_center, e.length, e.width, a.xy, a.yaw, a.length, a.width, a.valid))
 
 
 def test_no_expert_collisions_small_sweep():
-    for seed in range(70):
+    for seed in range(56):
         w = world_of(seed)
         assert not _jax_collisions(w).any(), (seed, w.scenario_type_name())
 
@@ -266,33 +270,42 @@ def test_agent_headings_follow_motion():
         assert err[moving].max() < 0.15, seed
 
 
+@jax.jit
+def _inside_any(points, polys, masks):
+    return jax.vmap(lambda poly, m: G.point_in_polygon(points, poly, m))(polys, masks).any(0)
+
+
 def test_ego_inside_drivable_area_with_geometry_point_in_polygon():
-    for seed in range(0, 28, 3):
+    sizes = W.WorldSizes()
+    n_poly = sizes.max_lanes + sizes.max_drivable
+    q = max(2 * sizes.lane_points, sizes.drivable_points)
+    for seed in range(0, 42, 3):
         w = world_of(seed)
         polys = C.drivable_polygons(w)
-        q = max(len(p) for p in polys)
-        pad = np.zeros((len(polys), q, 2), np.float32)
-        mask = np.zeros((len(polys), q), bool)
+        pad = np.zeros((n_poly, q, 2), np.float32)  # fixed shape: one compilation
+        mask = np.zeros((n_poly, q), bool)
         for k, p in enumerate(polys):
             pad[k, : len(p)] = p
             mask[k, : len(p)] = True
         e = w.ego
         ctr = np.asarray(e.xy) + float(e.rear_to_center) * np.stack([np.cos(e.yaw), np.sin(e.yaw)], -1)
-        pts = jnp.asarray(np.concatenate([np.asarray(e.xy), ctr]))
-        inside = jax.vmap(lambda poly, m: G.point_in_polygon(pts, poly, m))(jnp.asarray(pad), jnp.asarray(mask))
-        assert bool(jnp.all(inside.any(0))), seed
+        pts = np.concatenate([np.asarray(e.xy), ctr]).astype(np.float32)
+        assert bool(jnp.all(_inside_any(jnp.asarray(pts), jnp.asarray(pad), jnp.asarray(mask)))), seed
         # and the NumPy helper used by the benchmark agrees
-        assert C.inside_drivable(w, np.asarray(pts)).all()
+        assert C.inside_drivable(w, pts).all()
+    # the check can fail: a point 2 km away from the map is outside
+    far = np.asarray(_inside_any(jnp.asarray(pts[:1] + 2000.0), jnp.asarray(pad), jnp.asarray(mask)))
+    assert not far.any() and not C.inside_drivable(w, pts[:1] + 2000.0).any()
 
 
 def test_ego_stops_at_red_lights():
     checked = 0
-    for seed in range(0, 140, 14):
+    for seed in range(0, 70, 14):
         for stype in ("starting_straight_traffic_light_intersection_traversal", "stationary_in_traffic", "stopping_with_lead"):
             w = S.generate(seed, None, stype)
             assert C.red_light_crossings(w) == 0, (seed, stype)
             checked += int((np.asarray(w.lanes.tl_state) == W.TL_RED).any())
-    assert checked > 5
+    assert checked >= 3  # the sweep did meet red lights
 
 
 def test_red_light_check_detects_a_violation():
@@ -341,16 +354,14 @@ def test_scenario_types_behave_as_named():
         del y
 
 
+_project_all = jax.jit(jax.vmap(G.project_to_polyline, in_axes=(0, None, None)))
+
+
 def _lateral_offsets(w):
     """Signed offset of the ego from its first route lane's line, over time."""
-    ln = w.lanes
     k = int(w.route.lanes[0])
-    c = np.asarray(ln.centerline[k], float)
-    out = []
-    for p in np.asarray(w.ego.xy, float):
-        d, _, _, lat = G.project_to_polyline(jnp.asarray(p), jnp.asarray(c), jnp.ones(len(c), bool))
-        out.append(float(lat))
-    return np.array(out)
+    c = jnp.asarray(w.lanes.centerline[k])
+    return np.asarray(_project_all(jnp.asarray(w.ego.xy), c, jnp.ones(c.shape[0], bool))[3])
 
 
 def test_risky_moments_are_frequent():

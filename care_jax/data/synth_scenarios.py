@@ -429,6 +429,23 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                 for o in out:
                     o.v_des = min(o.v_des, rng.uniform(2.0, 7.0))
             vehicles += out
+    # cyclists riding near the right edge of the outer lanes (cars queue behind them)
+    if stype not in ("high_magnitude_speed", "high_lateral_acceleration") and rng.random() < opts.p_bicycle:
+        for direction, kk in (("fwd", n_fwd - 1), ("bwd", n_bwd - 1)):
+            if rng.random() < 0.5:
+                continue
+            chain = ids[direction][kk]
+            occupied = [sp.s for sp in vehicles if sp.lanes[0] == chain[0]]
+            for _ in range(8):
+                s_b = rng.uniform(max(5.0, ego_c - 60.0) if direction == "fwd" else 5.0, total - 60.0)
+                if direction == "fwd" and kk == k and s_b < ego_c + 20.0:
+                    continue  # never right in front of / under the ego
+                if all(abs(s_b - o) > 15.0 for o in occupied):
+                    bike = agent_spec(rng, chain, s_b, rng.uniform(3.0, 5.5), limit, (rng.uniform(1.6, 1.9), rng.uniform(0.6, 0.8)),
+                                      agent_type=W.BICYCLE, lat0=-(width / 2 - 0.7))
+                    bike.v_des = rng.uniform(4.0, 6.5)
+                    vehicles.append(bike)
+                    break
     # a cut-in from the neighbour lane just ahead of the ego
     if n_fwd >= 2 and rng.random() < (0.8 if stype in ("near_multiple_vehicles",) else opts.p_risk * 0.6):
         nb = k - 1 if k > 0 else k + 1

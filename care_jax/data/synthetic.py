@@ -34,6 +34,7 @@ class SyntheticConfig:
 
     traffic_gap: float = 22.0  # mean extra gap between spawned vehicles, m (smaller = denser)
     p_risk: float = 0.6  # probability of each risky event a recipe can add
+    p_bicycle: float = 0.35  # probability that a road scene has cyclists
     max_attempts: int = 6  # redraws when the expert would collide
     random_transform: bool = True  # random rotation and offset of the whole scene
 
