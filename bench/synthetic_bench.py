@@ -41,10 +41,12 @@ def main():
     per = defaultdict(lambda: defaultdict(float))
     tot = defaultdict(float)
     gen_time = 0.0
+    gen_cpu = 0.0
     for seed in range(args.start, args.start + args.num):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         w, info = S.generate_with_info(seed)
         gen_time += time.perf_counter() - t0
+        gen_cpu += time.process_time() - c0
         st = w.scenario_type_name()
         d = C.box_distances(w)[:, 20:]
         veh = np.asarray(w.agents.type) == W.VEHICLE
@@ -67,7 +69,8 @@ def main():
         f"# Synthetic generator benchmark\n",
         f"Command: `OMP_NUM_THREADS=1 PYTHONPATH=$PWD python bench/synthetic_bench.py --num {args.num} --start {args.start}`\n",
         f"Scenes: {int(n)} (seeds {args.start}..{args.start + args.num - 1}), one process, one core.\n",
-        f"- generation speed: **{n / gen_time:.2f} scenes/s** ({1000 * gen_time / n:.0f} ms/scene, checks excluded)",
+        f"- generation speed: **{n / gen_cpu:.2f} scenes/s of CPU time** ({1000 * gen_cpu / n:.0f} ms CPU/scene); "
+        f"wall clock {n / gen_time:.2f} scenes/s (the wall number includes waiting for a shared CPU)",
         f"- expert collisions (ego box overlaps an agent box, any step): **{int(tot['collide'])} / {int(n)}**",
         f"- scenes redrawn after a collision attempt: {int(tot['redraw'])}; agents dropped (t=0 overlap or last resort): {int(tot['dropped'])}",
         f"- frames (steps 20-170) with an agent within 5 m, box-to-box: **{100 * tot['near5'] / n:.1f}%** (vehicles only: {100 * tot['near5_veh'] / n:.1f}%)",
