@@ -408,6 +408,10 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
     c_vprof = np.where(np.arange(n) == 0, 0.0, c_off)  # ego: profile at the rear axle
     lc_any = bool(has_lc.any() or np.any(lat0 != 0))
     zeros_i = np.zeros(n, np.int64)
+    minus_ones = np.full(n, -1, np.int64)
+    has_events = bool(np.isfinite(stop_t).any())
+    first_event = float(stop_t.min()) if has_events else np.inf
+    no_events = np.zeros(n, bool)
     ego_jerk_up, ego_jerk_dn = ego_params.get("jerk_up", 2.0), ego_params.get("jerk_dn", 4.0)
 
     for t in range(T):
@@ -434,9 +438,13 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
             ln = np.where(alive & (base >= 0), ln, -1)
             return ln, ub * lane_len[ln] / lane_len[base]
 
-        l1, u1 = slot_lane(k_lo)
-        l2, u2 = slot_lane(k_hi)
-        l2 = np.where(k_hi == k_lo, -1, l2)
+        if lc_any:
+            l1, u1 = slot_lane(k_lo)
+            l2, u2 = slot_lane(k_hi)
+            l2 = np.where(k_hi == k_lo, -1, l2)
+        else:  # nobody leaves its lane: one slot each
+            l1, u1 = np.where(alive, base, -1), ub
+            l2, u2 = minus_ones, ub
         occ_l = np.stack([l1, l2], 1)  # [N, 2]
         occ_u = np.stack([u1, u2], 1)
         # --- positions of the occupied lanes of j in the path frame of i, for the pairs that can
@@ -532,14 +540,16 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
                 go |= waiting & (pmode == "stepout") & ~unsafe2 & ego_close
                 pstate = np.where(go, 1, pstate)
         # --- scripted stop events
-        start_ev = (time >= stop_t) & ~np.isfinite(ev_point) & ~ev_done
-        ev_point = np.where(start_ev, front + v ** 2 / (2 * stop_b) + 0.3, ev_point)
-        active_ev = np.isfinite(ev_point)
-        stop_gap = np.where(active_ev, np.minimum(stop_gap, np.maximum(ev_point - front, 0.0)), stop_gap)
-        ev_still = np.where(active_ev & (v < 0.05), ev_still + DT, ev_still)
-        finish = active_ev & (ev_still >= stop_hold)
-        ev_done |= finish
-        ev_point = np.where(finish, np.inf, ev_point)
+        active_ev = no_events
+        if has_events and time >= first_event:
+            start_ev = (time >= stop_t) & ~np.isfinite(ev_point) & ~ev_done
+            ev_point = np.where(start_ev, front + v ** 2 / (2 * stop_b) + 0.3, ev_point)
+            active_ev = np.isfinite(ev_point)
+            stop_gap = np.where(active_ev, np.minimum(stop_gap, np.maximum(ev_point - front, 0.0)), stop_gap)
+            ev_still = np.where(active_ev & (v < 0.05), ev_still + DT, ev_still)
+            finish = active_ev & (ev_still >= stop_hold)
+            ev_done |= finish
+            ev_point = np.where(finish, np.inf, ev_point)
         # stationary obstacles (stop lines, pedestrians, events): stop about 0.5 m before
         has_stop = np.isfinite(stop_gap)
         if has_stop.any():
