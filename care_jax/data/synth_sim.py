@@ -409,6 +409,8 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
     lc_any = bool(has_lc.any() or np.any(lat0 != 0))
     zeros_i = np.zeros(n, np.int64)
     minus_ones = np.full(n, -1, np.int64)
+    row_base = np.arange(n) * paths["lane"].shape[1]  # flat indexing is cheaper than [rows, idx]
+    vprof_flat, lane_flat, u_flat = vprof.ravel(), paths["lane"].ravel(), paths["u"].ravel()
     has_events = bool(np.isfinite(stop_t).any())
     first_event = float(stop_t.min()) if has_events else np.inf
     no_events = np.zeros(n, bool)
@@ -424,8 +426,8 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         alive = sc < paths["length"] + 5.0
         # --- occupancy: up to two lane slots per vehicle
         idx = np.minimum(np.maximum((sc * (1.0 / DS_PATH) + 0.5).astype(np.int64), 0), m_last)
-        base = paths["lane"][rows, idx]
-        ub = paths["u"][rows, idx]
+        base = lane_flat.take(idx + row_base)
+        ub = u_flat.take(idx + row_base)
         wb = lane_w[base]
         if lc_any:
             k_lo = np.minimum(np.maximum(np.rint((d - W / 2 - 0.3) / wb), -1), 1).astype(np.int64)
@@ -455,7 +457,11 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         sd = side[pi[:, None], cp]
         rel = sj - sc[pi][:, None]
         vis = ((sd == k_lo[pi][:, None]) | (sd == k_hi[pi][:, None])) & (rel > 0)
-        v0 = path_lookup(paths, s + c_vprof, "vprof")
+        xq = np.minimum(np.maximum(s * (1.0 / DS_PATH), 0.0), m_last - 0.001)
+        iq = xq.astype(np.int64)
+        fq = xq - iq
+        iq += row_base
+        v0 = vprof_flat.take(iq) * (1 - fq) + vprof_flat.take(iq + 1) * fq
         # candidate obstacles (vehicle index, bumper gap, lead speed, lead accel); the free road
         # is a lead at 10 km; one ACC evaluation over all of them at the end of the step
         c_i, c_g, c_v, c_a = [rows], [np.full(n, 1e4)], [v], [np.zeros(n)]
