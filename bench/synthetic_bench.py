@@ -60,6 +60,8 @@ def main():
             drivable=float(C.inside_drivable(w, ctr).mean()), red=float(C.red_light_crossings(w) > 0),
             moved=float(np.linalg.norm(np.asarray(w.ego.xy[-1] - w.ego.xy[20])) > 5.0),
             agents=float(np.asarray(w.agents.valid).any(1).sum()),
+            cut_in=float(info.cut_ins > 0), pull_out=float(info.pull_outs > 0), step_out=float(info.step_outs > 0),
+            stop_event=float(info.stop_events > 0),
         )
         for k, v in row.items():
             per[st][k] += v
@@ -78,6 +80,9 @@ def main():
         f"- scenes passing all nuPlan comfort bounds: {100 * tot['comfort'] / n:.1f}%",
         f"- ego centre inside the drivable area: {100 * tot['drivable'] / n:.2f}% of steps; scenes with a red-light crossing: {int(tot['red'])}",
         f"- mean agents per scene: {tot['agents'] / n:.1f}",
+        f"- risky events (share of scenes): cut-in in front of the ego {100 * tot['cut_in'] / n:.1f}%, bay pull-out "
+        f"{100 * tot['pull_out'] / n:.1f}%, pedestrian stepping out {100 * tot['step_out'] / n:.1f}%, scripted stop / hard "
+        f"braking of a vehicle {100 * tot['stop_event'] / n:.1f}%",
         "",
         "| type | n | collide | near 5 m % | near 5 m veh % | hard brake % | comfort % | moved > 5 m % |",
         "|---|---|---|---|---|---|---|---|",

@@ -447,7 +447,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                     vehicles.append(bike)
                     break
     # a cut-in from the neighbour lane just ahead of the ego
-    if n_fwd >= 2 and rng.random() < (0.8 if stype in ("near_multiple_vehicles",) else opts.p_risk * 0.6):
+    if n_fwd >= 2 and rng.random() < (0.9 if stype in ("near_multiple_vehicles",) else opts.p_risk):
         nb = k - 1 if k > 0 else k + 1
         side = 1 if nb < k else -1  # slot seen from the cutter: moving toward the ego lane
         chain = ids["fwd"][nb]
@@ -456,8 +456,9 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
         clash = [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0] and abs(sp.s - s_c) < dims[0] / 2 + sp.length / 2 + 6]
         if not clash:
             cut = agent_spec(rng, chain, s_c, max(ego.v, 1.0) * rng.uniform(0.95, 1.15), limit, dims)
+            cut.v_des = min(limit * 1.05, max(ego.v_des, 2.0) * rng.uniform(0.95, 1.1))  # stays near the ego
             cut.lc_to, cut.lc_slot = -side * width, -side
-            cut.lc_tmin, cut.lc_dur = rng.uniform(1.0, 7.0), rng.uniform(2.5, 4.0)
+            cut.lc_tmin, cut.lc_dur = rng.uniform(0.5, 6.0), rng.uniform(2.5, 4.0)
             cut.lc_rear_gap, cut.lc_rear_time, cut.lc_front_gap = rng.uniform(3.0, 6.0), 0.5, 5.0
             cut.lc_need_ego_behind = True
             vehicles.append(cut)

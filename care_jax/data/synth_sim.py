@@ -87,6 +87,9 @@ class SimResult:
     ped_xy: np.ndarray  # [P, T, 2]
     ped_yaw: np.ndarray  # [P, T]
     ped_valid: np.ndarray  # [P, T]
+    lc_started: np.ndarray | None = None  # [N] bool: the planned lane change / pull-out happened
+    ped_started: np.ndarray | None = None  # [P] bool: the pedestrian walked at some point
+    event_started: np.ndarray | None = None  # [N] bool: the scripted stop event began
 
 
 # ---------------------------------------------------------------------------------------------
@@ -619,7 +622,11 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
         if P:
             step = np.where((pstate == 1) & ~ped_pause, pv * DT, 0.0)
             pq = np.minimum(pq + step, plen + 3.0)
-    return _trajectories(paths, S_h, V_h, A_h, D_h, DD_h, c_off, L, lane_w, pa, pb, plen, PQ_h, peds)
+    res = _trajectories(paths, S_h, V_h, A_h, D_h, DD_h, c_off, L, lane_w, pa, pb, plen, PQ_h, peds)
+    res.lc_started = has_lc & (lc_state > 0)
+    res.ped_started = pstate > 0
+    res.event_started = np.isfinite(stop_t) & (stop_t <= (T - 1) * DT)
+    return res
 
 
 def _trajectories(paths, S_h, V_h, A_h, D_h, DD_h, c_off, L, lane_w, pa, pb, plen, PQ_h, peds) -> SimResult:

@@ -47,6 +47,10 @@ class SyntheticConfig:
 class GenerationInfo:
     attempts: int
     dropped_agents: int  # removed because they overlapped at t = 0 or (last resort) collided
+    cut_ins: int = 0  # agents that cut in front of the ego
+    pull_outs: int = 0  # agents that pulled out of a bay
+    step_outs: int = 0  # pedestrians that stepped out in front of the ego
+    stop_events: int = 0  # scripted stops (hard-braking or stopping leads, jams)
 
 
 def _resolve(cfg):
@@ -81,7 +85,15 @@ def generate_with_info(seed: int, cfg=None, scenario_type: str | None = None):
     dropped = int((~keep).sum())
     tracks = {k: v[keep] for k, v in tracks.items()}
     world = _pack(seed, scenario_type, scene, res, tracks, sizes, rng, opts)
-    return W.validate_world(world, sizes), GenerationInfo(attempts=attempt, dropped_agents=dropped)
+    veh = scene.vehicles
+    info = GenerationInfo(
+        attempts=attempt, dropped_agents=dropped,
+        cut_ins=int(sum(res.lc_started[i] for i, v in enumerate(veh) if v.lc_need_ego_behind)),
+        pull_outs=int(sum(res.lc_started[i] for i, v in enumerate(veh) if v.lat0 != 0 and v.lc_to is not None)),
+        step_outs=int(sum(res.ped_started[p] for p, pd in enumerate(scene.peds) if pd.mode == "stepout")),
+        stop_events=int(res.event_started[1:].sum()),
+    )
+    return W.validate_world(world, sizes), info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -287,13 +299,16 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
 
     # crosswalks and drivable polygons
     cw = w.crosswalks
-    for k, poly in enumerate(m.crosswalks[: sizes.max_crosswalks]):
+    cw_far = [np.min(np.linalg.norm(np.asarray(p).mean(0) - ego_pts, axis=-1)) for p in m.crosswalks]
+    crosswalks = [m.crosswalks[i] for i in np.argsort(cw_far, kind="stable")]  # nearest first
+    for k, poly in enumerate(crosswalks[: sizes.max_crosswalks]):
         q = min(len(poly), sizes.crosswalk_points)
         cw.polygon[k, :q] = tf(poly[:q])
         cw.point_valid[k, :q] = True
         cw.valid[k] = True
     dv = w.drivable
-    for k, poly in enumerate(m.drivable[: sizes.max_drivable]):
+    dv_far = [np.min(np.linalg.norm(np.asarray(p)[:, None] - ego_pts[None], axis=-1)) for p in m.drivable]
+    for k, poly in enumerate([m.drivable[i] for i in np.argsort(dv_far, kind="stable")][: sizes.max_drivable]):
         if len(poly) > sizes.drivable_points:
             poly = poly[np.linspace(0, len(poly) - 1, sizes.drivable_points).astype(int)]
         q = len(poly)
