@@ -347,21 +347,33 @@ def test_scenario_types_behave_as_named():
         conns = np.asarray(sl.route.lanes)[np.asarray(sl.route.valid)]
         assert (np.asarray(sl.lanes.lane_type)[conns] == W.LANE_CONNECTOR).any()
         cl = S.generate(seed, None, "changing_lane")
-        y = np.asarray(cl.ego.xy)
-        assert np.ptp(_lateral_offsets(cl)) > 2.5, seed
+        assert 2.8 < np.ptp(_lateral_offsets(cl)) < 4.5, seed  # one lane width
+        fl = S.generate(seed, None, "following_lane_with_lead")
+        assert np.ptp(_lateral_offsets(fl)) < 0.5, seed
         ha = S.generate(seed, None, "high_lateral_acceleration")
         assert np.abs(C.comfort_signals(ha)["lat_accel"]).max() > 2.0
-        del y
-
-
-_project_all = jax.jit(jax.vmap(G.project_to_polyline, in_axes=(0, None, None)))
 
 
 def _lateral_offsets(w):
-    """Signed offset of the ego from its first route lane's line, over time."""
+    """Signed lateral offset of the ego rear axle from the lane chain it starts in (route lane 0
+    followed through first successors), at every step."""
+    ln = w.lanes
     k = int(w.route.lanes[0])
-    c = jnp.asarray(w.lanes.centerline[k])
-    return np.asarray(_project_all(jnp.asarray(w.ego.xy), c, jnp.ones(c.shape[0], bool))[3])
+    chain = [np.asarray(ln.centerline[k], float)]
+    for _ in range(20):
+        k = int(ln.successors[k, 0])
+        if k < 0:
+            break
+        chain.append(np.asarray(ln.centerline[k], float)[1:])
+    line = np.concatenate(chain)
+    a, b = line[:-1], line[1:]
+    p = np.asarray(w.ego.xy, float)[:, None]
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-9), 0, 1)
+    d = np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+    i = np.argmin(d, axis=1)
+    cross = ab[i, 0] * (p[:, 0, 1] - a[i, 1]) - ab[i, 1] * (p[:, 0, 0] - a[i, 0])
+    return np.sign(cross) * d[np.arange(len(i)), i]
 
 
 def test_risky_moments_are_frequent():
@@ -401,3 +413,27 @@ def test_speed_profile_respects_curvature_and_braking():
     assert np.all(vp <= 20.0 + 1e-9)
     # never needs more than b_plan to follow it
     assert np.all(np.diff(vp ** 2) / ss.DS_PATH >= -2 * 1.0 - 1e-6)
+
+
+def test_ego_stays_on_its_route_lanes():
+    """Rear axle and centre are inside an on-route lane polygon (parallel lanes included, which
+    covers lane changes) or a junction / bay polygon at every step; the first route lane holds the
+    rear axle at step 0."""
+    for seed in range(14):
+        w = world_of(seed)
+        ln = w.lanes
+        polys = []
+        for k in np.nonzero(np.asarray(ln.valid) & np.asarray(ln.on_route))[0]:
+            polys.append(np.concatenate([np.asarray(ln.left[k]), np.asarray(ln.right[k])[::-1]]))
+        for k in np.nonzero(np.asarray(w.drivable.valid))[0]:
+            polys.append(np.asarray(w.drivable.polygon[k])[np.asarray(w.drivable.point_valid[k])])
+        e = w.ego
+        ctr = np.asarray(e.xy) + float(e.rear_to_center) * np.stack([np.cos(e.yaw), np.sin(e.yaw)], -1)
+        for pts in (np.asarray(e.xy, float), ctr):
+            inside = np.zeros(len(pts), bool)
+            for p in polys:
+                inside |= C._in_poly(pts, p)
+            assert inside.all(), (seed, np.nonzero(~inside)[0][:5])
+        k0 = int(w.route.lanes[0])
+        first = np.concatenate([np.asarray(ln.left[k0]), np.asarray(ln.right[k0])[::-1]])
+        assert C._in_poly(np.asarray(e.xy[:1], float), first)[0], seed

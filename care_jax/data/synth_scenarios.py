@@ -356,7 +356,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
         side = 1 if k > 0 and (k == n_fwd - 1 or rng.random() < 0.5) else -1
         lc_to = side * width
         ego_kw.update(lc_to=lc_to, lc_slot=side, lc_tmin=rng.uniform(2.2, 5.0), lc_dur=rng.uniform(4.0, 6.0),
-                      lc_rear_gap=rng.uniform(8.0, 12.0), lc_front_gap=rng.uniform(10.0, 15.0), lc_rear_time=2.0)
+                      lc_rear_gap=rng.uniform(7.0, 10.0), lc_front_gap=rng.uniform(8.0, 12.0), lc_rear_time=1.5)
     ego = ego_spec(rng, ego_lanes, ego_start, ego_v, limit, opts, **ego_kw)
     vehicles.append(ego)
     ego_c = ego_start + W.PACIFICA_REAR_TO_CENTER
@@ -429,6 +429,10 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                 for o in out:
                     o.v_des = min(o.v_des, rng.uniform(2.0, 7.0))
             vehicles += out
+    if stype == "changing_lane":  # leave a gap in the target lane around the ego
+        tchain = ids["fwd"][k - 1 if lc_to > 0 else k + 1]
+        half = rng.uniform(25.0, 40.0)
+        vehicles = [sp for sp in vehicles if sp.lanes[0] != tchain[0] or abs(sp.s - ego_c) > half]
     # cyclists riding near the right edge of the outer lanes (cars queue behind them)
     if stype not in ("high_magnitude_speed", "high_lateral_acceleration") and rng.random() < opts.p_bicycle:
         for direction, kk in (("fwd", n_fwd - 1), ("bwd", n_bwd - 1)):
@@ -449,11 +453,13 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     # a cut-in from the neighbour lane just ahead of the ego
     if n_fwd >= 2 and rng.random() < (0.9 if stype in ("near_multiple_vehicles",) else opts.p_risk):
         nb = k - 1 if k > 0 else k + 1
+        if stype == "changing_lane" and lc_to is not None:  # the cutter comes from the other side
+            nb = k + 1 if lc_to > 0 else k - 1
         side = 1 if nb < k else -1  # slot seen from the cutter: moving toward the ego lane
-        chain = ids["fwd"][nb]
+        chain = ids["fwd"][nb] if 0 <= nb < n_fwd else None
         dims = car_dims(rng)
         s_c = ego_c + rng.uniform(0.0, 12.0)
-        clash = [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0] and abs(sp.s - s_c) < dims[0] / 2 + sp.length / 2 + 6]
+        clash = chain is None or [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0] and abs(sp.s - s_c) < dims[0] / 2 + sp.length / 2 + 6]
         if not clash:
             cut = agent_spec(rng, chain, s_c, max(ego.v, 1.0) * rng.uniform(0.95, 1.15), limit, dims)
             cut.v_des = min(limit * 1.05, max(ego.v_des, 2.0) * rng.uniform(0.95, 1.1))  # stays near the ego

@@ -84,6 +84,7 @@ class SimResult:
     valid: np.ndarray  # [N, T]
     slot: np.ndarray  # [N, T] lane slot of the centre relative to the base lane
     base_lane: np.ndarray  # [N, T] base lane id at the centre
+    ref_lane: np.ndarray  # [N, T] base lane id at the reference point (ego: rear axle)
     ped_xy: np.ndarray  # [P, T, 2]
     ped_yaw: np.ndarray  # [P, T]
     ped_valid: np.ndarray  # [P, T]
@@ -652,5 +653,7 @@ def _trajectories(paths, S_h, V_h, A_h, D_h, DD_h, c_off, L, lane_w, pa, pb, ple
         ped_valid = np.ones(PQ_h.shape, bool)
     else:
         ped_xy, ped_yaw, ped_valid = np.zeros((0, S_h.shape[1], 2)), np.zeros((0, S_h.shape[1])), np.zeros((0, S_h.shape[1]), bool)
-    return SimResult(xy=xy, yaw=yaw, speed=V_h, accel=A_h, valid=valid, slot=slot, base_lane=base,
+    idx_r = np.clip(np.rint(S_h / DS_PATH).astype(np.int64), 0, paths["lane"].shape[1] - 1)
+    ref_lane = paths["lane"][rows, idx_r]
+    return SimResult(xy=xy, yaw=yaw, speed=V_h, accel=A_h, valid=valid, slot=slot, base_lane=base, ref_lane=ref_lane,
                      ped_xy=ped_xy, ped_yaw=ped_yaw, ped_valid=ped_valid)

@@ -201,7 +201,10 @@ def _route_lanes(scene, res):
     ego = scene.vehicles[0]
     seq = []
     slot_last = 0
-    for base, slot in zip(res.base_lane[0], res.slot[0]):
+    # the rear axle (the ego pose) may start one lane behind the centre
+    bases = np.concatenate([res.ref_lane[0][:1], res.base_lane[0]])
+    slots = np.concatenate([res.slot[0][:1], res.slot[0]])
+    for base, slot in zip(bases, slots):
         if base < 0:
             continue
         ln = base if slot == 0 else (m.lanes[base].left if slot > 0 else m.lanes[base].right)
