@@ -47,7 +47,7 @@ def truck_dims(rng):
     return rng.uniform(9.0, 16.0), rng.uniform(2.4, 2.6)
 
 
-def ego_spec(rng, lanes, s, v, limit, opts, **kw):
+def ego_spec(rng, lanes, s, v, limit, **kw):
     hi = kw.pop("v_factor", (0.86, 0.98))
     base = dict(
         lanes=lanes, s=s, v=v, length=W.PACIFICA_LENGTH, width=W.PACIFICA_WIDTH, v_des=limit * rng.uniform(*hi),
@@ -107,7 +107,7 @@ def fill_stream(rng, m, lanes, s_lo, s_hi, limit, density, taken, speed=None, **
     return out
 
 
-def consistent_speeds(specs, chain_front=None):
+def consistent_speeds(specs):
     """Cap each vehicle's initial speed so it can keep its gap to the vehicle ahead on the same
     chain (same first lane, sorted by s)."""
     by_lane = {}
@@ -187,7 +187,7 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
         else:
             ego_front = min(ego_front, s_q - 10.0)
     ego_s = ego_front - W.PACIFICA_LENGTH / 2 - W.PACIFICA_REAR_TO_CENTER
-    ego = ego_spec(rng, ego_lanes, ego_s, ego_v, limit, opts, **ego_kw)
+    ego = ego_spec(rng, ego_lanes, ego_s, ego_v, limit, **ego_kw)
     vehicles = [ego]
     dens = opts.traffic_gap * (0.6 if stype == "near_multiple_vehicles" else 1.0)
 
@@ -285,8 +285,8 @@ def intersection_peds(rng, m, opts, stype, ego_arm, turn):
         ang = m.info["angles"][arm]
         u = np.array([math.cos(ang), math.sin(ang)])
         n = np.array([-u[1], u[0]])
-        off = (m.info["n_in"] * m.info["width"] + 2.5) * (1 if rng.random() < 0.5 else -1) if True else 0
-        off = off if off > 0 else -(m.info["n_out"] * m.info["width"] + 2.5)
+        left_side = rng.random() < 0.5  # sidewalk beside the incoming or the outgoing lanes
+        off = m.info["n_in"] * m.info["width"] + 2.5 if left_side else -(m.info["n_out"] * m.info["width"] + 2.5)
         r0 = m.info["r_stop"] + rng.uniform(5, 60)
         p0, p1 = r0 * u + off * n, (r0 + 40) * u + off * n
         if rng.random() < 0.5:
@@ -357,7 +357,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
         lc_to = side * width
         ego_kw.update(lc_to=lc_to, lc_slot=side, lc_tmin=rng.uniform(2.2, 5.0), lc_dur=rng.uniform(4.0, 6.0),
                       lc_rear_gap=rng.uniform(7.0, 10.0), lc_front_gap=rng.uniform(8.0, 12.0), lc_rear_time=1.5)
-    ego = ego_spec(rng, ego_lanes, ego_start, ego_v, limit, opts, **ego_kw)
+    ego = ego_spec(rng, ego_lanes, ego_start, ego_v, limit, **ego_kw)
     vehicles.append(ego)
     ego_c = ego_start + W.PACIFICA_REAR_TO_CENTER
     dens = opts.traffic_gap * (0.45 if stype == "near_multiple_vehicles" else 1.0)
