@@ -56,6 +56,9 @@ def main():
             scenes=1, collide=float(C.ego_collisions(w).any()), redraw=float(info.attempts > 1),
             dropped=info.dropped_agents, near5=float(np.mean(d.min(0) < 5.0)),
             near5_veh=float(np.mean(d[veh].min(0) < 5.0)) if veh.any() else 0.0,
+            near5_ctr=float(np.mean(np.where(np.asarray(w.agents.valid), np.linalg.norm(
+                np.asarray(w.agents.xy, float) - ctr[None], axis=-1), np.inf)[:, 20:].min(0) < 5.0)),
+            near2_box=float(np.mean(d.min(0) < 2.0)),
             hard_brake=float(np.asarray(w.ego.accel).min() < -2.5), comfort=float(all(ok.values())),
             drivable=float(C.inside_drivable(w, ctr).mean()), red=float(C.red_light_crossings(w) > 0),
             moved=float(np.linalg.norm(np.asarray(w.ego.xy[-1] - w.ego.xy[20])) > 5.0),
@@ -75,7 +78,9 @@ def main():
         f"wall clock {n / gen_time:.2f} scenes/s (the wall number includes waiting for a shared CPU)",
         f"- expert collisions (ego box overlaps an agent box, any step): **{int(tot['collide'])} / {int(n)}**",
         f"- scenes redrawn after a collision attempt: {int(tot['redraw'])}; agents dropped (t=0 overlap or last resort): {int(tot['dropped'])}",
-        f"- frames (steps 20-170) with an agent within 5 m, box-to-box: **{100 * tot['near5'] / n:.1f}%** (vehicles only: {100 * tot['near5_veh'] / n:.1f}%)",
+        f"- frames (steps 20-170) with an agent within 5 m, box-to-box: **{100 * tot['near5'] / n:.1f}%** (vehicles only: "
+        f"{100 * tot['near5_veh'] / n:.1f}%; box-to-box within 2 m: {100 * tot['near2_box'] / n:.1f}%; ego-centre to agent-centre "
+        f"within 5 m: {100 * tot['near5_ctr'] / n:.1f}%). Box-to-box includes traffic in the adjacent and oncoming lanes",
         f"- scenes where the expert brakes harder than 2.5 m/s^2: {100 * tot['hard_brake'] / n:.1f}%",
         f"- scenes passing all nuPlan comfort bounds: {100 * tot['comfort'] / n:.1f}%",
         f"- ego centre inside the drivable area: {100 * tot['drivable'] / n:.2f}% of steps; scenes with a red-light crossing: {int(tot['red'])}",
