@@ -212,12 +212,14 @@ def build_road(rng: np.random.Generator, length: float, curve: str, n_fwd: int, 
 
 
 def build_intersection(rng: np.random.Generator, n_arms: int, n_in: int, n_out: int, width: float,
-                       arm_len: float, limit: float, seg_len: float = 60.0) -> RoadMap:
+                       arm_len: float, limit: float, seg_len: float = 60.0, long_arm: int = -1,
+                       long_len: float = 0.0) -> RoadMap:
     """Signalised 3/4-way intersection centred at the origin.
 
     Arm a points along angle_a (0, 90, 180, [270] deg, jittered); its incoming lanes drive toward
     the centre. From incoming arm a, straight goes to arm a+2, left to a+3 and right to a+1
     (mod 4; right-hand traffic). Light groups: arms {0, 2} -> group 0, arms {1, 3} -> group 1.
+    Arm `long_arm` (the ego's exit) is `long_len` long so the ego never drives off the map.
     """
     arms = list(range(4)) if n_arms == 4 else [0, 1, 2]
     angles = {a: math.radians(90 * a + rng.uniform(-8, 8)) for a in arms}
@@ -230,7 +232,7 @@ def build_intersection(rng: np.random.Generator, n_arms: int, n_in: int, n_out: 
     for a in arms:
         u = np.array([math.cos(angles[a]), math.sin(angles[a])])
         n = np.array([-u[1], u[0]])
-        steps = np.arange(0.0, arm_len + 1e-6, DS)
+        steps = np.arange(0.0, (long_len if a == long_arm else arm_len) + 1e-6, DS)
         ref = (r_stop + steps)[:, None] * u
         arm_ids[a] = add_two_way_road(m, ref, n_out, n_in, width, limit, seg_len, road=1 + a)
         lo, hi = -(n_out * width + 0.5), n_in * width + 0.5

@@ -135,11 +135,13 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
     width = rng.uniform(3.3, 3.8)
     limit = rng.uniform(11.0, 15.5)
     arm_len = 130.0 if n_in < 3 else 110.0
-    m = sm.build_intersection(rng, n_arms, n_in, n_out, width, arm_len, limit)
-    arms = m.info["arms"]
+    arms = list(range(4)) if n_arms == 4 else [0, 1, 2]
     target = {"S": 2, "L": 3, "R": 1}[turn]
     cands = [a for a in arms if (a + target) % 4 in arms]
     ego_arm = int(rng.choice(cands))
+    # the exit arm is long enough for 15 s at the speed limit
+    m = sm.build_intersection(rng, n_arms, n_in, n_out, width, arm_len, limit, long_arm=(ego_arm + target) % 4,
+                              long_len=max(arm_len, 15.0 * limit + 40.0))
     k = 0 if turn == "L" else (n_in - 1 if turn == "R" else int(rng.integers(min(n_in, n_out))))
     in_chain = m.info["arm_ids"][ego_arm]["bwd"][k]
     conn = [c for c in m.lanes[in_chain[-1]].succ if m.lanes[c].turn == turn][0]
