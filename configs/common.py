@@ -32,4 +32,93 @@ def get_config() -> ml_collections.ConfigDict:
     c.risk = ml_collections.ConfigDict(dict(
         r_ego=1.5, r_obs=1.0, beta_clr=4.0, margin_clr=1.0, alpha=0.9, lambda_cvar=1.0, norm_clip=3.0,
     ))
+    # Planner (care_jax.model.build_model). PlanTF's released sizes.
+    c.model = ml_collections.ConfigDict(dict(
+        dim=128, encoder_depth=4, num_heads=8, mlp_ratio=4.0, drop_path=0.2, num_modes=6,
+        ego_encoder="mdca",  # mlp (Base, Base+Risk) | sde (PlanTF) | mdca (CAR, CARE)
+        ego_heads=4, state_dropout=0.75,  # SDE only: p of masking each of v, a, steer in training
+        nat_depths=(2, 2, 2), nat_heads=(2, 4, 8), nat_kernels=(3, 3, 5), nat_mlp_ratio=3.0,
+        # Map compaction: encode only valid polylines, gathered into a static buffer of
+        # map_capacity polylines per sample (averaged over a group of samples). 0 = off.
+        map_capacity=0, map_groups=1,
+    ))
+    # Loss (care_jax.training.losses / alm).
+    c.loss = ml_collections.ConfigDict(dict(
+        risk=True,  # risk-aware mode choice + soft-target KL (Base+Risk, CARE)
+        mode_score="nll",  # risk-aware imitation score: nll (paper eq. 13) | l2 (PlanTF summed L2)
+        lambda_kl=0.5,  # weight of KL(q || p), eq. 18
+        reg_weight=1.0, cls_weight=1.0, agent_weight=1.0,
+        alm=True,  # MDCA attention constraint (CAR, CARE)
+        alm_margin=0.12, alm_rho=3.0,
+    ))
+    # Optimiser and loop (care_jax.training).
+    c.train = ml_collections.ConfigDict(dict(
+        batch_size=32, epochs=20, num_steps=0,  # num_steps > 0 overrides epochs
+        lr=1e-3, min_lr=1e-6, weight_decay=1e-4, b1=0.9, b2=0.999,
+        schedule="cosine",  # cosine (warm-up + cosine) | constant
+        warmup_epochs=3, warmup_steps=0,  # warmup_steps > 0 overrides warmup_epochs
+        lr_per_epoch=False,  # PlanTF steps its schedule once per epoch
+        grad_clip=5.0,  # global-norm clip; 0 = off
+        augment=True,  # state perturbation (care_jax.data.augment.perturb), training only
+        nonfinite="skip",  # skip | stop: what to do on a non-finite loss or gradient
+        log_every=50, eval_every=0,  # eval_every 0 = once per epoch
+        ckpt_every=0, keep=3,  # ckpt_every 0 = at every eval
+        eval_batches=0,  # 0 = the whole validation split
+    ))
+    # Data (care_jax.data).
+    c.data = ml_collections.ConfigDict(dict(
+        source="default",  # default (care_jax.data.default_dataset) | random (test batches, no learning)
+        num_train=0, num_val=0,  # 0 = the dataset's own sizes
+        shuffle_seed=0,
+    ))
+    return c
+
+
+VARIANTS = {
+    # variant: (ego encoder, risk module, ALM constraint)
+    "base": ("mlp", False, False),
+    "base_risk": ("mlp", True, False),
+    "plantf": ("sde", False, False),
+    "car": ("mdca", False, True),
+    "care": ("mdca", True, True),
+}
+
+
+def variant_config(variant: str, arg: str | None = None) -> ml_collections.ConfigDict:
+    """The config of one paper variant; `arg` = None/'' (full run) or 'smoke' (tiny, < 3 min on 2 CPU cores)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
+    c = get_config()
+    c.variant = variant
+    enc, risk, alm = VARIANTS[variant]
+    c.model.ego_encoder = enc
+    c.loss.risk = risk
+    c.loss.alm = alm
+    if arg in (None, ""):
+        return c
+    if arg == "smoke":
+        return apply_smoke(c)
+    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '' or 'smoke'")
+
+
+def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Small model, small inputs, few steps: a whole run (dataset build included) that learns in
+    well under 3 minutes on 2 CPU cores and leaves a checkpoint eval can score."""
+    c.features.num_agents = 8
+    c.features.max_polylines = 48
+    c.model.dim = 32
+    c.model.encoder_depth = 2
+    c.model.num_heads = 4
+    c.model.ego_heads = 4
+    c.model.nat_depths = (1, 1, 1)
+    c.model.nat_heads = (1, 2, 4)
+    c.model.drop_path = 0.1
+    c.train.batch_size = 16
+    c.train.num_steps = 400
+    c.train.warmup_steps = 20
+    c.train.log_every = 20
+    c.train.eval_every = 100
+    c.train.eval_batches = 4
+    c.data.num_train = 512
+    c.data.num_val = 64
     return c

@@ -1,0 +1,127 @@
+"""The PlanTF planner (and its Base / Base+Risk / CAR / CARE variants: they differ only in the
+ego encoder here; risk and ALM live in the loss).
+
+    model = build_model(config)
+    variables = model.init({'params': key}, inputs, train=False)
+    out = model.apply(variables, inputs, train=True, rngs={'dropout': key})
+
+`inputs` is a batched `care_jax.world.ModelInputs` ([B] leading axis on every field).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from care_jax.model.encoders import AgentHistoryEncoder, EgoMLP, EgoStateAttention, MapEncoder
+from care_jax.model.layers import Dense, TransformerEncoderLayer, small_normal
+from care_jax.world import AGENT_TYPES, ModelInputs
+
+EGO_ENCODERS = ("mlp", "sde", "mdca")
+
+
+@struct.dataclass
+class PlannerOutput:
+    trajectory: jax.Array  # [B, M, F, 4] (x, y, cos, sin), ego frame
+    logits: jax.Array  # [B, M]
+    agent_pred: jax.Array  # [B, N, F, 2] relative to each agent's present centre, ego frame
+    ego_attention: jax.Array  # [B, 6] (zeros for the MLP ego encoder)
+    map_overflow: jax.Array = None  # [] int32: valid polylines dropped by map compaction (0 = none)
+
+
+class PlanTF(nn.Module):
+    dim: int = 128
+    encoder_depth: int = 4
+    num_heads: int = 8
+    mlp_ratio: float = 4.0
+    drop_path: float = 0.2
+    num_modes: int = 6
+    future_steps: int = 80
+    ego_encoder: str = "mdca"
+    ego_heads: int = 4
+    state_dropout: float = 0.75
+    nat_depths: Sequence[int] = (2, 2, 2)
+    nat_heads: Sequence[int] = (2, 4, 8)
+    nat_kernels: Sequence[int] = (3, 3, 5)
+    nat_mlp_ratio: float = 3.0
+    map_capacity: int = 0  # polylines per sample in the compacted map buffer; 0 = no compaction
+    map_groups: int = 1  # compaction groups (= data-parallel shards, so no cross-device gather)
+
+    @nn.compact
+    def __call__(self, inputs: ModelInputs, train: bool = False) -> PlannerOutput:
+        d = self.dim
+        b, n = inputs.agent_type.shape
+        # --- agents -----------------------------------------------------------------------
+        agent_valid = inputs.agent_valid[:, :, -1] & jnp.any(inputs.agent_valid, axis=-1)
+        x_agent = AgentHistoryEncoder(d, self.nat_depths, self.nat_heads, self.nat_kernels, self.nat_mlp_ratio,
+                                      self.drop_path, name="agent_encoder")(inputs.agent_hist, train)
+        x_agent = jnp.where(agent_valid[..., None], x_agent, 0.0)
+        # --- ego ----------------------------------------------------------------------------
+        if self.ego_encoder == "mlp":
+            x_ego, attn = EgoMLP(d, name="ego_encoder")(inputs.ego_state, train)
+        elif self.ego_encoder in ("sde", "mdca"):
+            p = self.state_dropout if self.ego_encoder == "sde" else 0.0
+            x_ego, attn = EgoStateAttention(d, self.ego_heads, p, name="ego_encoder")(inputs.ego_state, train)
+        else:
+            raise ValueError(f"model.ego_encoder must be one of {EGO_ENCODERS}, got {self.ego_encoder!r}")
+        type_emb = nn.Embed(len(AGENT_TYPES) + 1, d, embedding_init=small_normal, name="agent_type_emb")
+        x_ego = x_ego + type_emb(jnp.full((b,), len(AGENT_TYPES), jnp.int32))
+        x_agent = x_agent + type_emb(jnp.clip(inputs.agent_type, 0, len(AGENT_TYPES) - 1))
+        # --- map ----------------------------------------------------------------------------
+        x_map, map_valid, overflow = MapEncoder(d, self.map_capacity, self.map_groups, name="map_encoder")(inputs)
+        # --- positions ----------------------------------------------------------------------
+        ego_pose = inputs.ego_state[:, :3]
+        a_pose = jnp.concatenate([inputs.agent_xy[:, :, -1], inputs.agent_yaw[:, :, -1:]], axis=-1)
+        pose = jnp.concatenate([ego_pose[:, None], a_pose, inputs.map_pose], axis=1)
+        pos_in = jnp.concatenate([pose[..., :2], jnp.cos(pose[..., 2:]), jnp.sin(pose[..., 2:])], axis=-1)
+        pos = Dense(d, name="pos_fc2")(nn.relu(Dense(d, name="pos_fc1")(pos_in)))
+        x = jnp.concatenate([x_ego[:, None], x_agent, x_map], axis=1) + pos
+        mask = jnp.concatenate([jnp.ones((b, 1), bool), agent_valid, map_valid], axis=1)
+        x = jnp.where(mask[..., None], x, 0.0)
+        # --- scene encoder ------------------------------------------------------------------
+        dpr = np.linspace(0.0, self.drop_path, self.encoder_depth).tolist()
+        for i in range(self.encoder_depth):
+            x = TransformerEncoderLayer(d, self.num_heads, self.mlp_ratio, float(dpr[i]), name=f"encoder{i}")(x, mask, train)
+        x = nn.LayerNorm(name="encoder_norm")(x)
+        # --- heads --------------------------------------------------------------------------
+        ego = x[:, 0]
+        modes = Dense(self.num_modes * d, name="mode_proj")(ego).reshape(b, self.num_modes, d)
+        t = self.future_steps
+        reg = Dense(256, name="reg_fc1")(modes)
+        reg = Dense(t * 4, name="reg_fc2")(nn.relu(nn.LayerNorm(name="reg_norm")(reg)))
+        score = Dense(256, name="score_fc1")(modes)
+        score = Dense(1, name="score_fc2")(nn.relu(nn.LayerNorm(name="score_norm")(score)))
+        ag = Dense(256, use_bias=False, name="agent_fc1")(x[:, 1 : 1 + n])
+        ag = Dense(t * 2, name="agent_fc2")(nn.relu(nn.LayerNorm(name="agent_norm")(ag)))
+        return PlannerOutput(
+            trajectory=reg.reshape(b, self.num_modes, t, 4),
+            logits=score[..., 0],
+            agent_pred=ag.reshape(b, n, t, 2),
+            ego_attention=attn,
+            map_overflow=jnp.asarray(overflow, jnp.int32),
+        )
+
+
+def build_model(config: Any, map_groups: int | None = None) -> PlanTF:
+    """PlanTF from a full config (reads `config.model` and `config.features.future_steps`)."""
+    m = config.model
+    return PlanTF(
+        dim=m.dim, encoder_depth=m.encoder_depth, num_heads=m.num_heads, mlp_ratio=m.mlp_ratio,
+        drop_path=m.drop_path, num_modes=m.num_modes, future_steps=config.features.future_steps,
+        ego_encoder=m.ego_encoder, ego_heads=m.ego_heads, state_dropout=m.state_dropout,
+        nat_depths=tuple(m.nat_depths), nat_heads=tuple(m.nat_heads), nat_kernels=tuple(m.nat_kernels),
+        nat_mlp_ratio=m.nat_mlp_ratio, map_capacity=m.map_capacity,
+        map_groups=m.map_groups if map_groups is None else map_groups,
+    )
+
+
+def best_plan(output: PlannerOutput) -> jax.Array:
+    """[B, F, 3] (x, y, yaw) of the highest-logit mode; yaw = atan2(sin, cos)."""
+    best = jnp.argmax(output.logits, axis=-1)
+    traj = jnp.take_along_axis(output.trajectory, best[:, None, None, None], axis=1)[:, 0]
+    return jnp.concatenate([traj[..., :2], jnp.arctan2(traj[..., 3], traj[..., 2])[..., None]], axis=-1)
