@@ -54,9 +54,7 @@ def risk_config(cfg: Any):
     """care_jax.risk.RiskConfig from a ConfigDict / dict (a RiskConfig passes through)."""
     from care_jax import risk as risk_lib
 
-    if isinstance(cfg, risk_lib.RiskConfig):
-        return cfg
-    return risk_lib.RiskConfig(**dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg))
+    return risk_lib.RiskConfig.from_config(cfg)
 
 
 def compute_loss(output, inputs: ModelInputs, loss_cfg: Any, risk_cfg: Any = None,

@@ -1,0 +1,83 @@
+"""TrainState, optimiser (AdamW with a weight-decay mask, warm-up + cosine, global-norm clip)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array  # [] int32, optimizer steps taken (skipped non-finite steps do not count)
+    params: Any
+    opt_state: Any
+    alm_lambda: jax.Array  # [] float32, ALM multiplier (eq. 5), starts at 0
+    rng: jax.Array  # PRNG key data (uint32 [2]); per-step keys are fold_in(rng, step)
+    skipped: jax.Array  # [] int32, number of skipped non-finite steps
+
+
+def decay_mask(params) -> Any:
+    """True on weight matrices only (Dense/Conv 'kernel' and the SDE per-channel kernel); False on
+    biases, norms, embeddings, the SDE query / positional embedding and the NAT rpb."""
+    flat = flax.traverse_util.flatten_dict(params)
+    return flax.traverse_util.unflatten_dict(
+        {k: k[-1] in ("kernel", "channel_kernel") for k in flat})
+
+
+def steps_per_epoch(num_train: int, batch_size: int) -> int:
+    return max(1, num_train // batch_size)
+
+
+def total_steps(train_cfg, num_train: int) -> int:
+    if train_cfg.num_steps > 0:
+        return int(train_cfg.num_steps)
+    return int(train_cfg.epochs) * steps_per_epoch(num_train, train_cfg.batch_size)
+
+
+def lr_schedule(train_cfg, num_train: int):
+    """Linear warm-up then cosine to min_lr (PlanTF). With lr_per_epoch the schedule is stepped
+    once per epoch (PlanTF's reference) instead of every step."""
+    spe = steps_per_epoch(num_train, train_cfg.batch_size)
+    total = total_steps(train_cfg, num_train)
+    lr, lo = float(train_cfg.lr), float(train_cfg.min_lr)
+    if train_cfg.schedule == "constant":
+        return lambda step: jnp.asarray(lr, jnp.float32)
+    if train_cfg.schedule != "cosine":
+        raise ValueError(f"train.schedule must be 'cosine' or 'constant', got {train_cfg.schedule!r}")
+    warm = int(train_cfg.warmup_steps) if train_cfg.warmup_steps > 0 else int(train_cfg.warmup_epochs) * spe
+    unit = spe if train_cfg.lr_per_epoch else 1
+    warm_u = max(warm // unit, 0)
+    total_u = max(total // unit, 1)
+
+    def fn(step):
+        s = jnp.floor_divide(jnp.asarray(step), unit).astype(jnp.float32)
+        w = lr * (s + 1.0) / max(warm_u, 1)
+        frac = jnp.clip((s - warm_u) / max(total_u - warm_u, 1), 0.0, 1.0)
+        c = lo + 0.5 * (lr - lo) * (1.0 + jnp.cos(math.pi * frac))
+        return jnp.where(s < warm_u, w, c)
+
+    return fn
+
+
+def make_optimizer(train_cfg, num_train: int, params) -> tuple[optax.GradientTransformation, Any]:
+    sched = lr_schedule(train_cfg, num_train)
+    parts = []
+    if train_cfg.grad_clip and train_cfg.grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(float(train_cfg.grad_clip)))
+    parts.append(optax.adamw(sched, b1=train_cfg.b1, b2=train_cfg.b2, weight_decay=float(train_cfg.weight_decay),
+                             mask=decay_mask(params)))
+    return optax.chain(*parts), sched
+
+
+def create_train_state(params, tx, seed: int) -> TrainState:
+    return TrainState(
+        step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
+        alm_lambda=jnp.zeros((), jnp.float32), rng=jax.random.key_data(jax.random.key(seed)),
+        skipped=jnp.zeros((), jnp.int32),
+    )
