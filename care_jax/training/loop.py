@@ -143,6 +143,7 @@ class Trainer:
         self.num_train = num_train
         init_model = build_model(config, map_groups=1)
         small = jax.tree.map(lambda x: np.asarray(x)[:1], example_batch)
+        # jit: one compile is much cheaper than hundreds of eager per-op compiles
         params = jax.jit(lambda k: init_model.init({"params": k}, small, train=False))(
             jax.random.key(config.seed))["params"]
         self.tx, self.lr_fn = make_optimizer(config.train, num_train, params)
