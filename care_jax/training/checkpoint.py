@@ -32,6 +32,9 @@ def manager(directory: Path, keep: int) -> ocp.CheckpointManager:
 
 
 def save(mgr: ocp.CheckpointManager, step: int, state, meta: dict) -> None:
+    """Save (blocking) unless this step is already saved."""
+    if int(step) in mgr.all_steps():
+        return
     sd = flax.serialization.to_state_dict(jax.device_get(state))
     mgr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(sd), meta=ocp.args.JsonSave(meta)),
              force=True)

@@ -149,8 +149,7 @@ class Trainer:
         self.tx, self.lr_fn = make_optimizer(config.train, num_train, params)
         self.repl = NamedSharding(self.mesh, P())
         self.data_sh = NamedSharding(self.mesh, P("data"))
-        state = create_train_state(params, self.tx, config.seed + 1)
-        self.state = jax.device_put(state, self.repl)
+        self._init_params = jax.device_get(params)
         aug = augment_fn(config) if augment == "auto" else augment
         self.augment_available = aug is not None
         raw = make_train_step(self.model, self.tx, config, aug)
@@ -158,6 +157,11 @@ class Trainer:
                                   out_shardings=(self.repl, self.repl), donate_argnums=0)
         self.eval_step = jax.jit(make_eval_step(self.model, config), in_shardings=(self.repl, self.data_sh),
                                  out_shardings=self.repl)
+
+    def initial_state(self) -> TrainState:
+        """A fresh step-0 state (new buffers: the train step donates its input state)."""
+        params = jax.tree.map(np.array, self._init_params)
+        return jax.device_put(create_train_state(params, self.tx, self.config.seed + 1), self.repl)
 
     def put(self, batch):
         return shard_batch(batch, self.mesh)
@@ -255,7 +259,7 @@ class _Preempt:
 
 def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batches: Callable | None = None,
                        num_train: int | None = None, resume: bool = True, mesh: Mesh | None = None,
-                       progress: bool = True, on_step: Callable | None = None) -> dict:
+                       progress: bool = True, on_step: Callable | None = None, trainer: "Trainer | None" = None) -> dict:
     """Train `config` in `workdir`; resume automatically from its latest checkpoint.
 
     Returns a summary dict: status ('done' | 'preempted'), step, final/best validation metrics.
@@ -267,7 +271,7 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
         train_source, val_batches, num_train = data_sources(config)
     src_state0 = train_source.get_state()
     first = next(train_source)  # for shapes only; replayed below unless resuming
-    trainer = Trainer(config, num_train, first, mesh=mesh)
+    trainer = trainer or Trainer(config, num_train, first, mesh=mesh)
     tc = config.train
     n_steps = total_steps(tc, num_train)
     spe = max(1, num_train // tc.batch_size)
@@ -275,7 +279,7 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
     ckpt_every = tc.ckpt_every or eval_every
     periodic = ckpt.manager(workdir / ckpt.PERIODIC, tc.keep)
     best_mgr = ckpt.manager(workdir / ckpt.BEST, 1)
-    state = trainer.state
+    state = trainer.initial_state()
     best_val = float("inf")
     if resume and periodic.latest_step() is not None:
         state, meta = ckpt.restore(periodic, state)

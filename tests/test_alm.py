@@ -1,0 +1,43 @@
+"""ALM constraint (eq. 3), penalty (eq. 4), multiplier update (eq. 5) vs NumPy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from care_jax.training import alm
+
+
+def test_constraint_uniform_and_one_hot():
+    u = jnp.full((4, 6), 1 / 6)
+    np.testing.assert_allclose(alm.constraint(u, 0.12), -0.12, atol=1e-7)
+    oh = jax.nn.one_hot(jnp.array([0, 3]), 6)
+    np.testing.assert_allclose(alm.constraint(oh, 0.0), 10 / 36, rtol=1e-6)  # (5/6 + 5 * 1/6) / 6
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.0, 0.3), st.floats(0.0, 5.0), st.floats(0.1, 10.0))
+def test_penalty_and_update_match_numpy(seed, margin, lam, rho):
+    rng = np.random.default_rng(seed)
+    logits = rng.normal(0, 3, (5, 6))
+    a = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    g_ref = np.mean(np.abs(a - 1 / 6)) - margin
+    g = alm.constraint(jnp.asarray(a, jnp.float32), margin)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-5, atol=1e-6)
+    gp = max(g_ref, 0.0)
+    np.testing.assert_allclose(alm.penalty(g, lam, rho), lam * gp + rho / 2 * gp**2, rtol=1e-4, atol=1e-6)
+    new = alm.update_multiplier(jnp.float32(lam), g, rho)
+    np.testing.assert_allclose(new, lam + rho * gp, rtol=1e-5, atol=1e-6)
+    assert float(new) >= lam >= 0  # never decreases, stays >= 0
+
+
+def test_penalty_gradient_and_lambda_is_constant():
+    for g0, lam, rho in [(0.05, 0.4, 3.0), (-0.05, 0.4, 3.0)]:
+        dg, dlam = jax.grad(alm.penalty, argnums=(0, 1))(jnp.float32(g0), jnp.float32(lam), rho)
+        np.testing.assert_allclose(dg, (lam + rho * g0) if g0 > 0 else 0.0, rtol=1e-6)
+        assert float(dlam) == 0.0
+
+
+def test_attention_entropy():
+    np.testing.assert_allclose(alm.attention_entropy(jnp.full((3, 6), 1 / 6)), np.log(6), rtol=1e-6)
+    np.testing.assert_allclose(alm.attention_entropy(jax.nn.one_hot(jnp.array([1]), 6)), 0.0, atol=1e-6)
