@@ -66,7 +66,8 @@ def map_point_features(points, vectors, pose):
 class PointsEncoder(nn.Module):
     """PointNet-style polyline encoder, masked. [P, K, C] + [P, K] -> [P, d].
 
-    MLP1: Dense(128) -> LayerNorm -> ReLU -> Dense(256); invalid points zero; max over points;
+    MLP1: Dense(d) -> LayerNorm -> ReLU -> Dense(2d); invalid points zero; max over points;
+    (PlanTF's 128 / 256 at d = 128; scaled with d so small models stay small)
     MLP2 on concat(point, global) written as Dense(point) + Dense(global) (the same function,
     but the global half is computed once per polyline instead of once per point); LN; ReLU;
     Dense(d); invalid points zero; max. LayerNorm replaces PlanTF's (masked, synced) BatchNorm so
@@ -78,12 +79,13 @@ class PointsEncoder(nn.Module):
     @nn.compact
     def __call__(self, feats, point_valid):
         m = point_valid[..., None]
-        h = Dense(128, name="fc1")(feats)
+        d = self.dim
+        h = Dense(d, name="fc1")(feats)
         h = nn.relu(nn.LayerNorm(name="norm1")(h))
-        h = Dense(256, name="fc2")(h)
+        h = Dense(2 * d, name="fc2")(h)
         h = jnp.where(m, h, 0.0)
         g = jnp.max(h, axis=-2)
-        h = Dense(256, name="fc3_point")(h) + Dense(256, use_bias=False, name="fc3_global")(g)[..., None, :]
+        h = Dense(2 * d, name="fc3_point")(h) + Dense(2 * d, use_bias=False, name="fc3_global")(g)[..., None, :]
         h = nn.relu(nn.LayerNorm(name="norm2")(h))
         h = Dense(self.dim, name="fc4")(h)
         h = jnp.where(m, h, 0.0)

@@ -1,0 +1,56 @@
+"""Data parallel over 8 simulated CPU devices equals one device (loss, params), compiles once."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    import jax
+    jax.config.update("jax_disable_most_optimizations", True)
+    import numpy as np
+    sys.path.insert(0, "tests")
+    from helpers import tiny_batch, tiny_config
+    from care_jax.training.loop import Trainer, make_mesh
+    assert len(jax.devices()) == 8, jax.devices()
+    c = tiny_config("care")
+    c.train.batch_size = 8
+    c.loss.alm_margin = 0.0
+    c.model.map_capacity = 5  # compaction per data shard
+    c.model.drop_path = 0.0   # per-sample random masks depend on the shard layout; off for equality
+    batches = [tiny_batch(c, seed=s) for s in range(3)]
+    res = {}
+    for name, devs in (("one", jax.devices()[:1]), ("eight", jax.devices())):
+        tr = Trainer(c, 64, batches[0], mesh=make_mesh(devs))
+        s = tr.initial_state()
+        losses = []
+        for b in batches:
+            s, m = tr.train_step(s, tr.put(b))
+            losses.append(float(m["loss"]))
+            assert float(m["map_overflow"]) == 0
+        res[name] = (losses, [np.asarray(x) for x in jax.tree.leaves(jax.device_get(s.params))], float(s.alm_lambda))
+        assert tr.train_step._cache_size() == 1, tr.train_step._cache_size()
+        if name == "eight":
+            b = tr.put(batches[0])
+            assert len(b.ego_state.sharding.device_set) == 8
+            assert s.params["encoder_norm"]["scale"].sharding.is_fully_replicated
+    (l1, p1, lam1), (l8, p8, lam8) = res["one"], res["eight"]
+    np.testing.assert_allclose(l1, l8, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lam1, lam8, rtol=1e-5)
+    for a, b in zip(p1, p8):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    print("SHARDING_OK", l1, l8)
+""")
+
+
+def test_sharded_step_matches_single_device():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and "SHARDING_OK" in r.stdout, r.stdout[-3000:] + r.stderr[-5000:]
