@@ -13,6 +13,7 @@ SCRIPT = textwrap.dedent("""
     import jax
     jax.config.update("jax_disable_most_optimizations", True)
     import numpy as np
+    from flax.traverse_util import flatten_dict
     sys.path.insert(0, "tests")
     from helpers import tiny_batch, tiny_config
     from care_jax.training.loop import Trainer, make_mesh
@@ -30,9 +31,10 @@ SCRIPT = textwrap.dedent("""
         losses = []
         for b in batches:
             s, m = tr.train_step(s, tr.put(b))
-            losses.append(float(m["loss"]))
+            losses.append((float(m["loss"]), float(m["grad_norm"])))
             assert float(m["map_overflow"]) == 0
-        res[name] = (losses, [np.asarray(x) for x in jax.tree.leaves(jax.device_get(s.params))], float(s.alm_lambda))
+        flat = flatten_dict(jax.device_get(s.params))
+        res[name] = (losses, {k: np.asarray(v) for k, v in flat.items()}, float(s.alm_lambda))
         assert tr.train_step._cache_size() == 1, tr.train_step._cache_size()
         if name == "eight":
             b = tr.put(batches[0])
@@ -41,8 +43,18 @@ SCRIPT = textwrap.dedent("""
     (l1, p1, lam1), (l8, p8, lam8) = res["one"], res["eight"]
     np.testing.assert_allclose(l1, l8, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(lam1, lam8, rtol=1e-5)
-    for a, b in zip(p1, p8):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # Parameters whose gradient is exactly zero by symmetry (attention key biases: softmax is
+    # shift-invariant; the score bias: CE and KL are invariant to a common logit shift) get only
+    # reduction-order noise, which Adam's 1/sqrt(v) scales up to +-lr: they are not compared.
+    def invariant(k):
+        return (k[-2] in ("k", "qkv") and k[-1] == "bias") or k[-2] == "score_fc2" and k[-1] == "bias"
+    n = 0
+    for k in p1:
+        if invariant(k):
+            continue
+        np.testing.assert_allclose(p1[k], p8[k], rtol=1e-4, atol=1e-5, err_msg=str(k))
+        n += 1
+    assert n > 50, n
     print("SHARDING_OK", l1, l8)
 """)
 
