@@ -246,7 +246,7 @@ def load_with_origin(path, cfg: Any = None, point_spacing: float = 2.0):
         return _convert(raw, sizes, name, point_spacing)
     except ScenarioNetError:
         raise
-    except (KeyError, TypeError, ValueError, IndexError) as e:
+    except Exception as e:  # a field of the wrong type can fail anywhere (AttributeError, ...)
         raise ScenarioNetError(f"{name}: malformed scenario ({type(e).__name__}: {e})") from e
 
 
