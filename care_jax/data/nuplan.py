@@ -346,7 +346,10 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
         source=np.int32(W.SOURCES.index("nuplan")),
         num_valid_steps=np.int32(min(T, H + n_iter)),
     )
-    W.validate_world(w, sizes, name)  # shapes, dtypes, finiteness
+    try:
+        W.validate_world(w, sizes, name)  # shapes, dtypes, finiteness
+    except W.InvalidWorldError as e:  # e.g. an inf / overflowing REAL in ego_pose: name the database
+        raise NuPlanError(f"{t.path}: {e}") from e
     info = {
         "log_name": t.log_name, "token": cand.token, "scenario_type": cand.scenario_type,
         "timestamp_us": cand.timestamp, "origin": origin.tolist(), "map_name": t.map_name,
