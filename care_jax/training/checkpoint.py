@@ -13,6 +13,8 @@ Each checkpoint holds two items: `state` (the whole TrainState as a state dict) 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,7 @@ import ml_collections
 import orbax.checkpoint as ocp
 
 CONFIG_FILE = "config.json"
+COMMIT_FILE = "_CHECKPOINT_METADATA"  # orbax writes it last, before the atomic rename
 PERIODIC = "checkpoints"
 BEST = "best"
 
@@ -34,21 +37,63 @@ def manager(directory: Path, keep: int) -> ocp.CheckpointManager:
 def save(mgr: ocp.CheckpointManager, step: int, state, meta: dict) -> None:
     """Save (blocking) unless this step is already saved."""
     if int(step) in mgr.all_steps():
-        return
+        if int(step) in complete_steps(mgr):
+            return
+        shutil.rmtree(Path(mgr.directory) / str(int(step)))  # an incomplete leftover: rewrite it
+        mgr.reload()
     sd = flax.serialization.to_state_dict(jax.device_get(state))
     mgr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(sd), meta=ocp.args.JsonSave(meta)),
              force=True)
     mgr.wait_until_finished()
 
 
+class CheckpointError(ValueError):
+    """A checkpoint is unreadable, or was written by a run with other shapes."""
+
+
+def complete_steps(mgr: ocp.CheckpointManager) -> list[int]:
+    """Steps whose directory orbax finished (holds its commit metadata file). An incomplete step
+    directory (half copied, or left by an interrupted non-atomic write) is never restored."""
+    return [s for s in mgr.all_steps() if (Path(mgr.directory) / str(s) / COMMIT_FILE).is_file()]
+
+
+def latest_complete_step(mgr: ocp.CheckpointManager) -> int | None:
+    steps = complete_steps(mgr)
+    return max(steps) if steps else None
+
+
+def _shapes(tree) -> dict[str, tuple]:
+    return {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
 def restore(mgr: ocp.CheckpointManager, target_state, step: int | None = None):
-    """-> (state, meta) from `step` (default latest), shaped like `target_state`."""
-    step = mgr.latest_step() if step is None else step
+    """-> (state, meta) from `step` (default latest complete), shaped like `target_state`.
+    Raises CheckpointError naming the checkpoint when it is unreadable or its shapes differ from
+    the target's (orbax would otherwise silently slice or pad arrays to the target shape)."""
+    step = latest_complete_step(mgr) if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {mgr.directory}")
+    where = Path(mgr.directory) / str(step)
     target = flax.serialization.to_state_dict(jax.device_get(target_state))
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
-    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+    try:
+        saved = ocp.StandardCheckpointer().metadata(where / "state")
+        saved = _shapes(getattr(saved, "item_metadata", saved))
+    except Exception as e:  # missing / corrupted metadata: many exception types
+        raise CheckpointError(f"checkpoint {where}: unreadable metadata ({type(e).__name__}: {str(e)[:300]}); "
+                              "delete this step directory to resume from an earlier one") from e
+    want = _shapes(abstract)
+    diffs = [f"{k}: saved {saved.get(k, '<missing>')} vs now {want.get(k, '<missing>')}"
+             for k in sorted(set(saved) | set(want)) if saved.get(k) != want.get(k)]
+    if diffs:
+        raise CheckpointError(f"checkpoint {where} does not fit this config's state ({len(diffs)} array(s) differ: "
+                              + "; ".join(diffs[:5]) + "): it was written by a run with another config")
+    try:
+        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                       meta=ocp.args.JsonRestore()))
+    except Exception as e:  # tensorstore / zstd / json errors
+        raise CheckpointError(f"checkpoint {where}: corrupted or truncated ({type(e).__name__}: {str(e)[:300]}); "
+                              "delete this step directory to resume from an earlier one") from e
     return flax.serialization.from_state_dict(target_state, out["state"]), dict(out["meta"])
 
 
@@ -66,7 +111,8 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 
 def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict) -> None:
-    """Write the resolved config, or refuse a workdir that holds a different one."""
+    """Write the resolved config, or refuse a workdir that holds a different one. Then check the
+    workdir can be written (a probe file): an unwritable or full disk fails here, before step 1."""
     path = Path(workdir) / CONFIG_FILE
     text = config_to_json(config)
     if path.exists():
@@ -76,11 +122,26 @@ def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict) -> N
             raise ValueError(
                 f"workdir {workdir} holds a run with a different config ({len(diffs)} field(s) differ: "
                 + "; ".join(diffs[:8]) + "). Use another --workdir, or the same config to resume.")
-        return
-    Path(workdir).mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    probe = Path(workdir) / ".write_probe"
+    try:
+        Path(workdir).mkdir(parents=True, exist_ok=True)
+        if not path.exists():
+            tmp.write_text(text)
+            tmp.replace(path)
+        with open(probe, "wb") as f:  # a checkpoint-sized write would be slow; 64 KiB finds a full disk
+            f.write(b"\0" * 65536)
+            f.flush()
+            os.fsync(f.fileno())
+        probe.unlink()
+    except OSError as e:
+        for leftover in (tmp, probe):
+            try:
+                leftover.unlink()
+            except OSError:
+                pass
+        raise OSError(e.errno, f"workdir {workdir} is not writable ({e.strerror or e}): training needs it for "
+                      "config.json, checkpoints and logs") from e
 
 
 def read_config(run_dir: Path) -> ml_collections.ConfigDict:
