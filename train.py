@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -35,16 +36,25 @@ def main(argv):
     from care_jax.training import checkpoint as ckpt
     from care_jax.training.loop import maybe_initialize_distributed, train_and_evaluate
 
-    maybe_initialize_distributed()
+    from care_jax.training.config_check import ConfigError, check_config
+
     config = FLAGS.config
+    try:
+        check_config(config)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    maybe_initialize_distributed()
     name = config_flags.get_config_filename(FLAGS["config"])
     smoke = ":smoke" in str(name) or any(a.startswith("--config") and ":smoke" in a for a in sys.argv)
     workdir = FLAGS.workdir or f"runs/{config.variant}{'-smoke' if smoke else ''}"
     if FLAGS.resume:
-        from pathlib import Path
-
-        if ckpt.manager(Path(workdir) / ckpt.PERIODIC, config.train.keep).latest_step() is None:
+        if ckpt.latest_complete_step(ckpt.manager(Path(workdir) / ckpt.PERIODIC, config.train.keep)) is None:
             raise SystemExit(f"--resume: no checkpoint found in {workdir}/{ckpt.PERIODIC}")
+    if jax.process_index() == 0:
+        try:  # before any data or compilation: a refused or unwritable workdir fails in a second
+            ckpt.write_or_check_config(Path(workdir), config)
+        except (ValueError, OSError) as e:
+            raise SystemExit(f"error: {e}") from None
     logging.getLogger("care_jax.train").info("devices: %s (process %d of %d); workdir %s", jax.devices(), jax.process_index(),
                  jax.process_count(), workdir)
     out = train_and_evaluate(config, workdir, progress=FLAGS.progress)
@@ -55,5 +65,16 @@ def main(argv):
         sys.exit(143)
 
 
+def _parse_flags(argv):
+    """absl flag parsing; a bad --config override (unknown field, wrong type) exits with one line."""
+    try:
+        return FLAGS(argv)
+    except flags.Error as e:
+        raise SystemExit(f"error: {e}") from None
+    except (AttributeError, KeyError, TypeError, ValueError) as e:  # raised by config_flags overrides
+        msg = str(e).replace("\\'", "").replace("\\n", " ").replace("\n", " ").strip("'\" ")
+        raise SystemExit(f"error: bad --config override ({type(e).__name__}: {msg})") from None
+
+
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=_parse_flags)

@@ -264,6 +264,9 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
 
     Returns a summary dict: status ('done' | 'preempted'), step, final/best validation metrics.
     """
+    from care_jax.training.config_check import check_config
+
+    check_config(config)
     workdir = Path(workdir)
     main = jax.process_index() == 0
     ckpt.write_or_check_config(workdir, config) if main else None
@@ -281,8 +284,8 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
     best_mgr = ckpt.manager(workdir / ckpt.BEST, 1)
     state = trainer.initial_state()
     best_val = float("inf")
-    if resume and periodic.latest_step() is not None:
-        state, meta = ckpt.restore(periodic, state)
+    if resume and ckpt.latest_complete_step(periodic) is not None:
+        state, meta = ckpt.restore(periodic, state, ckpt.latest_complete_step(periodic))
         state = jax.device_put(state, trainer.repl)
         train_source.set_state(meta["source"])
         best_val = meta.get("best_val", best_val)
