@@ -79,6 +79,8 @@ def restore(mgr: ocp.CheckpointManager, target_state, step: int | None = None):
     try:
         saved = ocp.StandardCheckpointer().metadata(where / "state")
         saved = _shapes(getattr(saved, "item_metadata", saved))
+        if not saved:
+            raise ValueError("it lists no arrays")
     except Exception as e:  # missing / corrupted metadata: many exception types
         raise CheckpointError(f"checkpoint {where}: unreadable metadata ({type(e).__name__}: {str(e)[:300]}); "
                               "delete this step directory to resume from an earlier one") from e
