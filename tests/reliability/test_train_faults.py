@@ -53,11 +53,9 @@ def trainer(fast_compile):  # noqa: F811
 
 
 def _run(c, workdir, trainer, src=None, **kw):
-    def val():
-        return [next(RandomBatchSource(c.features, c.train.batch_size, seed=99))]
-
     src = src or RandomBatchSource(c.features, c.train.batch_size, seed=0)
-    return train_and_evaluate(c, workdir, src, val, c.data.num_train, progress=False, trainer=trainer, **kw)
+    # no validation (saves compiling the eval step): checkpoints every eval_every = 3 steps anyway
+    return train_and_evaluate(c, workdir, src, None, c.data.num_train, progress=False, trainer=trainer, **kw)
 
 
 def _leaves(state):
