@@ -170,7 +170,7 @@ def resolve_checkpoint(path: str | Path) -> tuple[Path, Path, int]:
         for sub in (BEST, PERIODIC):
             d = p / sub
             if d.is_dir():
-                steps = sorted(int(x.name) for x in d.iterdir() if x.name.isdigit())
+                steps = sorted(int(x.name) for x in d.iterdir() if x.name.isdigit() and (x / COMMIT_FILE).is_file())
                 if steps:
                     return p, d, steps[-1]
         raise FileNotFoundError(f"run directory {p} holds no checkpoint (looked in {BEST}/ and {PERIODIC}/)")
