@@ -94,6 +94,7 @@ def test_half_written_checkpoints_are_ignored_and_resume_is_exact(trainer, strai
             f.write_bytes(f.read_bytes()[:100])  # half written
     mgr = ckpt.manager(periodic, c.train.keep)
     assert ckpt.latest_complete_step(mgr) == 3, "an incomplete step directory was taken as complete"
+    assert ckpt.resolve_checkpoint(wd)[2] == 3, "load_planner would pick the incomplete step"
     out = _run(c, wd, trainer)
     assert out["status"] == "done" and out["step"] == c.train.num_steps
     for x, y in zip(_leaves(straight["state"]), _leaves(out["state"])):
