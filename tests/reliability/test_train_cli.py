@@ -182,7 +182,7 @@ def _wait_for(cond, proc, timeout=300.0):
 
 @pytest.mark.slow
 def test_kill_9_at_a_random_step_then_resume_equals_uninterrupted(tmp_path):
-    """~3 min on 2 busy cores (three train.py runs of 16 tiny steps)."""
+    """~6 min on 2 busy shared cores, ~3 min CPU (three train.py runs of 16 tiny steps)."""
     ref, wd = tmp_path / "ref", tmp_path / "killed"
     r, _ = _train(LONG, ref, timeout=400)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -204,7 +204,7 @@ def test_kill_9_at_a_random_step_then_resume_equals_uninterrupted(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_saves_a_final_checkpoint_and_exits_in_bounded_time(tmp_path):
-    """~1 min. train.py's contract: exit status 143 (128 + SIGTERM) = 'preempted, checkpoint saved'."""
+    """~75 s on 2 busy shared cores. train.py's contract: exit status 143 (128 + SIGTERM) = 'preempted, checkpoint saved'."""
     wd = tmp_path / "run"
     p = _start(wd)
     _wait_for(lambda: len(_logged_steps(wd)) >= 3, p)
