@@ -66,11 +66,21 @@ def get_config() -> ml_collections.ConfigDict:
         eval_batches=0,  # 0 = the whole validation split
         best_metric="task",  # validation metric for best/ (task: comparable across lambda values)
     ))
-    # Data (care_jax.data).
+    # Data (care_jax.data: build.default_dataset reads this section; the loader batches it).
     c.data = ml_collections.ConfigDict(dict(
-        source="default",  # default (care_jax.data.default_dataset) | random (test batches, no learning)
-        num_train=0, num_val=0,  # 0 = the dataset's own sizes
-        shuffle_seed=0,
+        # synthetic | nuplan | scenarionet (a World source, built and cached by
+        # care_jax.data.default_dataset) | random (random test batches: no learning signal
+        # beyond a toy ego future; tests and benchmarks only, never a silent fallback)
+        source="synthetic",
+        num_scenes=2000, stride=10, frames_per_scene=4, val_fraction=0.05, test_fraction=0.05,
+        split_seed=0, seed=0, tasks_per_job=32, workers=1, cache_dir="~/.cache/care_jax/datasets",
+        loader_workers=2, shuffle_seed=0,
+        num_train=0,  # random source only: nominal epoch size in samples (0 = 100k batches)
+    ))
+    # State perturbation (care_jax.data.augment.AugmentConfig; PlanTF's training values).
+    c.augment = ml_collections.ConfigDict(dict(
+        prob=0.5, low=(-1.0, -0.75, -0.35, -1.0, -0.5, -0.2), high=(1.0, 0.75, 0.35, 1.0, 0.5, 0.2),
+        rear_to_center=1.461, num_check_agents=10,
     ))
     return c
 
@@ -120,6 +130,5 @@ def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.train.log_every = 20
     c.train.eval_every = 100
     c.train.eval_batches = 4
-    c.data.num_train = 512
-    c.data.num_val = 64
+    c.data.num_scenes = 160
     return c

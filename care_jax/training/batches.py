@@ -24,9 +24,11 @@ class BatchSource(Protocol):
 
 
 def random_inputs(rng: np.random.Generator, fc: FeatureConfig, batch: int, agent_frac: float = 0.6,
-                  map_frac: float = 0.6, all_valid: bool = False) -> ModelInputs:
+                  map_frac: float = 0.6, all_valid: bool = False, map_valid_count: int | None = None,
+                  full_points: bool = False) -> ModelInputs:
     """A random batch of model inputs of the right shapes. Padded agents / polylines / points are
-    zero with their masks False. `all_valid` fills every slot."""
+    zero with their masks False. `all_valid` fills every slot; `map_valid_count` makes exactly that
+    many polylines valid per sample; `full_points` makes every point of a valid polyline valid."""
     n, h, f, m, k = fc.num_agents, fc.history_steps, fc.future_steps, fc.max_polylines, fc.polyline_points - 1
     f32 = np.float32
     if all_valid:
@@ -35,6 +37,10 @@ def random_inputs(rng: np.random.Generator, fc: FeatureConfig, batch: int, agent
     else:
         a_valid = rng.random((batch, n)) < agent_frac
         m_valid = rng.random((batch, m)) < map_frac
+    if map_valid_count is not None:
+        m_valid = np.zeros((batch, m), bool)
+        m_valid[:, :map_valid_count] = True
+        m_valid = rng.permuted(m_valid, axis=1)
     start = rng.integers(0, h // 2, (batch, n)) * (~all_valid)
     av = a_valid[:, :, None] & (np.arange(h)[None, None] >= start[:, :, None])
     speed = rng.uniform(0, 15, (batch,)).astype(f32)
@@ -61,7 +67,7 @@ def random_inputs(rng: np.random.Generator, fc: FeatureConfig, batch: int, agent
     afv = a_valid[:, :, None] & (rng.random((batch, n, 1)) < 0.9) & (ts[None, None] <= rng.uniform(2, 9, (batch, n, 1)))
     pts = rng.normal(0, 30, (batch, m, 1, 2)) + np.arange(k)[None, None, :, None] * rng.normal(0, 2, (batch, m, 1, 2))
     vec = np.diff(np.concatenate([pts, pts[:, :, -1:] + (pts[:, :, -1:] - pts[:, :, -2:-1])], 2), axis=2)
-    nk = rng.integers(2, k + 1, (batch, m))
+    nk = np.full((batch, m), k) if (full_points or all_valid) else rng.integers(2, k + 1, (batch, m))
     pv = m_valid[:, :, None] & (np.arange(k)[None, None] < nk[:, :, None])
     mid = pts[:, :, k // 2]
     pose = np.concatenate([mid, np.arctan2(vec[:, :, k // 2, 1], vec[:, :, k // 2, 0])[..., None]], -1)

@@ -184,9 +184,9 @@ class Trainer:
 def data_sources(config):
     """-> (train_source, val_batches_factory, num_train).
 
-    config.data.source = "default": care_jax.data.default_dataset(config) + care_jax.data.loader
-    (THE import point the lead wires at integration). "random": RandomBatchSource (tests /
-    benchmarks only: the targets are synthetic and carry no driving meaning).
+    THE import point for care_jax.data: config.data.source = synthetic | nuplan | scenarionet
+    builds (once, cached) the dataset with care_jax.data.default_dataset(config) and batches it
+    with care_jax.data.loader.Loader; "random" uses RandomBatchSource (tests / benchmarks only).
     """
     bs = config.train.batch_size // jax.process_count()
     if config.data.source == "random":
@@ -199,20 +199,35 @@ def data_sources(config):
             src = RandomBatchSource(config.features, bs, seed=10_000 + config.data.shuffle_seed)
             return [next(src) for _ in range(n_val)]
 
-        return train, val, config.data.num_train or 100_000 * bs
-    if config.data.source == "default":
-        try:
-            from care_jax import data as data_lib
-            from care_jax.data import loader as loader_lib
+        return train, val, config.data.num_train or 100_000 * config.train.batch_size
+    try:
+        from care_jax import data as data_lib
+        from care_jax.data.loader import Loader
 
-            dataset = data_lib.default_dataset(config)
-        except (ImportError, AttributeError) as e:
-            raise RuntimeError(
-                "config.data.source='default' needs care_jax.data.default_dataset and care_jax.data.loader, "
-                f"which are not importable here ({e}). Pass --config.data.source=random to train on random "
-                "test batches instead.") from e
-        return loader_lib.train_and_val_sources(dataset, config, batch_size=bs)
-    raise ValueError(f"config.data.source must be 'default' or 'random', got {config.data.source!r}")
+        path = data_lib.default_dataset(config)
+    except (ImportError, AttributeError) as e:
+        raise RuntimeError(
+            f"config.data.source={config.data.source!r} needs care_jax.data.default_dataset and "
+            f"care_jax.data.loader, which are not importable here ({e}). Pass --config.data.source=random "
+            "to train on random test batches instead.") from e
+    workers = int(config.data.get("loader_workers", 2))
+    train = Loader(path, "train", batch_size=bs, seed=config.data.shuffle_seed, shuffle=True, workers=workers,
+                   as_inputs=True)
+    n_val = config.train.eval_batches
+
+    def val():
+        it = Loader(path, "val", batch_size=bs, shuffle=False, num_epochs=1, workers=0 if n_val else workers,
+                    as_inputs=True)
+        out = []
+        for b in it:
+            out.append(b)
+            if n_val and len(out) >= n_val:
+                break
+        if hasattr(it, "close"):
+            it.close()
+        return out
+
+    return train, val, train.num_samples // jax.process_count() * jax.process_count()
 
 
 # ----------------------------------------------------------------------------------------------
