@@ -64,6 +64,7 @@ def get_config() -> ml_collections.ConfigDict:
         log_every=50, eval_every=0,  # eval_every 0 = once per epoch
         ckpt_every=0, keep=3,  # ckpt_every 0 = at every eval
         eval_batches=0,  # 0 = the whole validation split
+        eval_at_start=True,  # log val/* at step 0 (the untrained baseline)
         best_metric="task",  # validation metric for best/ (task: comparable across lambda values)
     ))
     # Data (care_jax.data: build.default_dataset reads this section; the loader batches it).

@@ -28,7 +28,7 @@ def test_penalty_and_update_match_numpy(seed, margin, lam, rho):
     np.testing.assert_allclose(alm.penalty(g, lam, rho), lam * gp + rho / 2 * gp**2, rtol=1e-4, atol=1e-6)
     new = alm.update_multiplier(jnp.float32(lam), g, rho)
     np.testing.assert_allclose(new, lam + rho * gp, rtol=1e-5, atol=1e-6)
-    assert float(new) >= lam >= 0  # never decreases, stays >= 0
+    assert float(new) >= float(np.float32(lam)) >= 0  # never decreases, stays >= 0
 
 
 def test_penalty_gradient_and_lambda_is_constant():

@@ -193,3 +193,16 @@ def test_full_size_parameter_count():
     n = sum(int(np.prod(p.shape)) for p in jax.tree.leaves(params))
     # PlanTF's 2,023,277 (plantf.md 3.9) + one 128-d ego type embedding row
     assert n == 2_023_277 + 128
+
+
+def test_fpn_tail_only_equals_full_fpn():
+    from care_jax.model.encoders import AgentHistoryEncoder
+
+    h = jnp.asarray(np.random.default_rng(0).normal(size=(2, 3, 20, 9)), jnp.float32)
+    full = AgentHistoryEncoder(16, (1, 1, 1), (1, 2, 2), (3, 3, 5), 2.0, 0.0, fpn_tail_only=False)
+    tail = full.clone(fpn_tail_only=True)
+    p = jax.jit(lambda k: full.init({"params": k}, h, False))(jax.random.key(0))
+    a = jax.jit(lambda p: full.apply(p, h, False))(p)
+    b = jax.jit(lambda p: tail.apply(p, h, False))(p)
+    assert a.shape == b.shape == (2, 3, 16)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

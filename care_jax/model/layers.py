@@ -150,10 +150,16 @@ class Conv1D(nn.Module):
     use_bias: bool = True
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, tail: int | None = None):
+        """`tail` = w (stride 1): only the last w outputs, computed from the last w + k//2 inputs
+        (identical to the full convolution's last w outputs)."""
         pad = self.kernel // 2
-        return nn.Conv(self.features, (self.kernel,), strides=(self.stride,), padding=[(pad, pad)],
-                       use_bias=self.use_bias, name="conv")(x)
+        conv = nn.Conv(self.features, (self.kernel,), strides=(self.stride,), padding=[(pad, pad)] if tail is None
+                       else [(0, pad)], use_bias=self.use_bias, name="conv")
+        if tail is None:
+            return conv(x)
+        assert self.stride == 1 and x.shape[1] >= tail + pad, (x.shape, tail)
+        return conv(x[:, x.shape[1] - tail - pad:])
 
 
 def upsample2_linear(x: jax.Array) -> jax.Array:

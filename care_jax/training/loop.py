@@ -320,6 +320,8 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
 
         bar = tqdm(total=n_steps, initial=step, dynamic_ncols=True, desc=config.variant)
     acc, acc_n, t0, status, last_val = {}, 0, time.perf_counter(), "done", {}
+    if step == 0 and val_batches is not None and tc.get("eval_at_start", True):
+        logger.write(0, "val", trainer.evaluate(state, val_batches()))  # the untrained baseline
     try:
         while step < n_steps:
             batch = next(train_source)
