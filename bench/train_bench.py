@@ -90,9 +90,11 @@ def module_profile(c, batch, params, reps):
     m = c.model
     x = jax.tree.map(jnp.asarray, batch)
     out = {}
-    ag = AgentHistoryEncoder(m.dim, tuple(m.nat_depths), tuple(m.nat_heads), tuple(m.nat_kernels), m.nat_mlp_ratio, m.drop_path)
-    fa = jax.jit(lambda p, h: ag.apply({"params": p}, h, False))
-    out["agent_encoder"] = timeit(lambda: fa(params["agent_encoder"], x.agent_hist).block_until_ready(), reps)[0]
+    for fpn in ("full", "tail"):
+        ag = AgentHistoryEncoder(m.dim, tuple(m.nat_depths), tuple(m.nat_heads), tuple(m.nat_kernels), m.nat_mlp_ratio,
+                                 m.drop_path, fpn == "tail")
+        fa = jax.jit(lambda p, h, ag=ag: ag.apply({"params": p}, h, False))
+        out[f"agent_encoder(fpn={fpn})"] = timeit(lambda: fa(params["agent_encoder"], x.agent_hist).block_until_ready(), reps)[0]
     for cap in (0, 136):
         me = MapEncoder(m.dim, cap, 1)
         fm = jax.jit(lambda p, i: me.apply({"params": p}, i)[0])
@@ -109,6 +111,8 @@ def main():
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--out", default="bench/results/train_bench.jsonl")
+    ap.add_argument("--cases", default="", help="override: name:map_capacity:fpn(tail|full),... e.g. base:0:full,base:136:tail")
+    ap.add_argument("--no-profile", action="store_true")
     args = ap.parse_args()
     rows = []
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -122,30 +126,33 @@ def main():
 
     ceil_best, ceil_med = matmul_ceiling()
     emit({"what": "matmul_2048_f32", "gflops_best": ceil_best, "gflops_median": ceil_med, "devices": str(jax.devices())})
-    cases = [(v, 0) for v in args.variants.split(",")]
-    cases += [("base", 136), ("care", 136)]  # map compaction: 136 polylines/sample buffer (130 valid)
-    cases += [("base+risk+alm", 0)]  # the Base model with the risk module and ALM switched on
+    cases = [(v, 0, "tail") for v in args.variants.split(",")]
+    cases += [("base", 136, "tail"), ("care", 136, "tail")]  # map compaction: 136/sample buffer (130 valid)
+    cases += [("base+risk+alm", 0, "tail")]  # the Base model with the risk module and ALM switched on
+    if args.cases:
+        cases = [(a, int(b), f) for a, b, f in (x.split(":") for x in args.cases.split(","))]
     base_tr = None
-    for name, cap in cases:
+    for name, cap, fpn in cases:
         v = "base" if name == "base+risk+alm" else name
         c = variant_config(v)
         c.train.batch_size = args.batch
         c.train.augment = False
         c.model.map_capacity = cap
+        c.model.fpn_tail_only = fpn == "tail"
         if name == "base+risk+alm":
             c.loss.risk, c.loss.alm = True, True
         batch = batch_for(c)
         r, tr, s = bench_train(c, batch, args.steps)
-        r.update(what="train_step", variant=name, map_capacity=cap, batch=args.batch,
+        r.update(what="train_step", variant=name, map_capacity=cap, fpn=fpn, batch=args.batch,
                  frac_of_ceiling=r["gflops"] / ceil_best,
                  peer_equiv_sps=r["sps"] * PEER_CEIL / ceil_best)
         r["ratio_vs_peer"] = r["peer_equiv_sps"] / PEER_SPS
         emit(r)
-        if name == "base" and cap == 0:
+        if name == "base" and base_tr is None:
             base_tr = (c, batch, s)
         ceil_best2, _ = matmul_ceiling(3)  # re-measure: the machine is shared
         emit({"what": "matmul_2048_f32_recheck", "gflops_best": ceil_best2})
-    if base_tr is not None:
+    if base_tr is not None and not args.no_profile:
         c, batch, s = base_tr
         prof = module_profile(c, batch, jax.device_get(s.params), max(args.steps, 3))
         emit({"what": "forward_profile_base", **prof})

@@ -41,6 +41,7 @@ def get_config() -> ml_collections.ConfigDict:
         # Map compaction: encode only valid polylines, gathered into a static buffer of
         # map_capacity polylines per sample (averaged over a group of samples). 0 = off.
         map_capacity=0, map_groups=1,
+        fpn_tail_only=True,  # agent FPN computed only where the output needs it (exact; False = full)
     ))
     # Loss (care_jax.training.losses / alm).
     c.loss = ml_collections.ConfigDict(dict(

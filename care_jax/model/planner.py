@@ -51,6 +51,7 @@ class PlanTF(nn.Module):
     nat_mlp_ratio: float = 3.0
     map_capacity: int = 0  # polylines per sample in the compacted map buffer; 0 = no compaction
     map_groups: int = 1  # compaction groups (= data-parallel shards, so no cross-device gather)
+    fpn_tail_only: bool = True  # agent-encoder FPN only where its last step needs it (exact)
 
     @nn.compact
     def __call__(self, inputs: ModelInputs, train: bool = False) -> PlannerOutput:
@@ -59,7 +60,7 @@ class PlanTF(nn.Module):
         # --- agents -----------------------------------------------------------------------
         agent_valid = inputs.agent_valid[:, :, -1] & jnp.any(inputs.agent_valid, axis=-1)
         x_agent = AgentHistoryEncoder(d, self.nat_depths, self.nat_heads, self.nat_kernels, self.nat_mlp_ratio,
-                                      self.drop_path, name="agent_encoder")(inputs.agent_hist, train)
+                                      self.drop_path, self.fpn_tail_only, name="agent_encoder")(inputs.agent_hist, train)
         x_agent = jnp.where(agent_valid[..., None], x_agent, 0.0)
         # --- ego ----------------------------------------------------------------------------
         if self.ego_encoder == "mlp":
@@ -117,6 +118,7 @@ def build_model(config: Any, map_groups: int | None = None) -> PlanTF:
         nat_depths=tuple(m.nat_depths), nat_heads=tuple(m.nat_heads), nat_kernels=tuple(m.nat_kernels),
         nat_mlp_ratio=m.nat_mlp_ratio, map_capacity=m.map_capacity,
         map_groups=m.map_groups if map_groups is None else map_groups,
+        fpn_tail_only=m.get("fpn_tail_only", True),
     )
 
 
