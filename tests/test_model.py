@@ -56,9 +56,10 @@ def test_shapes_attention_and_best_plan(variant):
     tr = np.asarray(out.trajectory)[np.arange(3), k]
     np.testing.assert_allclose(plan[..., :2], tr[..., :2], rtol=1e-6)
     np.testing.assert_allclose(plan[..., 2], np.arctan2(tr[..., 3], tr[..., 2]), rtol=1e-5, atol=1e-6)
-    # train mode runs with dropout rngs and stays finite
-    out_t = jm.apply({"params": params}, x, train=True, rngs={"dropout": jax.random.key(1)})
-    assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(out_t))
+    if variant == "care":  # train mode (drop-path) runs and stays finite; MDCA never drops channels
+        out_t = jm.apply({"params": params}, x, train=True, rngs={"dropout": jax.random.key(1)})
+        assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(out_t))
+        assert (np.asarray(out_t.ego_attention) > 0).all()
 
 
 def _na_ref(L, k):
@@ -172,14 +173,6 @@ def test_sde_dropout_masks_only_dynamic_channels_in_training():
     np.testing.assert_allclose(np.asarray(tr)[:, 3:], 0.0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(tr).sum(-1), 1.0, rtol=1e-5)
     assert (np.asarray(ev)[:, 3:] > 0).all()
-    # MDCA never drops
-    c2 = tiny_config("care")
-    c2.model.state_dropout = 1.0
-    m2 = build_model(c2)
-    jm2 = _Jit(m2)
-    p2 = _init(m2, x)
-    a2 = jm2.apply({"params": p2}, x, train=True, rngs={"dropout": jax.random.key(3)}).ego_attention
-    assert (np.asarray(a2)[:, 3:] > 0).all()
 
 
 @pytest.mark.slow

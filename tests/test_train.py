@@ -135,3 +135,26 @@ def test_lr_schedule_and_decay_mask(trainer):
         assert m == (name in ("kernel", "channel_kernel")), path
     names = {p[-1] for p in mask}
     assert {"bias", "scale", "embedding", "rpb", "query", "pos_embed", "kernel"} <= names
+
+
+@pytest.mark.slow
+def test_smoke_preset_learns_end_to_end(tmp_path):
+    """`train.py --config configs/care.py:smoke` on the default synthetic dataset: validation task
+    loss falls well below the untrained one, and eval can load the result."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("care_jax.data.loader")
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(repo))
+    r = subprocess.run([sys.executable, "train.py", "--config", "configs/care.py:smoke", "--workdir", str(tmp_path / "run"),
+                        f"--config.data.cache_dir={tmp_path / 'cache'}", "--noprogress"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-4000:]
+    rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
+    val = [x for x in rows if x["split"] == "val"]
+    assert val[0]["step"] == 0 and val[-1]["step"] == 400
+    assert val[-1]["task"] < 0.75 * val[0]["task"], (val[0]["task"], val[-1]["task"])
+    config, model, params = ckpt.load_planner(tmp_path / "run")
+    assert config.variant == "care"
