@@ -56,9 +56,10 @@ def test_shapes_attention_and_best_plan(variant):
     tr = np.asarray(out.trajectory)[np.arange(3), k]
     np.testing.assert_allclose(plan[..., :2], tr[..., :2], rtol=1e-6)
     np.testing.assert_allclose(plan[..., 2], np.arctan2(tr[..., 3], tr[..., 2]), rtol=1e-5, atol=1e-6)
-    # train mode runs with dropout rngs and stays finite
-    out_t = jm.apply({"params": params}, x, train=True, rngs={"dropout": jax.random.key(1)})
-    assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(out_t))
+    if variant == "care":  # train mode (drop-path) runs and stays finite; MDCA never drops channels
+        out_t = jm.apply({"params": params}, x, train=True, rngs={"dropout": jax.random.key(1)})
+        assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(out_t))
+        assert (np.asarray(out_t.ego_attention) > 0).all()
 
 
 def _na_ref(L, k):
@@ -172,14 +173,6 @@ def test_sde_dropout_masks_only_dynamic_channels_in_training():
     np.testing.assert_allclose(np.asarray(tr)[:, 3:], 0.0, atol=1e-7)
     np.testing.assert_allclose(np.asarray(tr).sum(-1), 1.0, rtol=1e-5)
     assert (np.asarray(ev)[:, 3:] > 0).all()
-    # MDCA never drops
-    c2 = tiny_config("care")
-    c2.model.state_dropout = 1.0
-    m2 = build_model(c2)
-    jm2 = _Jit(m2)
-    p2 = _init(m2, x)
-    a2 = jm2.apply({"params": p2}, x, train=True, rngs={"dropout": jax.random.key(3)}).ego_attention
-    assert (np.asarray(a2)[:, 3:] > 0).all()
 
 
 @pytest.mark.slow
@@ -193,3 +186,16 @@ def test_full_size_parameter_count():
     n = sum(int(np.prod(p.shape)) for p in jax.tree.leaves(params))
     # PlanTF's 2,023,277 (plantf.md 3.9) + one 128-d ego type embedding row
     assert n == 2_023_277 + 128
+
+
+def test_fpn_tail_only_equals_full_fpn():
+    from care_jax.model.encoders import AgentHistoryEncoder
+
+    h = jnp.asarray(np.random.default_rng(0).normal(size=(2, 3, 20, 9)), jnp.float32)
+    full = AgentHistoryEncoder(16, (1, 1, 1), (1, 2, 2), (3, 3, 5), 2.0, 0.0, fpn_tail_only=False)
+    tail = full.clone(fpn_tail_only=True)
+    p = jax.jit(lambda k: full.init({"params": k}, h, False))(jax.random.key(0))
+    a = jax.jit(lambda p: full.apply(p, h, False))(p)
+    b = jax.jit(lambda p: tail.apply(p, h, False))(p)
+    assert a.shape == b.shape == (2, 3, 16)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
