@@ -62,7 +62,10 @@ def check_config(config: Any) -> None:
     need(m.ego_encoder in EGO_ENCODERS, "model.ego_encoder", f"one of {EGO_ENCODERS}")
     for name in ("num_agents", "history_steps", "future_steps", "max_polylines", "polyline_points"):
         need(f[name] >= 1, f"features.{name}", ">= 1")
-    need(config.data.source in ("default", "random"), "data.source", "'default' or 'random'")
+    from care_jax.data.build import SOURCES  # registered World sources (synthetic, nuplan, scenarionet, ...)
+
+    sources = ("random", *sorted(SOURCES))
+    need(config.data.source in sources, "data.source", f"one of {sources}")
     need(_num(config.loss.lambda_kl) and config.loss.lambda_kl >= 0, "loss.lambda_kl", ">= 0")
     need(_num(config.loss.alm_rho) and config.loss.alm_rho >= 0, "loss.alm_rho", ">= 0")
     if config.loss.risk:
