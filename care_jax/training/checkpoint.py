@@ -1,0 +1,192 @@
+"""Checkpoints (orbax CheckpointManager; atomic: orbax writes into a temporary folder and renames
+it when complete) and `load_planner` for evaluation.
+
+Run directory layout:
+    <workdir>/config.json            the resolved config (written once, checked on resume)
+    <workdir>/checkpoints/<step>/    periodic, keep the last `train.keep`
+    <workdir>/best/<step>/           best on validation (one kept)
+    <workdir>/metrics.jsonl, tb/     logs
+Each checkpoint holds two items: `state` (the whole TrainState as a state dict) and `meta`
+(JSON: step, batch-source state, validation metric).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import flax
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+
+CONFIG_FILE = "config.json"
+COMMIT_FILE = "_CHECKPOINT_METADATA"  # orbax writes it last, before the atomic rename
+PERIODIC = "checkpoints"
+BEST = "best"
+
+
+def manager(directory: Path, keep: int) -> ocp.CheckpointManager:
+    opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(Path(directory).absolute(), options=opts)
+
+
+def save(mgr: ocp.CheckpointManager, step: int, state, meta: dict) -> None:
+    """Save (blocking) unless this step is already saved."""
+    if int(step) in mgr.all_steps():
+        if int(step) in complete_steps(mgr):
+            return
+        shutil.rmtree(Path(mgr.directory) / str(int(step)))  # an incomplete leftover: rewrite it
+        mgr.reload()
+    sd = flax.serialization.to_state_dict(jax.device_get(state))
+    mgr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(sd), meta=ocp.args.JsonSave(meta)),
+             force=True)
+    mgr.wait_until_finished()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is unreadable, or was written by a run with other shapes."""
+
+
+def complete_steps(mgr: ocp.CheckpointManager) -> list[int]:
+    """Steps whose directory orbax finished (holds its commit metadata file). An incomplete step
+    directory (half copied, or left by an interrupted non-atomic write) is never restored."""
+    return [s for s in mgr.all_steps() if (Path(mgr.directory) / str(s) / COMMIT_FILE).is_file()]
+
+
+def latest_complete_step(mgr: ocp.CheckpointManager) -> int | None:
+    steps = complete_steps(mgr)
+    return max(steps) if steps else None
+
+
+def _shapes(tree) -> dict[str, tuple]:
+    return {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def restore(mgr: ocp.CheckpointManager, target_state, step: int | None = None):
+    """-> (state, meta) from `step` (default latest complete), shaped like `target_state`.
+    Raises CheckpointError naming the checkpoint when it is unreadable or its shapes differ from
+    the target's (orbax would otherwise silently slice or pad arrays to the target shape)."""
+    step = latest_complete_step(mgr) if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {mgr.directory}")
+    where = Path(mgr.directory) / str(step)
+    target = flax.serialization.to_state_dict(jax.device_get(target_state))
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    try:
+        saved = ocp.StandardCheckpointer().metadata(where / "state")
+        saved = _shapes(getattr(saved, "item_metadata", saved))
+        if not saved:
+            raise ValueError("it lists no arrays")
+    except Exception as e:  # missing / corrupted metadata: many exception types
+        raise CheckpointError(f"checkpoint {where}: unreadable metadata ({type(e).__name__}: {str(e)[:300]}); "
+                              "delete this step directory to resume from an earlier one") from e
+    want = _shapes(abstract)
+    diffs = [f"{k}: saved {saved.get(k, '<missing>')} vs now {want.get(k, '<missing>')}"
+             for k in sorted(set(saved) | set(want)) if saved.get(k) != want.get(k)]
+    if diffs:
+        raise CheckpointError(f"checkpoint {where} does not fit this config's state ({len(diffs)} array(s) differ: "
+                              + "; ".join(diffs[:5]) + "): it was written by a run with another config")
+    try:
+        out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                       meta=ocp.args.JsonRestore()))
+    except Exception as e:  # tensorstore / zstd / json errors
+        raise CheckpointError(f"checkpoint {where}: corrupted or truncated ({type(e).__name__}: {str(e)[:300]}); "
+                              "delete this step directory to resume from an earlier one") from e
+    return flax.serialization.from_state_dict(target_state, out["state"]), dict(out["meta"])
+
+
+def config_to_json(config: ml_collections.ConfigDict) -> str:
+    return json.dumps(json.loads(config.to_json_best_effort()), sort_keys=True, indent=1)
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: saved {a!r} vs now {b!r}"]
+
+
+def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict) -> None:
+    """Write the resolved config, or refuse a workdir that holds a different one. Then check the
+    workdir can be written (a probe file): an unwritable or full disk fails here, before step 1."""
+    path = Path(workdir) / CONFIG_FILE
+    text = config_to_json(config)
+    if path.exists():
+        saved = json.loads(path.read_text())
+        diffs = _diff(saved, json.loads(text))
+        if diffs:
+            raise ValueError(
+                f"workdir {workdir} holds a run with a different config ({len(diffs)} field(s) differ: "
+                + "; ".join(diffs[:8]) + "). Use another --workdir, or the same config to resume.")
+    tmp = path.with_suffix(".json.tmp")
+    probe = Path(workdir) / ".write_probe"
+    try:
+        Path(workdir).mkdir(parents=True, exist_ok=True)
+        if not path.exists():
+            tmp.write_text(text)
+            tmp.replace(path)
+        with open(probe, "wb") as f:  # a checkpoint-sized write would be slow; 64 KiB finds a full disk
+            f.write(b"\0" * 65536)
+            f.flush()
+            os.fsync(f.fileno())
+        probe.unlink()
+    except OSError as e:
+        for leftover in (tmp, probe):
+            try:
+                leftover.unlink()
+            except OSError:
+                pass
+        raise OSError(e.errno, f"workdir {workdir} is not writable ({e.strerror or e}): training needs it for "
+                      "config.json, checkpoints and logs") from e
+
+
+def read_config(run_dir: Path) -> ml_collections.ConfigDict:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: not a care_jax run directory")
+    d = json.loads(path.read_text())
+    return ml_collections.ConfigDict(_lists_to_tuples(d))
+
+
+def _lists_to_tuples(d):
+    if isinstance(d, dict):
+        return {k: _lists_to_tuples(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return tuple(d)
+    return d
+
+
+def resolve_checkpoint(path: str | Path) -> tuple[Path, Path, int]:
+    """A run directory (-> best, else latest periodic checkpoint) or one checkpoint directory
+    (<run>/{checkpoints,best}/<step>) -> (run_dir, manager_dir, step)."""
+    p = Path(path).absolute()
+    if (p / CONFIG_FILE).exists():
+        for sub in (BEST, PERIODIC):
+            d = p / sub
+            if d.is_dir():
+                steps = sorted(int(x.name) for x in d.iterdir() if x.name.isdigit() and (x / COMMIT_FILE).is_file())
+                if steps:
+                    return p, d, steps[-1]
+        raise FileNotFoundError(f"run directory {p} holds no checkpoint (looked in {BEST}/ and {PERIODIC}/)")
+    if p.name.isdigit() and (p.parent.parent / CONFIG_FILE).exists():
+        return p.parent.parent, p.parent, int(p.name)
+    raise FileNotFoundError(f"{p} is neither a run directory (with {CONFIG_FILE}) nor a checkpoint directory <run>/checkpoints/<step>")
+
+
+def load_planner(path: str | Path):
+    """-> (config, model, params) from a run directory (best, else latest checkpoint) or a checkpoint
+    directory. Use as `model.apply({'params': params}, inputs, train=False)`."""
+    from care_jax.model import build_model
+
+    run_dir, mdir, step = resolve_checkpoint(path)
+    config = read_config(run_dir)
+    mgr = ocp.CheckpointManager(mdir, options=ocp.CheckpointManagerOptions(read_only=True))
+    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    params = jax.tree.map(jax.numpy.asarray, out["state"]["params"])
+    return config, build_model(config, map_groups=1), params
