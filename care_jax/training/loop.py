@@ -376,6 +376,8 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
         logger.close()
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
+        if hasattr(train_source, "close"):
+            train_source.close()
     return {"status": status, "step": step, "val": last_val, "best_val": best_val, "state": state,
             "trainer": trainer}
 
