@@ -52,7 +52,10 @@ SCRIPT = textwrap.dedent("""
     for k in p1:
         if invariant(k):
             continue
-        np.testing.assert_allclose(p1[k], p8[k], rtol=1e-4, atol=1e-5, err_msg=str(k))
+        # atol 1e-4 = a tenth of one Adam step at lr 1e-3: near-symmetric parameters (e.g. the score
+        # head's LayerNorm bias, which shifts all modes' logits almost equally) still get noise-level
+        # gradients that Adam normalises; the losses and gradient norms above are compared tightly.
+        np.testing.assert_allclose(p1[k], p8[k], rtol=1e-4, atol=1e-4, err_msg=str(k))
         n += 1
     assert n > 50, n
     print("SHARDING_OK", l1, l8)
