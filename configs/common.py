@@ -30,7 +30,7 @@ def get_config() -> ml_collections.ConfigDict:
     ))
     # Defaults and reasons are documented on care_jax.risk.RiskConfig.
     c.risk = ml_collections.ConfigDict(dict(
-        r_ego=1.5, r_obs=1.0, beta_clr=4.0, margin_clr=1.0, alpha=0.9, lambda_cvar=1.0, norm_clip=3.0,
+        r_ego=1.5, r_obs=1.0, beta_clr=5.0, margin_clr=1.0, alpha=0.9, lambda_cvar=1.0, norm_clip=3.0,
     ))
     # Planner (care_jax.model.build_model). PlanTF's released sizes.
     c.model = ml_collections.ConfigDict(dict(
@@ -84,6 +84,12 @@ def get_config() -> ml_collections.ConfigDict:
         prob=0.5, low=(-1.0, -0.75, -0.35, -1.0, -0.5, -0.2), high=(1.0, 0.75, 0.35, 1.0, 0.5, 0.2),
         rear_to_center=1.461, num_check_agents=10,
     ))
+    # Synthetic world generator (care_jax.data.synthetic.SyntheticConfig).
+    c.synthetic = ml_collections.ConfigDict(dict(
+        traffic_gap=22.0, p_risk=0.6, p_bicycle=0.35, max_attempts=6, random_transform=True,
+    ))
+    # Closed-loop simulation (care_jax.sim.rollout.SimConfig; tracker/bicycle/idm keep their defaults).
+    c.sim = ml_collections.ConfigDict(dict(num_steps=150))
     return c
 
 

@@ -208,7 +208,7 @@ def test_run_tasks_order_and_errors():
     with pytest.raises(ValueError):
         parallel.run_tasks(math.sqrt, [4, -1], workers=1)
     with pytest.raises(ValueError, match="backend"):
-        parallel.run_tasks(math.sqrt, [4], backend="ray")
+        parallel.run_tasks(math.sqrt, [4], backend="threads")
 
 
 def test_cli_synthetic_requires_num(tmp_path, capsys):
