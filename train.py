@@ -61,8 +61,8 @@ def main(argv):
     logging.getLogger("care_jax.train").info("%s at step %d; best validation %s = %.4f; last validation %s", out["status"], out["step"],
                  config.train.get("best_metric", "task"), out["best_val"],
                  {k: round(v, 4) for k, v in out["val"].items()})
-    if out["status"] == "preempted":
-        sys.exit(143)
+    # A preempted run (SIGTERM) has saved its checkpoint and exits 0, as a finished one does; the
+    # log line above says which ("preempted at step N"), and rerunning the command resumes.
 
 
 def _parse_flags(argv):

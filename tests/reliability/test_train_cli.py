@@ -204,7 +204,7 @@ def test_kill_9_at_a_random_step_then_resume_equals_uninterrupted(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_saves_a_final_checkpoint_and_exits_in_bounded_time(tmp_path):
-    """~75 s on 2 busy shared cores. train.py's contract: exit status 143 (128 + SIGTERM) = 'preempted, checkpoint saved'."""
+    """~75 s on 2 busy shared cores. train.py's contract: a checkpoint is saved and the exit status is 0."""
     wd = tmp_path / "run"
     p = _start(wd)
     _wait_for(lambda: len(_logged_steps(wd)) >= 3, p)
@@ -213,7 +213,7 @@ def test_sigterm_saves_a_final_checkpoint_and_exits_in_bounded_time(tmp_path):
     rc = p.wait(timeout=60)
     dt = time.monotonic() - t0
     err = p.stderr.read()
-    assert rc == 143, f"exit status {rc}: {err[-2000:]}"
+    assert rc == 0, f"exit status {rc}: {err[-2000:]}"
     assert dt < 30, f"took {dt:.1f} s to stop after SIGTERM"
     assert "SIGTERM: saved a checkpoint at step" in err
     last = max(_logged_steps(wd))
