@@ -55,9 +55,13 @@ def _project(corners: jax.Array, axis: jax.Array):
 
 
 def box_overlap(c1, yaw1, l1, w1, c2, yaw2, l2, w2) -> jax.Array:
-    """Separating-axis test for two oriented boxes (broadcasting). True where they intersect
-    (touching counts as intersecting)."""
-    yaw1, yaw2 = jnp.asarray(yaw1, jnp.float32), jnp.asarray(yaw2, jnp.float32)
+    """Separating-axis test for two oriented boxes. Every argument broadcasts against the others
+    (centres [..., 2], the rest [...]). True where they intersect (touching counts)."""
+    scalars = [jnp.asarray(x, jnp.float32) for x in (yaw1, l1, w1, yaw2, l2, w2)]
+    c1, c2 = jnp.asarray(c1, jnp.float32), jnp.asarray(c2, jnp.float32)
+    shape = jnp.broadcast_shapes(*(x.shape for x in scalars), c1.shape[:-1], c2.shape[:-1])
+    yaw1, l1, w1, yaw2, l2, w2 = (jnp.broadcast_to(x, shape) for x in scalars)
+    c1, c2 = jnp.broadcast_to(c1, shape + (2,)), jnp.broadcast_to(c2, shape + (2,))
     k1 = box_corners(c1, yaw1, l1, w1)
     k2 = box_corners(c2, yaw2, l2, w2)
     k1, k2 = jnp.broadcast_arrays(k1, k2)

@@ -77,8 +77,7 @@ def collides(inputs: W.ModelInputs, pose: jax.Array, cfg: AugmentConfig) -> jax.
     a_xy = inputs.agent_xy[:k, -1]
     a_yaw = inputs.agent_yaw[:k, -1]
     a_w, a_l = inputs.agent_shape[:k, -1, 0], inputs.agent_shape[:k, -1, 1]
-    b = lambda x: jnp.broadcast_to(x, (k,) + jnp.shape(x))  # noqa: E731  (box_overlap wants equal shapes)
-    hit = G.box_overlap(b(centre), b(pose[2]), b(length), b(width), a_xy, a_yaw, a_l, a_w)
+    hit = G.box_overlap(centre, pose[2], length, width, a_xy, a_yaw, a_l, a_w)
     return jnp.any(hit & inputs.agent_valid[:k, -1])
 
 

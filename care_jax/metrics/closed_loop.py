@@ -196,7 +196,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     cur_lane = _current_lane(center_in_lane, center_aligned, adj, lanes.lane_type, step_valid)
 
     # ---- collisions
-    overlap = MG.boxes_overlap(center[None], yaw[None], e_len, e_wid, a_xy, a_yaw, a_len, a_wid) & a_valid  # [A, S]
+    overlap = G.box_overlap(center[None], yaw[None], e_len, e_wid, a_xy, a_yaw, a_len, a_wid) & a_valid  # [A, S]
     hits_so_far = jnp.cumsum(overlap.astype(jnp.int32), -1)
     first_contact = overlap & (hits_so_far == 1)
     collided = hits_so_far >= 1  # this or an earlier step
@@ -234,7 +234,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
 
     def hits_at(xs):  # one projection time: ego [S, 2], agents [A, S, 2] -> [S] any relevant hit
         ec, ac = xs
-        return jnp.any(MG.boxes_overlap(ec[None], yaw[None], e_len, e_wid, ac, a_yaw, a_len, a_wid) & tracks, 0)
+        return jnp.any(G.box_overlap(ec[None], yaw[None], e_len, e_wid, ac, a_yaw, a_len, a_wid) & tracks, 0)
 
     any_t = jax.lax.map(hits_at, (jnp.moveaxis(e_c, 1, 0), jnp.moveaxis(a_c, 2, 0))).T  # [S, K]
     ttc_proj = jnp.where(jnp.any(any_t, -1), times[jnp.argmax(any_t, -1)], jnp.inf)

@@ -92,12 +92,3 @@ def successor_matrix(successors: jax.Array, num_lanes: int) -> jax.Array:
     """[L, S] successor indices (-1 = none) -> [L, L] bool adjacency (i -> j)."""
     onehot = (successors[..., None] == jnp.arange(num_lanes)) & (successors[..., None] >= 0)
     return jnp.any(onehot, -2)
-
-
-def boxes_overlap(c1, yaw1, l1, w1, c2, yaw2, l2, w2) -> jax.Array:
-    """`geometry.box_overlap` with every argument broadcast to a common shape first."""
-    shape = jnp.broadcast_shapes(jnp.shape(yaw1), jnp.shape(yaw2), jnp.shape(l1), jnp.shape(w1), jnp.shape(l2),
-                                 jnp.shape(w2), jnp.shape(c1)[:-1], jnp.shape(c2)[:-1])
-    b = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), shape)  # noqa: E731
-    bc = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), shape + (2,))  # noqa: E731
-    return G.box_overlap(bc(c1), b(yaw1), b(l1), b(w1), bc(c2), b(yaw2), b(l2), b(w2))

@@ -287,12 +287,8 @@ class RuleBasedPlanner(Planner):
         e_c = pts[:, ks] + r2c * jnp.stack([jnp.cos(head[:, ks]), jnp.sin(head[:, ks])], -1)  # [Pp, K, 2]
         tk = (ks + 1) * DT
         f_xy = a_xy[None] + tk[:, None, None] * a_vel[None]  # [K, N, 2]
-        Pp, K, N = e_c.shape[0], ks.shape[0], a_xy.shape[0]
-        bs = (Pp, K, N)
-        hit = G.box_overlap(jnp.broadcast_to(e_c[:, :, None], bs + (2,)), jnp.broadcast_to(head[:, ks][:, :, None], bs),
-                            jnp.broadcast_to(ego_len, bs), jnp.broadcast_to(ego_wid, bs),
-                            jnp.broadcast_to(f_xy[None], bs + (2,)), jnp.broadcast_to(a_yaw, bs),
-                            jnp.broadcast_to(a_shape[:, 1], bs), jnp.broadcast_to(a_shape[:, 0], bs))
+        hit = G.box_overlap(e_c[:, :, None], head[:, ks][:, :, None], ego_len, ego_wid,
+                            f_xy[None], a_yaw, a_shape[:, 1], a_shape[:, 0])  # [Pp, K, N]
         collide = jnp.any(hit & a_ok[None, None], axis=(1, 2))
         kd = jnp.array([c.proposal_steps // 2 - 1, c.proposal_steps - 1])
         corners = G.box_corners(pts[:, kd] + r2c * jnp.stack([jnp.cos(head[:, kd]), jnp.sin(head[:, kd])], -1),
