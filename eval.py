@@ -33,18 +33,21 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-gif", action="store_true")
     ap.add_argument("--gif-every", type=int, default=3, help="simulation steps per GIF frame")
+    ap.add_argument("--select", default="logit", choices=("logit", "risk"),
+                    help="mode a checkpoint executes: logit (highest probability) or risk (eq. 13-15 at "
+                         "inference: -log p + lambda_cvar * tail risk against its own agent predictions)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
 
 
-def load_learned(path: str):
+def load_learned(path: str, select: str = "logit"):
     from care_jax.sim.planners import LearnedPlanner
 
     p = Path(path)
     if not p.exists():
         raise SystemExit(f"eval.py: checkpoint {path!r} not found (expected a run directory or a checkpoint directory)")
     try:
-        return LearnedPlanner.from_checkpoint(p, name=p.name or str(p))
+        return LearnedPlanner.from_checkpoint(p, name=p.name or str(p), select=select)
     except Exception as e:  # noqa: BLE001 - re-raised with context
         raise SystemExit(f"eval.py: cannot load checkpoint {path!r} as a planner "
                          f"(missing or incompatible run config / parameters): {type(e).__name__}: {e}") from e
@@ -60,7 +63,7 @@ def main(argv=None) -> int:
     bad = [m for m in modes if m not in runner.MODES]
     if bad:
         raise SystemExit(f"eval.py: unknown mode(s) {bad}; expected a subset of {list(runner.MODES)}")
-    planners = [load_learned(c) for c in args.ckpt]
+    planners = [load_learned(c, args.select) for c in args.ckpt]
     for names in args.planner:
         for n in names.split(","):
             if n.strip():
@@ -139,6 +142,7 @@ def main(argv=None) -> int:
 
     extra = {"args": vars(args), "modes": list(modes), "elapsed_s": elapsed}
     report.write_metrics_json(results, out / "metrics.json", extra)
+    report.write_clearance(results, out / "clearance.npz")
     header = (f"Planners: {', '.join(results)}. Splits: {', '.join(split_names)}. Modes: {', '.join(modes)}. "
               f"{args.num_steps} steps at 10 Hz. Simulation + scoring took {elapsed:.1f} s.")
     report.write_report(results, out / "report.md", header, plot_files)

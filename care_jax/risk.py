@@ -65,16 +65,9 @@ class RiskConfig:
 
     @classmethod
     def from_config(cls, cfg) -> "RiskConfig":
-        if cfg is None:
-            return cls()
-        if isinstance(cfg, cls):
-            return cfg
-        d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"RiskConfig: unknown field(s) {sorted(unknown)}; expected {sorted(names)}")
-        return cls(**{k: float(v) for k, v in d.items()})
+        from care_jax.config_util import dataclass_from
+
+        return dataclass_from(cls, cfg, convert=float)
 
 
 # A pytree too (all fields are leaves), so a config can be passed traced as well as static.

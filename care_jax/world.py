@@ -116,19 +116,9 @@ class FeatureConfig:
 
 
 def _dataclass_from(cls, cfg):
-    if cfg is None:
-        return cls()
-    if isinstance(cfg, cls):
-        return cfg
-    if hasattr(cfg, "to_dict"):
-        cfg = cfg.to_dict()
-    elif dataclasses.is_dataclass(cfg):
-        cfg = dataclasses.asdict(cfg)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(cfg) - names
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}; expected a subset of {sorted(names)}")
-    return cls(**dict(cfg))
+    from care_jax.config_util import dataclass_from
+
+    return dataclass_from(cls, cfg)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -104,7 +104,8 @@ VARIANTS = {
 
 
 def variant_config(variant: str, arg: str | None = None) -> ml_collections.ConfigDict:
-    """The config of one paper variant; `arg` = None/'' (full run) or 'smoke' (tiny, < 3 min on 2 CPU cores)."""
+    """The config of one paper variant; `arg` = None/'' (full run), 'smoke' (tiny, < 3 min on 2 CPU
+    cores) or 'study' (the reduced budget of experiments/, a few minutes on one CPU core)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
     c = get_config()
@@ -117,7 +118,9 @@ def variant_config(variant: str, arg: str | None = None) -> ml_collections.Confi
         return c
     if arg == "smoke":
         return apply_smoke(c)
-    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '' or 'smoke'")
+    if arg == "study":
+        return apply_study(c)
+    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '', 'smoke' or 'study'")
 
 
 def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -139,4 +142,26 @@ def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.train.eval_every = 100
     c.train.eval_batches = 4
     c.data.num_scenes = 160
+    return c
+
+
+def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The reduced budget of the reproduction study (experiments/run_study.py, RESULTS.md): a
+    quarter-width, 3-layer PlanTF (dim 32) trained for 800 steps of 32 samples on a 1,200-scene
+    synthetic set, sized so that one run takes about 5 minutes on one CPU core and 22 runs plus
+    their evaluation fit a 2-core machine in about 1.5 hours.
+    Every variant and seed shares this dataset (the data section does not depend on the seed)."""
+    c = apply_smoke(c)
+    c.features.num_agents = 16
+    c.features.max_polylines = 64
+    c.model.encoder_depth = 3
+    c.model.num_heads = 4
+    c.train.batch_size = 32
+    c.train.num_steps = 800
+    c.train.warmup_steps = 50
+    c.train.log_every = 50
+    c.train.eval_every = 400
+    c.train.eval_batches = 8
+    c.data.num_scenes = 1200
+    c.data.loader_workers = 1
     return c

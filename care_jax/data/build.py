@@ -53,11 +53,16 @@ class BuildOptions:
 
     @classmethod
     def from_config(cls, cfg: Any = None) -> "BuildOptions":
-        if cfg is None:
-            return cls()
-        d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        """From the `data` section: its other keys (DATA_KEYS_ELSEWHERE) are read by
+        default_dataset and the loader; any other unknown key is a typo and raises."""
+        from care_jax.config_util import dataclass_from
+
+        return dataclass_from(cls, cfg, ignore=DATA_KEYS_ELSEWHERE)
+
+
+# Keys of the `data` config section that are not build options (source and its size, the cache,
+# the loader, the random test source).
+DATA_KEYS_ELSEWHERE = ("source", "num_scenes", "seed", "cache_dir", "loader_workers", "shuffle_seed", "num_train")
 
 
 SOURCE_SECTIONS = ("synthetic", "nuplan", "scenarionet")

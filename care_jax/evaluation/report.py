@@ -57,6 +57,20 @@ def write_metrics_json(results: dict, path, extra: dict | None = None) -> dict:
     return data
 
 
+def write_clearance(results: dict, path) -> None:
+    """Per-step clearance of every scenario (the input of the tail-risk plots) as one .npz:
+    arrays `<planner>|<split>|<mode>` [N, S] (m) and `<planner>|<split>|ids` (scenario ids)."""
+    arrays = {}
+    for pname, splits in results.items():
+        for sname, r in splits.items():
+            arrays[f"{pname}|{sname}|ids"] = np.array([row["id"] for row in r["per_scenario"]])
+            for m, c in r["clearance"].items():
+                arrays[f"{pname}|{sname}|{m}"] = np.asarray(c, np.float32)
+    tmp = Path(path).with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+
+
 def _fmt(x):
     return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100.0 * x:.2f}"
 

@@ -13,6 +13,7 @@ they come from care_jax.metrics. Every per-scenario metric dict must hold a "sco
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 import time
 from typing import Any, Callable, Iterable, Sequence
@@ -53,6 +54,7 @@ def nuplan_ols(world: W.World, log: SimLog) -> dict:
     return d
 
 
+@functools.lru_cache(maxsize=1)
 def default_metric_fns() -> MetricFns:
     try:
         from care_jax.metrics import closed_loop, open_loop  # noqa: F401
@@ -132,6 +134,15 @@ class Progress:
             sys.stderr.write("\n")
 
 
+@functools.lru_cache(maxsize=16)
+def _score_fn(metric_fns: MetricFns, mode: str):
+    """Jitted, vmapped (metrics, clearance) of one mode; cached so that every planner reuses it."""
+    if mode == "ols":
+        return jax.jit(jax.vmap(lambda w, log: (metric_fns.ols(w, log), clearance(w, log))))
+    reactive = mode == "r_cls"
+    return jax.jit(jax.vmap(lambda w, log: (metric_fns.cls(w, log, reactive), clearance(w, log))))
+
+
 def evaluate_planner(planner: Planner, worlds: Iterable[W.World], modes: Sequence[str] = MODES,
                      metric_fns: MetricFns | None = None, sim_cfg: SimConfig | None = None,
                      build_fn: Callable | None = None, batch_size: int = 16, seed: int = 0,
@@ -147,12 +158,7 @@ def evaluate_planner(planner: Planner, worlds: Iterable[W.World], modes: Sequenc
     fns = {}
     for m in modes:
         cfg = dataclasses.replace(sim_cfg, reactive=(m == "r_cls"), open_loop=(m == "ols"))
-        roll = make_rollout(planner, cfg, build_fn)
-        if m == "ols":
-            score = jax.jit(jax.vmap(lambda w, log: (metric_fns.ols(w, log), clearance(w, log))))
-        else:
-            score = jax.jit(jax.vmap(lambda w, log, r=(m == "r_cls"): (metric_fns.cls(w, log, r), clearance(w, log))))
-        fns[m] = (roll, score)
+        fns[m] = (make_rollout(planner, cfg, build_fn), _score_fn(metric_fns, m))
 
     per_scen, clear, kept = [], {m: [] for m in modes}, []
     bar = Progress(total, planner.name, progress)

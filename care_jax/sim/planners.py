@@ -97,30 +97,72 @@ class ConstantVelocityPlanner(Planner):
         return jnp.stack([v * tt, jnp.zeros_like(tt), jnp.zeros_like(tt)], -1)
 
 
-class LearnedPlanner(Planner):
-    """A trained planner: `model.apply({'params': params}, inputs[None], train=False)` then the
-    highest-scoring mode (`care_jax.model.planner.best_plan`)."""
+SELECTIONS = ("logit", "risk")
 
-    def __init__(self, model, params, name: str = "learned"):
+
+class LearnedPlanner(Planner):
+    """A trained planner: `model.apply({'params': params}, inputs[None], train=False)`, then the mode
+    to execute:
+      * select="logit" (default, PlanTF and the paper): the highest-probability mode;
+      * select="risk": the risk-aware score of training (eq. 13-15) used at inference,
+        argmin_k -log p_k + lambda_cvar r_k, with r_k the tail risk of mode k against the model's
+        own agent predictions (`risk_cfg`, by default the checkpoint's risk section)."""
+
+    def __init__(self, model, params, name: str = "learned", select: str = "logit", risk_cfg=None):
+        if select not in SELECTIONS:
+            raise ValueError(f"select must be one of {SELECTIONS}, got {select!r}")
         self.model = model
         self.params = params
         self.name = name
+        self.select = select
+        if select == "risk":
+            from care_jax.risk import RiskConfig
+
+            risk_cfg = RiskConfig.from_config(risk_cfg) if risk_cfg is not None else RiskConfig()
+        self.risk_cfg = risk_cfg if select == "risk" else None
 
     @classmethod
-    def from_checkpoint(cls, path, name: str | None = None):
+    def from_checkpoint(cls, path, name: str | None = None, select: str = "logit"):
         from care_jax.training.checkpoint import load_planner
 
         config, model, params = load_planner(path)
-        obj = cls(model, params, name or str(path))
+        obj = cls(model, params, name or str(path), select=select,
+                  risk_cfg=config.get("risk") if select == "risk" else None)
         obj.config = config
         return obj
+
+    # The weights are an argument of the jitted rollout, not part of the program: two checkpoints of
+    # the same architecture (e.g. seeds of one variant) share one compiled rollout.
+    def _key(self):
+        return (type(self), self.model, self.select, self.risk_cfg)
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, LearnedPlanner) and self._key() == other._key()
 
     def plan(self, params, inputs, world, aux, t, key):
         from care_jax.model.planner import best_plan
 
         batched = jax.tree_util.tree_map(lambda x: x[None], inputs)
         out = self.model.apply({"params": params}, batched, train=False)
-        return best_plan(out)[0]
+        if self.select == "logit":
+            return best_plan(out)[0]
+        return risk_aware_plan(out, batched, self.risk_cfg)[0]
+
+
+def risk_aware_plan(out, inputs: W.ModelInputs, risk_cfg) -> jax.Array:
+    """[B, F, 3] plan of the mode argmin_k -log p_k + lambda_cvar r_k (eq. 13-15), r_k = tail risk
+    of mode k against the predicted agents (as in training, care_jax.training.losses)."""
+    from care_jax import risk as R
+    from care_jax.model.planner import best_plan
+    from care_jax.training.losses import obstacles_from_prediction
+
+    obs_xy, obs_valid = obstacles_from_prediction(inputs, out.agent_pred)
+    r = R.tail_risk(out.trajectory[..., :2], obs_xy, obs_valid, risk_cfg)
+    k = R.risk_aware_mode(out.logits, r, risk_cfg.lambda_cvar)
+    return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
 
 
 # ----------------------------------------------------------------------------------------------

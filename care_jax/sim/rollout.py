@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 from typing import Any, Callable
 
 import jax
@@ -40,31 +41,16 @@ class SimConfig:
     def from_config(cls, cfg: Any = None, **overrides) -> "SimConfig":
         """From None / SimConfig / mapping / ConfigDict (a `sim` section or a full config).
         Nested sections `tracker`, `bicycle`, `idm` may be given as mappings."""
-        if cfg is None:
-            cfg = {}
+        from care_jax.config_util import as_dict, dataclass_from
+
         if isinstance(cfg, cls):
             return dataclasses.replace(cfg, **overrides)
-        if hasattr(cfg, "to_dict"):
-            cfg = cfg.to_dict()
-        cfg = dict(cfg)
+        cfg = as_dict(cfg)
         if "sim" in cfg and isinstance(cfg["sim"], dict):
             cfg = dict(cfg["sim"])
         cfg.update(overrides)
-        nested = {"tracker": TrackerConfig, "bicycle": BicycleParams, "idm": AG.IDMConfig}
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(cfg) - names
-        if unknown:
-            raise ValueError(f"SimConfig: unknown field(s) {sorted(unknown)}; expected a subset of {sorted(names)}")
-        out = {}
-        for k, v in cfg.items():
-            if k in nested and isinstance(v, dict):
-                sub_names = {f.name for f in dataclasses.fields(nested[k])}
-                bad = set(v) - sub_names
-                if bad:
-                    raise ValueError(f"SimConfig.{k}: unknown field(s) {sorted(bad)}; expected {sorted(sub_names)}")
-                v = nested[k](**{kk: tuple(vv) if isinstance(vv, list) else vv for kk, vv in v.items()})
-            out[k] = v
-        return cls(**out)
+        return dataclass_from(cls, cfg, nested={"tracker": TrackerConfig, "bicycle": BicycleParams,
+                                                "idm": AG.IDMConfig})
 
 
 def default_build_fn(feature_cfg: Any = None) -> Callable:
@@ -73,7 +59,27 @@ def default_build_fn(feature_cfg: Any = None) -> Callable:
         from care_jax.data import features
     except ImportError as e:  # pragma: no cover - depends on the checkout
         raise ImportError("care_jax.data.features is required by the simulator (the shared feature builder)") from e
-    return lambda world, t: features.build(world, t, feature_cfg, with_targets=True)
+    return _FeatureBuild(features.build, feature_cfg)
+
+
+class _FeatureBuild:
+    """`features.build(world, t, cfg, with_targets=True)`, equal (and hashed) by the config's value,
+    so that planners built from equal configs share one compiled rollout."""
+
+    def __init__(self, build, feature_cfg):
+        self.build, self.cfg = build, feature_cfg
+        from care_jax.config_util import as_dict
+
+        self.key = None if feature_cfg is None else json.dumps(as_dict(feature_cfg), sort_keys=True, default=str)
+
+    def __call__(self, world, t):
+        return self.build(world, t, self.cfg, with_targets=True)
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _FeatureBuild) and self.key == other.key
 
 
 def _dus(x, update, t, axis):
