@@ -124,7 +124,7 @@ def collect_showcase(training: dict) -> dict:
     cfg = variant_config("care", "study")
     sim_cfg = SimConfig.from_config(cfg.sim)
     worlds = {}
-    for w in splits.iter_split(SHOWCASE_SPLIT, cfg, None, None, None):
+    for w in splits.iter_split(SHOWCASE_SPLIT, cfg, None, None, 1):
         from care_jax import world as W
 
         ty = W.SCENARIO_TYPES[int(w.scenario_type)]
@@ -143,8 +143,7 @@ def collect_showcase(training: dict) -> dict:
             rep = jax.tree_util.tree_map(np.asarray, tail_risk_report(log))
             out[ty]["series"][name] = {k: np.round(rep[f"plan_{k}"].astype(float), 5).tolist()
                                        for k in ("var", "cvar")} | {
-                "valid": rep["plan_valid"].astype(int).tolist(),
-                "min_clearance": float(np.min(runner.clearance(w, jax.tree_util.tree_map(np.asarray, log))))}
+                "valid": rep["plan_valid"].astype(int).tolist()}
         print(f"showcase: {name}", flush=True)
     return out
 
@@ -195,6 +194,14 @@ def variant_evals(summary, variant, select="logit", group="main"):
 def cell(evs, split, mode, key="score", scale=100.0):
     m, sd, n = mean_sd([metric(e, split, mode, key) for e in evs])
     return fmt(m, sd, n, scale)
+
+
+def scenario_score(summary, eval_key, split, scenario_id, mode):
+    e = summary["evals"].get(eval_key)
+    for row in (e or {}).get("splits", {}).get(split, {}).get("scores", []):
+        if row[0] == scenario_id:
+            return row[2 + MODES.index(mode)]
+    return None
 
 
 def splits_present(summary):
@@ -476,14 +483,23 @@ def render(summary) -> None:
         "alpha 0.9, the training risk's settings). Top: the per-step series; bottom: their ECDF (left = safer).\n",
     ]
     for ty, f in figs:
-        parts += [f"### {ty}\n", "| Planner | mean per-step CVaR | max per-step CVaR | min clearance (m) |", "|---|---|---|---|"]
-        for key, ss in _series_group(summary["showcase"][ty]["series"], summary).items():
+        sc = summary["showcase"][ty]
+        parts += [f"### {ty}\n", "| Planner | mean per-step VaR | mean per-step CVaR | max per-step CVaR | "
+                  "R-CLS of this scenario (x100) |", "|---|---|---|---|---|"]
+        names = {}
+        for name in sc["series"]:
+            key = name if name.startswith("ref:") else summary["training"].get(name, {}).get("variant", name)
+            names.setdefault(key, []).append(name)
+        for key, ss in _series_group(sc["series"], summary).items():
             title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else S.VARIANT_TITLES.get(key, key)
-            cm = [np.mean(np.asarray(s["cvar"])[np.asarray(s["valid"], bool)]) for s in ss]
-            cx = [np.max(np.asarray(s["cvar"])[np.asarray(s["valid"], bool)]) for s in ss]
-            mc = [s["min_clearance"] for s in ss]
-            parts.append(f"| {title} (n={len(ss)}) | {fmt(*mean_sd(cm)[:2], scale=1, digits=3)} | "
-                         f"{fmt(*mean_sd(cx)[:2], scale=1, digits=3)} | {fmt(*mean_sd(mc)[:2], scale=1, digits=2)} |")
+            ok = lambda s: np.asarray(s["valid"], bool)  # noqa: E731
+            vm = [np.mean(np.asarray(s["var"])[ok(s)]) for s in ss]
+            cm = [np.mean(np.asarray(s["cvar"])[ok(s)]) for s in ss]
+            cx = [np.max(np.asarray(s["cvar"])[ok(s)]) for s in ss]
+            rc = [scenario_score(summary, n, SHOWCASE_SPLIT, sc["scenario"], "r_cls") for n in names[key]]
+            parts.append(f"| {title} (n={len(ss)}) | {fmt(*mean_sd(vm)[:2], scale=1, digits=3)} | "
+                         f"{fmt(*mean_sd(cm)[:2], scale=1, digits=3)} | {fmt(*mean_sd(cx)[:2], scale=1, digits=3)} | "
+                         f"{fmt(*mean_sd(rc)[:2])} |")
         parts += ["", f"![{ty}](" + rel(f) + ")\n"]
     parts += ["## Ablations (CARE, seed 0 unless noted; x100 for scores)\n",
               "Validation columns are the last validation of the run (`tail_risk_chosen` = mean tail risk of "

@@ -53,8 +53,8 @@ def train_cmd(run: S.Run, preset: str) -> list[str]:
 
 def eval_cmd(ev: S.Eval, real: list[str]) -> list[str]:
     cmd = [PY, "eval.py", f"--out={ev.out}", f"--per-type={S.PER_TYPE}", f"--batch-size={S.EVAL_BATCH}",
-           "--no-gif", "--quiet"]
-    for s in list(S.SYNTHETIC_SPLITS) + real:
+           "--no-gif", "--quiet", "--modes=" + ",".join(ev.modes)]
+    for s in list(S.SYNTHETIC_SPLITS) + (real if ev.real else []):
         cmd.append(f"--split={s}")
     if ev.run is None:
         cmd.append("--planner=" + ",".join(S.REFERENCE_PLANNERS))

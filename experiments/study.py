@@ -52,6 +52,8 @@ class Eval:
     run: str | None  # training run whose best checkpoint is scored; None = reference planners
     select: str = "logit"  # logit | risk (the mode the checkpoint executes, eval.py --select)
     what: str = ""
+    modes: tuple = ("ols", "nr_cls", "r_cls")
+    real: bool = True  # also the real ScenarioNet scenes
 
     @property
     def out(self) -> Path:
@@ -64,12 +66,11 @@ def main_runs() -> list[Run]:
 
 
 def ablation_runs() -> list[Run]:
-    """One seed each, against care-s0 (same seed)."""
+    """One seed each, against care-s0 (same seed). Two points per sweep (the default and one other
+    value): what the 2-core session budget allowed; add values here and re-run to extend."""
     a = [
-        ("care-lcvar0.25", ("risk.lambda_cvar=0.25",), "CARE, lambda_cvar 0.25 (default 1)"),
-        ("care-lcvar4", ("risk.lambda_cvar=4.0",), "CARE, lambda_cvar 4"),
+        ("care-lcvar4", ("risk.lambda_cvar=4.0",), "CARE, lambda_cvar 4 (default 1)"),
         ("care-alpha0.5", ("risk.alpha=0.5",), "CARE, alpha 0.5 (default 0.9)"),
-        ("care-alpha0.99", ("risk.alpha=0.99",), "CARE, alpha 0.99"),
         ("care-l2", ("loss.mode_score=l2",), "CARE, l2 imitation score (default nll)"),
         ("care-m0", ("loss.alm_margin=0.0",), "CARE, ALM margin m = 0 (default 0.12)"),
         ("care-noalm", ("loss.alm=False",), "CARE without the ALM constraint (MDCA kept)"),
@@ -83,10 +84,14 @@ def all_runs() -> list[Run]:
 
 def evals() -> list[Eval]:
     """Every evaluation, in the order run_study schedules them after their training run."""
-    out = [Eval(r.name, r.name, what=r.what) for r in all_runs()]
+    # Ablations and risk-at-inference runs are scored closed loop only (and ablations on the
+    # synthetic splits only), to fit the session budget.
+    cl = ("nr_cls", "r_cls")
+    out = [Eval(r.name, r.name, what=r.what) if r.group == "main" else
+           Eval(r.name, r.name, what=r.what, modes=cl, real=False) for r in all_runs()]
     # Risk at inference time: the executed mode picked by the risk-aware score of training.
-    out += [Eval(f"{v}-s{s}-risksel", f"{v}-s{s}", "risk", f"{VARIANT_TITLES[v]}, risk-aware mode at inference")
-            for s in SEEDS for v in ("care", "car")]
+    out += [Eval(f"{v}-s{s}-risksel", f"{v}-s{s}", "risk", f"{VARIANT_TITLES[v]}, risk-aware mode at inference",
+                 modes=cl) for s in SEEDS for v in ("care", "car")]
     out.append(Eval("reference", None, what="reference planners"))
     return out
 
