@@ -256,6 +256,46 @@ def per_seed_table(summary) -> str:
     return "\n".join(lines)
 
 
+FACTORS = (  # 2 x 2 design of the paper's variants: (name, variants with the factor, variants without)
+    ("risk module (Base+Risk, CARE) - (Base, CAR)", ("base_risk", "care"), ("base", "car")),
+    ("MDCA + ALM (CAR, CARE) - (Base, Base+Risk)", ("car", "care"), ("base", "base_risk")),
+    ("CARE - CAR", ("care",), ("car",)),
+    ("CAR - PlanTF (SDE)", ("car",), ("plantf",)),
+)
+
+
+def factor_table(summary) -> str:
+    """Effect of each factor per seed (seed s: mean over the variants with it minus mean over those
+    without, all at seed s), then mean ± sd over seeds. Seeds are not paired in any deeper sense
+    (each variant's seed draws its own initialisation); the sd shows how stable the sign is."""
+    spl = [s for s in splits_present(summary) if s in S.SYNTHETIC_SPLITS]
+    cols = [(s, m, k) for s in spl for m in ("nr_cls", "r_cls") for k in ("score",)]
+    cols.append(("test-hard", "r_cls", "no_at_fault_collisions"))
+    cols.append(("test-hard", "r_cls", "drivable_area_compliance"))
+    head = ("| Effect (x100) | " + " | ".join(
+        f"{s} {MODE_TITLES[m]}" + ("" if k == "score" else f" {dict((b, a) for a, b in TABLE2)[k]}") for s, m, k in cols)
+        + " |")
+    lines = [head, "|" + "---|" * (len(cols) + 1)]
+    by_seed = {}
+    for e in summary["evals"].values():
+        t = summary["training"].get(e["run"] or "", {})
+        if e["run"] and e["select"] == "logit" and t.get("group") == "main":
+            by_seed.setdefault(t["seed"], {})[t["variant"]] = e
+    for label, with_, without in FACTORS:
+        cells = []
+        for s, m, k in cols:
+            eff = []
+            for seed, evs in sorted(by_seed.items()):
+                a = [metric(evs[v], s, m, k) if v in evs else None for v in with_]
+                b = [metric(evs[v], s, m, k) if v in evs else None for v in without]
+                if None not in a + b:  # a seed counts only with every variant of both sides scored
+                    eff.append(np.mean(a) - np.mean(b))
+            mu, sd, n = mean_sd(eff)
+            cells.append(("+" if mu is not None and mu > 0 else "") + fmt(mu, sd) + (f" (n={n})" if n else ""))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def ablation_table(summary) -> str:
     cols = [(s, m) for s in S.SYNTHETIC_SPLITS for m in ("nr_cls", "r_cls")]
     extra = ("min_ade", "mode_best", "tail_risk_chosen", "alm_g")
@@ -473,6 +513,10 @@ def render(summary) -> None:
         "Collisions = no at-fault collision (multiplier), TTC = time to collision within bound, Drivable = drivable "
         "area compliance, Comfort = comfortable, Progress = ego progress ratio, Speed = speed-limit compliance; "
         "each the mean over scenarios of the per-scenario value.\n", table2(summary), "",
+        "### Factor effects\n",
+        "The four variants Base, Base+Risk, CAR and CARE form a 2 x 2 design (risk module on/off x MDCA+ALM "
+        "on/off). Per seed: mean of the variants with the factor minus the mean of those without; then mean ± "
+        "sd over seeds.\n", factor_table(summary), "",
         "### test-hard R-CLS by scenario type (mean over seeds, x100)\n", per_type_table(summary), "",
         "### Per run\n", per_seed_table(summary), "",
         "![training](" + rel(S.RESULTS_DIR / "training_curves.png") + ")\n",

@@ -80,6 +80,9 @@ def test_render_writes_tables_with_mean_and_sd_and_figures(tmp_path, monkeypatch
     assert "risk-aware (eq. 13-15) | 1 | 60.0 |" in md  # the risk-at-inference row
     # showcase: mean over valid steps only (0.1, 0.2 -> 0.15) and the scenario's R-CLS
     assert "| CARE (n=2) | 0.150 ± 0.000 | 0.250 ± 0.000 | 0.300 ± 0.000 | 60.0 ± 14.1 |" in md
+    # factor effects: per seed CARE - CAR = 0.3 at both seeds; factors needing Base have no cells
+    assert "| CARE - CAR | +30.0 ± 0.0 (n=2) |" in md
+    assert re.search(r"\| risk module [^|]*\| - \|", md)
     assert md.rstrip().endswith("hand-written")
     for f in ("scores.png", "training_curves.png", "tail_risk_starting_right_turn.png"):
         assert (tmp_path / "results" / f).stat().st_size > 5000
