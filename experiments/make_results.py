@@ -504,7 +504,7 @@ def render(summary) -> None:
         "- **Spread**: mean ± sample standard deviation over seeds (n in the table). With 70 scenarios per split "
         "the scenario sampling alone moves a CLS mean by about ±4 points (binomial-like standard error), so "
         "differences below ~5 points are not evidence either way.\n",
-        "Reproduce: `python experiments/run_study.py` (resumable; about 1.5 h on 2 CPU cores), then "
+        "Reproduce: `python experiments/run_study.py` (resumable; about 2 h on 2 CPU cores), then "
         "`python experiments/make_results.py` re-draws every figure and table (from the committed "
         "`summary.json` when the runs are absent).\n",
         "## Table 1: overall scores (x100)\n", table1(summary), "",

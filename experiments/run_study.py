@@ -13,7 +13,7 @@ Jobs (train then eval of one run) go to `--jobs` worker slots, each pinned to it
 when taskset is available; XLA's persistent compilation cache is shared so that seeds of one
 variant compile once. Logs: experiments/runs/<name>/study.log.
 
-    python experiments/run_study.py                    # everything (about 1.5 h on 2 CPU cores)
+    python experiments/run_study.py                    # everything (about 2 h on 2 CPU cores)
     python experiments/run_study.py --only care-s0     # one run (and its evaluations)
     python experiments/run_study.py --group main       # the 15 main runs only
     python experiments/run_study.py --dry-run          # print the commands
