@@ -269,12 +269,11 @@ def factor_table(summary) -> str:
     without, all at seed s), then mean ± sd over seeds. Seeds are not paired in any deeper sense
     (each variant's seed draws its own initialisation); the sd shows how stable the sign is."""
     spl = [s for s in splits_present(summary) if s in S.SYNTHETIC_SPLITS]
-    cols = [(s, m, k) for s in spl for m in ("nr_cls", "r_cls") for k in ("score",)]
-    cols.append(("test-hard", "r_cls", "no_at_fault_collisions"))
-    cols.append(("test-hard", "r_cls", "drivable_area_compliance"))
+    cols = [(s, m, "score") for s in spl for m in ("nr_cls", "r_cls")]
+    cols += [("test-hard", "r_cls", "no_at_fault_collisions"), ("test-hard", "r_cls", "drivable_area_compliance")]
+    sub_title = {key: title for title, key in TABLE2}
     head = ("| Effect (x100) | " + " | ".join(
-        f"{s} {MODE_TITLES[m]}" + ("" if k == "score" else f" {dict((b, a) for a, b in TABLE2)[k]}") for s, m, k in cols)
-        + " |")
+        f"{s} {MODE_TITLES[m]}" + ("" if k == "score" else f" {sub_title[k]}") for s, m, k in cols) + " |")
     lines = [head, "|" + "---|" * (len(cols) + 1)]
     by_seed = {}
     for e in summary["evals"].values():
