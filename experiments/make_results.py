@@ -276,10 +276,9 @@ def factor_table(summary) -> str:
         f"{s} {MODE_TITLES[m]}" + ("" if k == "score" else f" {sub_title[k]}") for s, m, k in cols) + " |")
     lines = [head, "|" + "---|" * (len(cols) + 1)]
     by_seed = {}
-    for e in summary["evals"].values():
-        t = summary["training"].get(e["run"] or "", {})
-        if e["run"] and e["select"] == "logit" and t.get("group") == "main":
-            by_seed.setdefault(t["seed"], {})[t["variant"]] = e
+    for v in S.VARIANTS:
+        for e in variant_evals(summary, v):
+            by_seed.setdefault(summary["training"][e["run"]]["seed"], {})[v] = e
     for label, with_, without in FACTORS:
         cells = []
         for s, m, k in cols:
