@@ -18,8 +18,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_features import random_world, reference  # noqa: E402
 
-from care_jax import world as W  # noqa: E402
-from care_jax.data import features as F  # noqa: E402
+from care_jax import datatypes  # noqa: E402
+from care_jax.data import features as features_lib  # noqa: E402
 
 
 def main():
@@ -28,11 +28,11 @@ def main():
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--ref-samples", type=int, default=8)
     a = p.parse_args()
-    sizes, cfg = W.WorldSizes(), W.FeatureConfig()
+    sizes, cfg = datatypes.WorldSizes(), datatypes.FeatureConfig()
     worlds = [random_world(s, sizes) for s in range(a.batch)]
     ts = np.full((a.batch,), sizes.now, np.int32)
-    stacked = W.to_jax(W.stack_worlds(worlds))
-    fn = jax.jit(jax.vmap(lambda w, t: F.build(w, t, cfg)))
+    stacked = datatypes.to_jax(datatypes.stack_worlds(worlds))
+    fn = jax.jit(jax.vmap(lambda w, t: features_lib.build(w, t, cfg)))
     t0 = time.perf_counter()
     jax.block_until_ready(fn(stacked, jnp.asarray(ts)))
     compile_s = time.perf_counter() - t0

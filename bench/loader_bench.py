@@ -15,11 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from care_jax import testing as TW
-from care_jax import world as W
-from care_jax.data import build as B
-from care_jax.data import loader as LD
-
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.data import build
+from care_jax.data import loader as loader_lib
 TRAIN_RATE = 30.0  # samples/s, upper end of the training-step estimate
 
 
@@ -29,12 +28,12 @@ def _tasks(args, cfg):
 
 def _load(seed, args, cfg):
     rng = np.random.default_rng(seed)
-    agents = tuple(TW.AgentSpec(float(rng.uniform(-60, 60)), float(rng.uniform(-8, 8)), float(rng.uniform(-5, 10)))
+    agents = tuple(testing.AgentSpec(float(rng.uniform(-60, 60)), float(rng.uniform(-8, 8)), float(rng.uniform(-5, 10)))
                    for _ in range(40))
-    yield TW.straight_road(W.WorldSizes(), num_lanes=4, agents=agents, scenario_id=f"bench-{seed}")
+    yield testing.straight_road(datatypes.WorldSizes(), num_lanes=4, agents=agents, scenario_id=f"bench-{seed}")
 
 
-B.register_source("bench_stub", _tasks, _load)
+build.register_source("bench_stub", _tasks, _load)
 
 
 def main():
@@ -46,13 +45,13 @@ def main():
     a = p.parse_args()
     root = Path(a.dir or tempfile.mkdtemp(prefix="loader_bench_"))
     t0 = time.perf_counter()
-    out = B.build_dataset("bench_stub", root / "ds", None, B.BuildOptions(stride=10, frames_per_scene=0,
+    out = build.build_dataset("bench_stub", root / "ds", None, build.BuildOptions(stride=10, frames_per_scene=0,
                           val_fraction=0.0, test_fraction=0.0, tasks_per_job=8), {"num": a.scenes}, progress=False)
     build_s = time.perf_counter() - t0
     size_mb = sum(f.stat().st_size for f in (out / "train").glob("*.npz")) / 1e6
     print(f"dataset: {out} ({size_mb:.1f} MB on disk, built in {build_s:.1f}s)")
     for w in a.workers:
-        ld = LD.Loader(out, "train", batch_size=32, workers=w, process_index=0, process_count=1,
+        ld = loader_lib.Loader(out, "train", batch_size=32, workers=w, process_index=0, process_count=1,
                        num_epochs=a.epochs, shards_per_group=2)
         first = time.perf_counter()
         it = iter(ld)

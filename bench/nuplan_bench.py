@@ -29,10 +29,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-from care_jax import world as W  # noqa: E402
-from care_jax.data import nuplan as N  # noqa: E402
-from care_jax.data import nuplan_map as NM  # noqa: E402
-from care_jax.data.nuplan_db import read_tables  # noqa: E402
+from care_jax import datatypes  # noqa: E402
+from care_jax.data import nuplan  # noqa: E402
+from care_jax.data.nuplan import city_map  # noqa: E402
+from care_jax.data.nuplan.db import read_tables  # noqa: E402
 
 DEVKIT_SAMPLES_PER_S_PER_CORE = 1e6 / (20 * 3600 * 48)
 
@@ -145,7 +145,7 @@ def main():
     args = ap.parse_args()
     global REPEAT
     REPEAT = args.repeat
-    sizes = W.WorldSizes()
+    sizes = datatypes.WorldSizes()
     print(f"cpu: 1 process (os.cpu_count()={os.cpu_count()}, load average {os.getloadavg()[0]:.1f}), "
           f"WorldSizes default ({sizes.num_steps} steps), best of {REPEAT} runs")
 
@@ -155,7 +155,7 @@ def main():
         tot_s, tot_w, tot_f, tot_read = 0.0, 0, 0, 0.0
         for db in dbs:
             _, t_read = timed(lambda: read_tables(db))
-            recs, t_all = timed(lambda: list(N.iter_records(db, all_scenes=True)), key=db.name)
+            recs, t_all = timed(lambda: list(nuplan.iter_records(db, all_scenes=True)), key=db.name)
             frames = sum(int(np.asarray(r.world.ego.valid).sum()) for r in recs)
             tot_s += t_all; tot_w += len(recs); tot_f += frames; tot_read += t_read
             tot_cpu = CPU_TIMES.get("__real__", 0.0) + CPU_TIMES[db.name]
@@ -175,9 +175,9 @@ def main():
         gpkg = Path(d) / "maps" / "us-pa-pittsburgh-hazelwood" / "9.17.1937" / "map.gpkg"
         gpkg.parent.mkdir(parents=True)
         _, t_write = timed(lambda: write_map(str(gpkg), geographic=True, features=feats), 1)
-        NM._load_map_cached.cache_clear()
-        m, t_load = timed(lambda: NM._load_map(str(gpkg)))  # uncached load
-        NM.load_map(gpkg)  # and fill the cache used below
+        city_map._load_map_cached.cache_clear()
+        m, t_load = timed(lambda: city_map._load_map(str(gpkg)))  # uncached load
+        city_map.load_map(gpkg)  # and fill the cache used below
         print(f"  synthetic map: {n_obj} lanes+connectors, {sum(len(v) for v in feats.values())} features, "
               f"{gpkg.stat().st_size / 1e6:.1f} MB; load (WKB + UTM + graph) {t_load:.2f} s")
         db = Path(d) / "synthetic_log.db"
@@ -185,8 +185,8 @@ def main():
                   tags={r: ["stopping_with_lead"] for r in range(100, 1100, 20)})
         for label, mr in (("synthetic log, no map", None), ("synthetic log + city map", Path(d) / "maps")):
             def run():
-                NM.load_map(gpkg)._resampled.clear()  # cold lane cache on every run (reuse only within it)
-                return list(N.iter_records(db, mr, scenario_types=N.CHALLENGE_TYPES, all_scenes=True))
+                city_map.load_map(gpkg)._resampled.clear()  # cold lane cache on every run (reuse only within it)
+                return list(nuplan.iter_records(db, mr, scenario_types=nuplan.CHALLENGE_TYPES, all_scenes=True))
 
             recs, t = timed(run, key=label)
             frames = sum(int(np.asarray(r.world.ego.valid).sum()) for r in recs)

@@ -18,10 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from care_jax import risk as R
-
-
-def numpy_tail_risk(ego, obs, valid, cfg: R.RiskConfig):
+from care_jax import risk as risk_lib
+def numpy_tail_risk(ego, obs, valid, cfg: risk_lib.RiskConfig):
     """Vectorised NumPy: [B,M,T,2], [B,N,T,2], [B,N,T] -> [B,M]."""
     d = np.linalg.norm(ego[:, :, None] - obs[:, None], axis=-1) - cfg.r_eff  # [B,M,N,T]
     logits = np.where(valid[:, None], -cfg.beta_clr * d, -np.inf)
@@ -56,7 +54,7 @@ def time_fn(fn, repeats):
 
 def bench(b, m, t, n, repeats, cfg):
     ego, obs, valid = make_inputs(b, m, t, n)
-    jitted = jax.jit(R.tail_risk, static_argnums=3)
+    jitted = jax.jit(risk_lib.tail_risk, static_argnums=3)
     args = [jnp.asarray(x) for x in (ego, obs, valid)]
     t0 = time.perf_counter()
     compiled = jitted.lower(*args, cfg).compile()
@@ -85,7 +83,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     repeats = 3 if args.quick else 10
-    cfg = R.RiskConfig()
+    cfg = risk_lib.RiskConfig()
     configs = [(32, 6, 80, 32)]
     configs += [(b, 6, 80, 32) for b in (8, 64, 128)]
     configs += [(32, 6, 80, n) for n in (8, 64, 128)]

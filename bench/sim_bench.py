@@ -29,9 +29,8 @@ def load_features(path):
         mod = importlib.util.module_from_spec(spec)
         sys.modules["care_jax.data.features"] = mod
         spec.loader.exec_module(mod)
-        import care_jax.data as d
-
-        d.features = mod
+        from care_jax import data
+        data.features = mod
     from care_jax.data import features
 
     return features
@@ -39,23 +38,22 @@ def load_features(path):
 
 def make_worlds(n, seed=0):
     """Synthetic scenes when the generator exists, else straight roads with 24 random agents."""
-    from care_jax import world as W
+    from care_jax import datatypes
 
     try:
         from care_jax.data import synthetic
 
-        return W.stack_worlds([synthetic.generate(seed + i) for i in range(n)])
+        return datatypes.stack_worlds([synthetic.generate(seed + i) for i in range(n)])
     except ImportError:
-        from care_jax import testing as TT
-
+        from care_jax import testing
         rng = np.random.default_rng(seed)
         ws = []
         for i in range(n):
-            ag = tuple(TT.AgentSpec(x=float(rng.uniform(-40, 150)), y=3.5 * int(rng.integers(0, 3)),
+            ag = tuple(testing.AgentSpec(x=float(rng.uniform(-40, 150)), y=3.5 * int(rng.integers(0, 3)),
                                     vx=float(rng.uniform(0, 12))) for _ in range(24))
-            ws.append(TT.straight_road(num_lanes=3, ego_speed=float(rng.uniform(3, 12)), agents=ag,
+            ws.append(testing.straight_road(num_lanes=3, ego_speed=float(rng.uniform(3, 12)), agents=ag,
                                        scenario_id=f"bench_{i}"))
-        return W.stack_worlds(ws)
+        return datatypes.stack_worlds(ws)
 
 
 def timed(fn, *args):
@@ -122,7 +120,7 @@ def main(argv=None):
         from configs.plantf import get_config
         from care_jax.model.planner import build_model
         from care_jax.sim.planners import LearnedPlanner
-        from care_jax import world as W
+        from care_jax import datatypes
 
         cfg = get_config()
         model = build_model(cfg, map_groups=1)

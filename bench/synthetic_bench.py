@@ -26,9 +26,9 @@ from collections import defaultdict  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from care_jax import world as W  # noqa: E402
-from care_jax.data import synth_checks as C  # noqa: E402
-from care_jax.data import synthetic as S  # noqa: E402
+from care_jax import datatypes  # noqa: E402
+from care_jax.data.synthetic import checks as checks_lib  # noqa: E402
+from care_jax.data import synthetic  # noqa: E402
 
 
 def main():
@@ -44,23 +44,23 @@ def main():
     gen_cpu = 0.0
     for seed in range(args.start, args.start + args.num):
         t0, c0 = time.perf_counter(), time.process_time()
-        w, info = S.generate_with_info(seed)
+        w, info = synthetic.generate_with_info(seed)
         gen_time += time.perf_counter() - t0
         gen_cpu += time.process_time() - c0
         st = w.scenario_type_name()
-        d = C.box_distances(w)[:, 20:]
-        veh = np.asarray(w.agents.type) == W.VEHICLE
-        ok = C.comfort_ok(w)
-        ctr = C.ego_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float))
+        d = checks_lib.box_distances(w)[:, 20:]
+        veh = np.asarray(w.agents.type) == datatypes.VEHICLE
+        ok = checks_lib.comfort_ok(w)
+        ctr = checks_lib.ego_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float))
         row = dict(
-            scenes=1, collide=float(C.ego_collisions(w).any()), redraw=float(info.attempts > 1),
+            scenes=1, collide=float(checks_lib.ego_collisions(w).any()), redraw=float(info.attempts > 1),
             dropped=info.dropped_agents, near5=float(np.mean(d.min(0) < 5.0)),
             near5_veh=float(np.mean(d[veh].min(0) < 5.0)) if veh.any() else 0.0,
             near5_ctr=float(np.mean(np.where(np.asarray(w.agents.valid), np.linalg.norm(
                 np.asarray(w.agents.xy, float) - ctr[None], axis=-1), np.inf)[:, 20:].min(0) < 5.0)),
             near2_box=float(np.mean(d.min(0) < 2.0)),
             hard_brake=float(np.asarray(w.ego.accel).min() < -2.5), comfort=float(all(ok.values())),
-            drivable=float(C.inside_drivable(w, ctr).mean()), red=float(C.red_light_crossings(w) > 0),
+            drivable=float(checks_lib.inside_drivable(w, ctr).mean()), red=float(checks_lib.red_light_crossings(w) > 0),
             moved=float(np.linalg.norm(np.asarray(w.ego.xy[-1] - w.ego.xy[20])) > 5.0),
             agents=float(np.asarray(w.agents.valid).any(1).sum()),
             cut_in=float(info.cut_ins > 0), pull_out=float(info.pull_outs > 0), step_out=float(info.step_outs > 0),
@@ -92,7 +92,7 @@ def main():
         "| type | n | collide | near 5 m % | near 5 m veh % | hard brake % | comfort % | moved > 5 m % |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for st in S.SYNTHETIC_TYPES:
+    for st in synthetic.SYNTHETIC_TYPES:
         r = per[st]
         if not r["scenes"]:
             continue

@@ -31,7 +31,7 @@ from care_jax.model import build_model  # noqa: E402
 from care_jax.model.encoders import AgentHistoryEncoder, MapEncoder  # noqa: E402
 from care_jax.training.batches import random_inputs  # noqa: E402
 from care_jax.training.loop import Trainer, make_mesh  # noqa: E402
-from care_jax.world import FeatureConfig  # noqa: E402
+from care_jax.datatypes import FeatureConfig  # noqa: E402
 from configs.common import variant_config  # noqa: E402
 
 PEER_SPS, PEER_CEIL, PEER_FRAC, PEER_GFLOP = 8.0, 68.0, 0.52, 143.0

@@ -15,6 +15,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from care_jax import datatypes
+
 
 @dataclasses.dataclass(frozen=True)
 class RiskConfig:
@@ -218,3 +220,11 @@ def risk_profile(z: jax.Array, alpha, valid=None) -> dict[str, jax.Array]:
         "mean_excess": mean_excess(z, alpha, valid),
         "cvar": cvar(z, alpha, valid),
     }
+
+
+def obstacles_from_prediction(inputs: datatypes.ModelInputs, agent_pred: jax.Array):
+    """Predicted agent positions (absolute, ego frame) [B, N, T, 2] and validity [B, N, T]."""
+    present = inputs.agent_xy[:, :, -1]
+    obs_xy = present[:, :, None, :] + agent_pred
+    valid = inputs.agent_valid[:, :, -1]
+    return obs_xy, jnp.broadcast_to(valid[:, :, None], obs_xy.shape[:-1])

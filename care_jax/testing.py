@@ -10,7 +10,7 @@ import dataclasses
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
 
 @dataclasses.dataclass
@@ -21,11 +21,11 @@ class AgentSpec:
     vy: float = 0.0
     length: float = 4.5
     width: float = 2.0
-    type: int = W.VEHICLE
+    type: int = datatypes.VEHICLE
 
 
 def straight_road(
-    sizes: W.WorldSizes = W.WorldSizes(),
+    sizes: datatypes.WorldSizes = datatypes.WorldSizes(),
     num_lanes: int = 2,
     lane_width: float = 3.5,
     length: float = 400.0,
@@ -34,13 +34,13 @@ def straight_road(
     agents: tuple[AgentSpec, ...] = (),
     speed_limit: float = 15.0,
     scenario_id: str = "straight_road",
-) -> W.World:
+) -> datatypes.World:
     """Lanes i = 0..num_lanes-1 have centrelines y = i * lane_width, x from -50 to length - 50.
 
     The ego rear axle starts at (0, ego_y) with heading 0 and constant speed; every lane is on the
     route; the goal is the far end of the ego's lane.
     """
-    w = W.empty_world(sizes)
+    w = datatypes.empty_world(sizes)
     T, P = sizes.num_steps, sizes.lane_points
     t = np.arange(T, dtype=np.float32) * 0.1
     e = w.ego
@@ -85,8 +85,8 @@ def straight_road(
 
     w = w.replace(
         route=r.replace(goal=np.array([length - 50.0, ego_lane * lane_width, 0.0], np.float32), has_goal=np.bool_(True)),
-        scenario_id=W.encode_id(scenario_id),
-        source=np.int32(W.SOURCES.index("synthetic")),
+        scenario_id=datatypes.encode_id(scenario_id),
+        source=np.int32(datatypes.SOURCES.index("synthetic")),
         num_valid_steps=np.int32(T),
     )
-    return W.validate_world(w)
+    return datatypes.validate_world(w)

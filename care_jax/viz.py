@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
-AGENT_COLORS = {W.VEHICLE: "#1f77b4", W.PEDESTRIAN: "#d62728", W.BICYCLE: "#2ca02c", W.STATIC: "#7f7f7f"}
-TL_COLORS = {W.TL_GREEN: "#2ca02c", W.TL_YELLOW: "#ffbf00", W.TL_RED: "#d62728"}
+AGENT_COLORS = {datatypes.VEHICLE: "#1f77b4", datatypes.PEDESTRIAN: "#d62728", datatypes.BICYCLE: "#2ca02c", datatypes.STATIC: "#7f7f7f"}
+TL_COLORS = {datatypes.TL_GREEN: "#2ca02c", datatypes.TL_YELLOW: "#ffbf00", datatypes.TL_RED: "#d62728"}
 
 
 def _box(xy, yaw, length, width):
@@ -34,7 +34,7 @@ def draw_world(ax, world, t=None, sim_log=None, highlight_ego=True, radius=None)
     """Draw `world` at step t (default: the world's "now", history_steps - 1) onto `ax`.
 
     radius: if given, the view is the square of that half-width around the ego centre at t.
-    sim_log: a care_jax.sim.log.SimLog; its index is t - now (clamped to the log length).
+    sim_log: a care_jax.datatypes.SimLog; its index is t - now (clamped to the log length).
     Returns ax.
     """
     from matplotlib.patches import Polygon
@@ -54,7 +54,7 @@ def draw_world(ax, world, t=None, sim_log=None, highlight_ego=True, radius=None)
         ax.add_patch(Polygon(np.concatenate([left, right[::-1]]), closed=True, fc="#e6e6e6", ec="none", zorder=0))
     for k in np.nonzero(lanes.valid)[0]:
         pv = lanes.point_valid[k]
-        conn = lanes.lane_type[k] == W.LANE_CONNECTOR
+        conn = lanes.lane_type[k] == datatypes.LANE_CONNECTOR
         if not conn:
             for side in (lanes.left[k][pv], lanes.right[k][pv]):
                 ax.plot(side[:, 0], side[:, 1], color="#9a9a9a", lw=0.6, zorder=1)
@@ -124,7 +124,7 @@ def render_world(world, path, t=None, sim_log=None, title=None, radius=80.0, siz
     draw_world(ax, world, t=t, sim_log=sim_log, radius=radius)
     wd = _np(world)
     if title is None:
-        title = f"{W.decode_id(wd.scenario_id)}  {W.SCENARIO_TYPES[int(wd.scenario_type)]}"
+        title = f"{datatypes.decode_id(wd.scenario_id)}  {datatypes.SCENARIO_TYPES[int(wd.scenario_type)]}"
     ax.set_title(title, fontsize=9)
     ax.tick_params(labelsize=7)
     fig.tight_layout()

@@ -1,7 +1,7 @@
 """Shared configuration for every variant. Each section mirrors a library dataclass:
 
-  world     -> care_jax.world.WorldSizes        (padding sizes of a World)
-  features  -> care_jax.world.FeatureConfig     (sizes of the model inputs)
+  world     -> care_jax.datatypes.WorldSizes        (padding sizes of a World)
+  features  -> care_jax.datatypes.FeatureConfig     (sizes of the model inputs)
   risk      -> care_jax.risk.RiskConfig         (CVaR risk module)
   model     -> care_jax.model (planner sizes, ego encoder)
   loss      -> care_jax.training.losses         (mode choice, KL weight, ALM)

@@ -27,11 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from experiments import study as S  # noqa: E402
+from experiments import study as study_lib  # noqa: E402
 
-SUMMARY = S.RESULTS_DIR / "summary.json"
-RESULTS_MD = S.ROOT / "RESULTS.md"
-DISCUSSION = S.ROOT / "experiments" / "discussion.md"
+SUMMARY = study_lib.RESULTS_DIR / "summary.json"
+RESULTS_MD = study_lib.ROOT / "RESULTS.md"
+DISCUSSION = study_lib.ROOT / "experiments" / "discussion.md"
 MODES = ("ols", "nr_cls", "r_cls")
 MODE_TITLES = {"ols": "OLS", "nr_cls": "NR-CLS", "r_cls": "R-CLS"}
 SPLIT_TITLES = {"test-random": "test-random", "test-hard": "test-hard", "womd_scenarionet": "Waymo (real)",
@@ -68,7 +68,7 @@ def _eval_entry(planner_block: dict) -> dict:
 
 def collect_evals() -> dict:
     evals = {}
-    for ev in S.evals():
+    for ev in study_lib.evals():
         f = ev.out / "metrics.json"
         if not f.exists():
             continue
@@ -87,7 +87,7 @@ def collect_evals() -> dict:
 
 def collect_training() -> dict:
     out = {}
-    for run in S.all_runs():
+    for run in study_lib.all_runs():
         f = run.workdir / "metrics.jsonl"
         if not f.exists():
             continue
@@ -125,14 +125,14 @@ def collect_showcase(training: dict) -> dict:
     sim_cfg = SimConfig.from_config(cfg.sim)
     worlds = {}
     for w in splits.iter_split(SHOWCASE_SPLIT, cfg, None, None, 1):
-        from care_jax import world as W
+        from care_jax import datatypes
 
-        ty = W.SCENARIO_TYPES[int(w.scenario_type)]
+        ty = datatypes.SCENARIO_TYPES[int(w.scenario_type)]
         if ty in SHOWCASE_TYPES and ty not in worlds:
-            worlds[ty] = (W.decode_id(w.scenario_id), w)
+            worlds[ty] = (datatypes.decode_id(w.scenario_id), w)
     out = {ty: {"scenario": sid, "series": {}} for ty, (sid, _) in worlds.items()}
     planners = [(f"ref:{n}", make_planner(n), default_build_fn(cfg.features)) for n in ("log_replay", "rule_based")]
-    for run in S.main_runs():
+    for run in study_lib.main_runs():
         if not (training.get(run.name) or {}).get("done"):
             continue
         p = LearnedPlanner.from_checkpoint(run.workdir, name=run.name)
@@ -150,10 +150,10 @@ def collect_showcase(training: dict) -> dict:
 
 def collect() -> dict:
     training = collect_training()
-    summary = {"study": {"preset": "study", "per_type": S.PER_TYPE, "seeds": list(S.SEEDS),
-                         "splits": list(S.SYNTHETIC_SPLITS) + list(S.REAL_SPLITS)},
+    summary = {"study": {"preset": "study", "per_type": study_lib.PER_TYPE, "seeds": list(study_lib.SEEDS),
+                         "splits": list(study_lib.SYNTHETIC_SPLITS) + list(study_lib.REAL_SPLITS)},
                "training": training, "evals": collect_evals(), "showcase": collect_showcase(training)}
-    S.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    study_lib.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     tmp = SUMMARY.with_suffix(".tmp")
     tmp.write_text(json.dumps(summary, indent=1))
     tmp.replace(SUMMARY)
@@ -211,16 +211,16 @@ def splits_present(summary):
 
 def table1(summary) -> str:
     spl = splits_present(summary)
-    cols = [(s, m) for s in spl for m in (MODES if s in S.SYNTHETIC_SPLITS else ("nr_cls", "r_cls"))]
+    cols = [(s, m) for s in spl for m in (MODES if s in study_lib.SYNTHETIC_SPLITS else ("nr_cls", "r_cls"))]
     head = "| Planner | n | " + " | ".join(f"{SPLIT_TITLES.get(s, s)} {MODE_TITLES[m]}" for s, m in cols) + " |"
     lines = [head, "|" + "---|" * (len(cols) + 2)]
     for key, e in summary["evals"].items():
         if key.startswith("ref:"):
             lines.append(f"| {e['what']} | - | " + " | ".join(fmt(metric(e, s, m)) for s, m in cols) + " |")
-    for v in S.VARIANTS:
+    for v in study_lib.VARIANTS:
         evs = variant_evals(summary, v)
         if evs:
-            lines.append(f"| {S.VARIANT_TITLES[v]} | {len(evs)} | " + " | ".join(cell(evs, s, m) for s, m in cols) + " |")
+            lines.append(f"| {study_lib.VARIANT_TITLES[v]} | {len(evs)} | " + " | ".join(cell(evs, s, m) for s, m in cols) + " |")
     return "\n".join(lines)
 
 
@@ -231,20 +231,20 @@ def table2(summary, split="test-hard", mode="r_cls") -> str:
         if key.startswith("ref:"):
             lines.append(f"| {e['what']} | - | " + " | ".join(fmt(metric(e, split, mode, k)) for _, k in TABLE2)
                          + f" | {fmt(metric(e, split, mode))} |")
-    for v in S.VARIANTS:
+    for v in study_lib.VARIANTS:
         evs = variant_evals(summary, v)
         if evs:
-            lines.append(f"| {S.VARIANT_TITLES[v]} | {len(evs)} | "
+            lines.append(f"| {study_lib.VARIANT_TITLES[v]} | {len(evs)} | "
                          + " | ".join(cell(evs, split, mode, k) for _, k in TABLE2) + f" | {cell(evs, split, mode)} |")
     return "\n".join(lines)
 
 
 def per_seed_table(summary) -> str:
-    spl = [s for s in splits_present(summary) if s in S.SYNTHETIC_SPLITS]
+    spl = [s for s in splits_present(summary) if s in study_lib.SYNTHETIC_SPLITS]
     cols = [(s, m) for s in spl for m in ("nr_cls", "r_cls")]
     lines = ["| Run | " + " | ".join(f"{s} {MODE_TITLES[m]}" for s, m in cols)
              + " | val minADE (m) | val mode_best | train s |", "|" + "---|" * (len(cols) + 4)]
-    for r in S.main_runs():
+    for r in study_lib.main_runs():
         e = summary["evals"].get(r.name)
         t = summary["training"].get(r.name, {})
         if e is None:
@@ -268,7 +268,7 @@ def factor_table(summary) -> str:
     """Effect of each factor per seed (seed s: mean over the variants with it minus mean over those
     without, all at seed s), then mean ± sd over seeds. Seeds are not paired in any deeper sense
     (each variant's seed draws its own initialisation); the sd shows how stable the sign is."""
-    spl = [s for s in splits_present(summary) if s in S.SYNTHETIC_SPLITS]
+    spl = [s for s in splits_present(summary) if s in study_lib.SYNTHETIC_SPLITS]
     cols = [(s, m, "score") for s in spl for m in ("nr_cls", "r_cls")]
     cols += [("test-hard", "r_cls", "no_at_fault_collisions"), ("test-hard", "r_cls", "drivable_area_compliance")]
     sub_title = {key: title for title, key in TABLE2}
@@ -276,7 +276,7 @@ def factor_table(summary) -> str:
         f"{s} {MODE_TITLES[m]}" + ("" if k == "score" else f" {sub_title[k]}") for s, m, k in cols) + " |")
     lines = [head, "|" + "---|" * (len(cols) + 1)]
     by_seed = {}
-    for v in S.VARIANTS:
+    for v in study_lib.VARIANTS:
         for e in variant_evals(summary, v):
             by_seed.setdefault(summary["training"][e["run"]]["seed"], {})[v] = e
     for label, with_, without in FACTORS:
@@ -295,7 +295,7 @@ def factor_table(summary) -> str:
 
 
 def ablation_table(summary) -> str:
-    cols = [(s, m) for s in S.SYNTHETIC_SPLITS for m in ("nr_cls", "r_cls")]
+    cols = [(s, m) for s in study_lib.SYNTHETIC_SPLITS for m in ("nr_cls", "r_cls")]
     extra = ("min_ade", "mode_best", "tail_risk_chosen", "alm_g")
     lines = ["| Run | " + " | ".join(f"{s} {MODE_TITLES[m]}" for s, m in cols) + " | test-hard collisions | "
              + " | ".join(f"val {k}" for k in extra) + " | final ALM lambda |",
@@ -313,7 +313,7 @@ def ablation_table(summary) -> str:
         lines.append(f"| CARE, 3 seeds (mean ± sd) | " + " | ".join(cell(care, s, m) for s, m in cols)
                      + f" | {cell(care, 'test-hard', 'r_cls', 'no_at_fault_collisions')} | "
                      + " | ".join("" for _ in extra) + " | |")
-    for name in ["care-s0"] + [r.name for r in S.ablation_runs()]:
+    for name in ["care-s0"] + [r.name for r in study_lib.ablation_runs()]:
         e = summary["evals"].get(name)
         if e is not None:
             lines.append(row(summary["training"].get(name, {}).get("what") or name, e, summary["training"].get(name, {})))
@@ -329,7 +329,7 @@ def risksel_table(summary) -> str:
         for sel, label in (("logit", "highest probability"), ("risk", "risk-aware (eq. 13-15)")):
             evs = variant_evals(summary, v, sel)
             if evs:
-                lines.append(f"| {S.VARIANT_TITLES[v]} | {label} | {len(evs)} | "
+                lines.append(f"| {study_lib.VARIANT_TITLES[v]} | {label} | {len(evs)} | "
                              + " | ".join(cell(evs, s, m) for s, m in cols)
                              + f" | {cell(evs, 'test-hard', 'r_cls', 'no_at_fault_collisions')} |")
     return "\n".join(lines)
@@ -338,7 +338,7 @@ def risksel_table(summary) -> str:
 def per_type_table(summary, split="test-hard", mode="r_cls") -> str:
     types = sorted({t for e in summary["evals"].values() for t in e["splits"].get(split, {}).get("per_type", {})})
     rows = [("Rule-based", [summary["evals"]["ref:rule_based"]] if "ref:rule_based" in summary["evals"] else [])]
-    rows += [(S.VARIANT_TITLES[v], variant_evals(summary, v)) for v in S.VARIANTS]
+    rows += [(study_lib.VARIANT_TITLES[v], variant_evals(summary, v)) for v in study_lib.VARIANTS]
     lines = ["| Type | " + " | ".join(n for n, evs in rows if evs) + " |", "|" + "---|" * (1 + sum(1 for _, e in rows if e))]
     for t in types:
         cells = []
@@ -382,7 +382,7 @@ def figure_showcase(summary, ty, path):
     groups = _series_group(sc["series"], summary)
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     for key, ss in groups.items():
-        title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else S.VARIANT_TITLES.get(key, key)
+        title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else study_lib.VARIANT_TITLES.get(key, key)
         col = COLORS.get(key)
         for j, q in enumerate(("var", "cvar")):
             arr = np.array([s[q] for s in ss], float)
@@ -414,7 +414,7 @@ def figure_scores(summary, path):
     spl = splits_present(summary)
     fig, axes = plt.subplots(1, len(spl), figsize=(3.6 * len(spl), 3.6), sharey=True, squeeze=False)
     for ax, s in zip(axes[0], spl):
-        for i, v in enumerate(S.VARIANTS):
+        for i, v in enumerate(study_lib.VARIANTS):
             for j, m in enumerate(("nr_cls", "r_cls")):
                 xs = [metric(e, s, m) for e in variant_evals(summary, v)]
                 xs = [x for x in xs if x is not None]
@@ -427,7 +427,7 @@ def figure_scores(summary, path):
             e = summary["evals"].get(key)
             if e and metric(e, s, "r_cls") is not None:
                 ax.axhline(metric(e, s, "r_cls") * 100, color=COLORS[key], ls=ls, lw=1, label=REF_TITLES[key[4:]] + " R-CLS")
-        ax.set_xticks(range(len(S.VARIANTS)), [S.VARIANT_TITLES[v] for v in S.VARIANTS], rotation=30, fontsize=8)
+        ax.set_xticks(range(len(study_lib.VARIANTS)), [study_lib.VARIANT_TITLES[v] for v in study_lib.VARIANTS], rotation=30, fontsize=8)
         ax.set_title(SPLIT_TITLES.get(s, s))
         ax.grid(alpha=0.3, axis="y")
     axes[0, 0].set_ylabel("score (x100); dots = seeds; light = NR-CLS, dark = R-CLS")
@@ -447,7 +447,7 @@ def figure_training(summary, path):
         steps = [r["step"] for r in t["val_curve"]]
         for ax, k in zip(axes, ("task", "min_ade", "mode_best")):
             ax.plot(steps, [r.get(k, np.nan) for r in t["val_curve"]], color=col, marker="o", ms=3,
-                    label=S.VARIANT_TITLES[t["variant"]] if t["seed"] == 0 else None)
+                    label=study_lib.VARIANT_TITLES[t["variant"]] if t["seed"] == 0 else None)
     for ax, k in zip(axes, ("validation task loss", "validation minADE (m)", "validation mode_best")):
         ax.set(xlabel="step", title=k)
         ax.grid(alpha=0.3)
@@ -463,18 +463,18 @@ def figure_training(summary, path):
 
 
 def render(summary) -> None:
-    S.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    study_lib.RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     figs = []
     for ty in SHOWCASE_TYPES:
         if ty in summary.get("showcase", {}):
-            f = S.RESULTS_DIR / f"tail_risk_{ty}.png"
+            f = study_lib.RESULTS_DIR / f"tail_risk_{ty}.png"
             figure_showcase(summary, ty, f)
             figs.append((ty, f))
-    figure_scores(summary, S.RESULTS_DIR / "scores.png")
-    figure_training(summary, S.RESULTS_DIR / "training_curves.png")
-    rel = lambda p: p.relative_to(S.ROOT).as_posix()  # noqa: E731
+    figure_scores(summary, study_lib.RESULTS_DIR / "scores.png")
+    figure_training(summary, study_lib.RESULTS_DIR / "training_curves.png")
+    rel = lambda p: p.relative_to(study_lib.ROOT).as_posix()  # noqa: E731
     tr = summary["training"]
-    n_main = sum(1 for r in S.main_runs() if r.name in summary["evals"])
+    n_main = sum(1 for r in study_lib.main_runs() if r.name in summary["evals"])
     walls = [t["wall_s"] for t in tr.values() if t.get("wall_s")]
     sps = [t["samples_per_s"] for t in tr.values() if t.get("samples_per_s")]
     ev_s = [e["elapsed_s"] for e in summary["evals"].values() if e.get("elapsed_s")]
@@ -489,14 +489,14 @@ def render(summary) -> None:
         "on 1,200 synthetic scenes x 4 frames (4,320 training samples), cosine schedule, PlanTF's augmentation. "
         "This is **about 1/16 of the paper's model width and well under 1 % of its training samples** "
         "(nuPlan 1M frames x 25 epochs); no paper-size run was made (no GPU was lent to this session).",
-        f"- {n_main} main runs (5 variants x {len(S.SEEDS)} seeds: {', '.join(map(str, S.SEEDS))}), "
-        f"{sum(1 for r in S.ablation_runs() if r.name in summary['evals'])} ablation runs (seed 0), "
+        f"- {n_main} main runs (5 variants x {len(study_lib.SEEDS)} seeds: {', '.join(map(str, study_lib.SEEDS))}), "
+        f"{sum(1 for r in study_lib.ablation_runs() if r.name in summary['evals'])} ablation runs (seed 0), "
         "risk-aware mode selection at inference for CAR and CARE, and three reference planners.",
         f"- Each run trained on one CPU core (two at a time): {np.median(walls) if walls else float('nan'):.0f} s "
         f"median wall per run including compile and validation, {np.median(sps) if sps else float('nan'):.0f} "
         f"samples/s median; each evaluation took {np.median(ev_s) if ev_s else float('nan'):.0f} s median.",
-        f"- Evaluation (`eval.py`, best validation checkpoint): the first {S.PER_TYPE} scenarios of each of the 14 "
-        f"types of the synthetic `test-random` and `test-hard` splits ({14 * S.PER_TYPE} each) and every real "
+        f"- Evaluation (`eval.py`, best validation checkpoint): the first {study_lib.PER_TYPE} scenarios of each of the 14 "
+        f"types of the synthetic `test-random` and `test-hard` splits ({14 * study_lib.PER_TYPE} each) and every real "
         "ScenarioNet scene in `../shared/data` (6 Waymo, 5 nuScenes; closed loop with log-replay or IDM agents), "
         "15 s at 10 Hz. Scores are nuPlan-style, x100.",
         "- **Spread**: mean ± sample standard deviation over seeds (n in the table). With 70 scenarios per split "
@@ -506,7 +506,7 @@ def render(summary) -> None:
         "`python experiments/make_results.py` re-draws every figure and table (from the committed "
         "`summary.json` when the runs are absent).\n",
         "## Table 1: overall scores (x100)\n", table1(summary), "",
-        "![scores](" + rel(S.RESULTS_DIR / "scores.png") + ")\n",
+        "![scores](" + rel(study_lib.RESULTS_DIR / "scores.png") + ")\n",
         "## Table 2: test-hard R-CLS sub-metrics (x100)\n",
         "Collisions = no at-fault collision (multiplier), TTC = time to collision within bound, Drivable = drivable "
         "area compliance, Comfort = comfortable, Progress = ego progress ratio, Speed = speed-limit compliance; "
@@ -517,7 +517,7 @@ def render(summary) -> None:
         "sd over seeds.\n", factor_table(summary), "",
         "### test-hard R-CLS by scenario type (mean over seeds, x100)\n", per_type_table(summary), "",
         "### Per run\n", per_seed_table(summary), "",
-        "![training](" + rel(S.RESULTS_DIR / "training_curves.png") + ")\n",
+        "![training](" + rel(study_lib.RESULTS_DIR / "training_curves.png") + ")\n",
         "## Tail risk in two showcase scenarios (the paper's fig. 3-4)\n",
         "For the first test-hard scenario of each type, every main checkpoint (all seeds) and two reference "
         "planners are re-simulated in R-CLS. At each step, the executed plan's frame risks over its horizon "
@@ -533,7 +533,7 @@ def render(summary) -> None:
             key = name if name.startswith("ref:") else summary["training"].get(name, {}).get("variant", name)
             names.setdefault(key, []).append(name)
         for key, ss in _series_group(sc["series"], summary).items():
-            title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else S.VARIANT_TITLES.get(key, key)
+            title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else study_lib.VARIANT_TITLES.get(key, key)
             ok = lambda s: np.asarray(s["valid"], bool)  # noqa: E731
             vm = [np.mean(np.asarray(s["var"])[ok(s)]) for s in ss]
             cm = [np.mean(np.asarray(s["cvar"])[ok(s)]) for s in ss]
@@ -556,19 +556,19 @@ def render(summary) -> None:
     tmp = RESULTS_MD.with_suffix(".tmp")
     tmp.write_text("\n".join(parts) + "\n")
     tmp.replace(RESULTS_MD)
-    print(f"wrote {rel(RESULTS_MD)} and {len(figs) + 2} figures in {rel(S.RESULTS_DIR)}")
+    print(f"wrote {rel(RESULTS_MD)} and {len(figs) + 2} figures in {rel(study_lib.RESULTS_DIR)}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--render", action="store_true", help="render from summary.json only")
     args = ap.parse_args(argv)
-    if not args.render and S.RUNS_DIR.is_dir() and any(S.RUNS_DIR.iterdir()):
+    if not args.render and study_lib.RUNS_DIR.is_dir() and any(study_lib.RUNS_DIR.iterdir()):
         summary = collect()
     elif SUMMARY.exists():
         summary = json.loads(SUMMARY.read_text())
     else:
-        raise SystemExit(f"make_results: neither {S.RUNS_DIR} nor {SUMMARY} exists: run experiments/run_study.py first")
+        raise SystemExit(f"make_results: neither {study_lib.RUNS_DIR} nor {SUMMARY} exists: run experiments/run_study.py first")
     render(summary)
     return 0
 

@@ -33,41 +33,41 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from experiments import study as S  # noqa: E402
+from experiments import study as study_lib  # noqa: E402
 
 PY = sys.executable
 
 
 def real_split_dirs() -> list[str]:
-    root = S.shared_data_root()
+    root = study_lib.shared_data_root()
     if root is None:
         return []
-    return [str(root / s) for s in S.REAL_SPLITS if (root / s).is_dir()]
+    return [str(root / s) for s in study_lib.REAL_SPLITS if (root / s).is_dir()]
 
 
-def train_cmd(run: S.Run, preset: str) -> list[str]:
+def train_cmd(run: study_lib.Run, preset: str) -> list[str]:
     cmd = [PY, "train.py", f"--config=configs/{run.variant}.py:{preset}", f"--workdir={run.workdir}",
            "--noprogress", f"--config.seed={run.seed}", f"--config.data.shuffle_seed={run.seed}"]
     return cmd + [f"--config.{o}" for o in run.overrides]
 
 
-def eval_cmd(ev: S.Eval, real: list[str]) -> list[str]:
-    cmd = [PY, "eval.py", f"--out={ev.out}", f"--per-type={S.PER_TYPE}", f"--batch-size={S.EVAL_BATCH}",
+def eval_cmd(ev: study_lib.Eval, real: list[str]) -> list[str]:
+    cmd = [PY, "eval.py", f"--out={ev.out}", f"--per-type={study_lib.PER_TYPE}", f"--batch-size={study_lib.EVAL_BATCH}",
            "--no-gif", "--quiet", "--modes=" + ",".join(ev.modes)]
-    for s in list(S.SYNTHETIC_SPLITS) + (real if ev.real else []):
+    for s in list(study_lib.SYNTHETIC_SPLITS) + (real if ev.real else []):
         cmd.append(f"--split={s}")
     if ev.run is None:
-        cmd.append("--planner=" + ",".join(S.REFERENCE_PLANNERS))
+        cmd.append("--planner=" + ",".join(study_lib.REFERENCE_PLANNERS))
     else:
-        cmd += [f"--ckpt={S.run_by_name(ev.run).workdir}", f"--select={ev.select}"]
+        cmd += [f"--ckpt={study_lib.run_by_name(ev.run).workdir}", f"--select={ev.select}"]
     return cmd
 
 
-def train_done(run: S.Run) -> bool:
+def train_done(run: study_lib.Run) -> bool:
     return (run.workdir / "STUDY_DONE").exists()
 
 
-def eval_done(ev: S.Eval) -> bool:
+def eval_done(ev: study_lib.Eval) -> bool:
     return (ev.out / "metrics.json").exists() and (ev.out / "clearance.npz").exists()
 
 
@@ -81,12 +81,12 @@ def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool
     with open(log, "a") as f:
         f.write(f"\n$ {' '.join(cmd)}\n")
         f.flush()
-        rc = subprocess.run(cmd, cwd=S.ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+        rc = subprocess.run(cmd, cwd=study_lib.ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
     if rc != 0:
         raise RuntimeError(f"command failed (exit {rc}); see {log}:\n  {' '.join(cmd)}")
 
 
-def job(run: S.Run | None, evs: list[S.Eval], preset: str, real: list[str], env: dict, cores: queue.Queue,
+def job(run: study_lib.Run | None, evs: list[study_lib.Eval], preset: str, real: list[str], env: dict, cores: queue.Queue,
         dry: bool) -> str:
     core = cores.get()
     try:
@@ -97,7 +97,7 @@ def job(run: S.Run | None, evs: list[S.Eval], preset: str, real: list[str], env:
                 (run.workdir / "STUDY_DONE").write_text(f"{time.time() - t0:.0f} s\n")
         for ev in evs:
             if not eval_done(ev):
-                log = (run.workdir if run is not None else S.RUNS_DIR / "eval") / "study.log"
+                log = (run.workdir if run is not None else study_lib.RUNS_DIR / "eval") / "study.log"
                 run_logged(eval_cmd(ev, real), log, env, core, dry)
         name = run.name if run is not None else "reference"
         return f"{name}: done in {time.time() - t0:.0f} s"
@@ -120,14 +120,14 @@ def main(argv=None) -> int:
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path("~/.cache/care_jax/jax_cache").expanduser()))
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    env["PYTHONPATH"] = str(S.ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = str(study_lib.ROOT) + os.pathsep + env.get("PYTHONPATH", "")
 
-    runs = [r for r in S.all_runs() if (args.group == "all" or r.group == args.group)
+    runs = [r for r in study_lib.all_runs() if (args.group == "all" or r.group == args.group)
             and (not args.only or r.name in args.only)]
-    unknown = set(args.only) - {r.name for r in S.all_runs()} - {"reference"}
+    unknown = set(args.only) - {r.name for r in study_lib.all_runs()} - {"reference"}
     if unknown:
         raise SystemExit(f"run_study: unknown run name(s) {sorted(unknown)}")
-    evs = S.evals()
+    evs = study_lib.evals()
     real = real_split_dirs()
     if not real:
         print("run_study: ../shared/data not found: the real-scene splits are skipped", file=sys.stderr)
@@ -166,7 +166,7 @@ def main(argv=None) -> int:
         print(f"run_study: {len(failed)} job(s) failed: {failed}; re-run the same command to retry", file=sys.stderr)
         return 1
     if not args.no_results and not args.dry_run:
-        return subprocess.run([PY, str(S.ROOT / "experiments" / "make_results.py")], cwd=S.ROOT, env=env).returncode
+        return subprocess.run([PY, str(study_lib.ROOT / "experiments" / "make_results.py")], cwd=study_lib.ROOT, env=env).returncode
     return 0
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 
 from care_jax.training.batches import random_inputs
-from care_jax.world import FeatureConfig
+from care_jax.datatypes import FeatureConfig
 from configs.common import variant_config
 
 

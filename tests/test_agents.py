@@ -2,36 +2,35 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from care_jax import testing as TT
-from care_jax import world as W
-from care_jax.sim import agents as AG
-
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.sim import agents as agents_lib
 NOW = 20
 
 
 def test_idm_accel_matches_the_equation():
-    cfg = AG.IDMConfig()
+    cfg = agents_lib.IDMConfig()
     rng = np.random.default_rng(1)
     v, v0, gap, vl = rng.uniform(0, 15, 50), rng.uniform(5, 15, 50), rng.uniform(0.5, 80, 50), rng.uniform(0, 15, 50)
     s_star = 1.0 + v * 1.5 + v * (v - vl) / (2 * np.sqrt(1.0 * 2.0))
     ref = np.clip(1.0 * (1 - (v / v0) ** 4 - (s_star / np.maximum(gap, 1.0)) ** 2), -2.0, 1.0)
-    got = AG.idm_accel(jnp.asarray(v, jnp.float32), jnp.asarray(v0, jnp.float32), jnp.asarray(gap, jnp.float32),
+    got = agents_lib.idm_accel(jnp.asarray(v, jnp.float32), jnp.asarray(v0, jnp.float32), jnp.asarray(gap, jnp.float32),
                        jnp.asarray(vl, jnp.float32), cfg)
     np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4, atol=1e-4)
 
 
-def run_reactive(world, steps, ego_xy=None, cfg=AG.IDMConfig()):
+def run_reactive(world, steps, ego_xy=None, cfg=agents_lib.IDMConfig()):
     """Reactive agents with the ego held at its logged pose (or a fixed centre ego_xy)."""
-    world = W.to_jax(world)
-    paths, state = AG.idm_init(world, NOW, cfg)
+    world = datatypes.to_jax(world)
+    paths, state = agents_lib.idm_init(world, NOW, cfg)
 
     def body(state, t):
-        frame = AG.reactive_frame(world, paths, state, t, cfg)
-        L, Wd = AG.agent_sizes(world, paths, t)
+        frame = agents_lib.reactive_frame(world, paths, state, t, cfg)
+        L, Wd = agents_lib.agent_sizes(world, paths, t)
         e = world.ego
         c = e.xy[t] + e.rear_to_center * jnp.stack([jnp.cos(e.yaw[t]), jnp.sin(e.yaw[t])]) if ego_xy is None else jnp.asarray(ego_xy, jnp.float32)
         vel = e.vel[t] if ego_xy is None else jnp.zeros(2)
-        state = AG.idm_step(paths, state, frame, L, Wd, c, e.yaw[t], vel, e.length, e.width, cfg)
+        state = agents_lib.idm_step(paths, state, frame, L, Wd, c, e.yaw[t], vel, e.length, e.width, cfg)
         return state, frame
 
     _, frames = jax.jit(lambda s: jax.lax.scan(body, s, NOW + jnp.arange(steps)))(state)
@@ -39,8 +38,8 @@ def run_reactive(world, steps, ego_xy=None, cfg=AG.IDMConfig()):
 
 
 def test_free_vehicle_accelerates_to_the_speed_limit_along_its_path():
-    w = TT.straight_road(ego_speed=0.0, agents=(TT.AgentSpec(x=20.0, y=3.5, vx=8.0),), speed_limit=12.0)
-    cfg = AG.IDMConfig(radius=1e4, extension_s=30.0)  # alive, and a path end far away
+    w = testing.straight_road(ego_speed=0.0, agents=(testing.AgentSpec(x=20.0, y=3.5, vx=8.0),), speed_limit=12.0)
+    cfg = agents_lib.IDMConfig(radius=1e4, extension_s=30.0)  # alive, and a path end far away
     fr = run_reactive(w, 150, ego_xy=(-40.0, 0.0), cfg=cfg)
     speed = np.linalg.norm(np.asarray(fr.vel[:, 0]), axis=-1)
     assert abs(speed[0] - 8.0) < 1e-5
@@ -50,8 +49,8 @@ def test_free_vehicle_accelerates_to_the_speed_limit_along_its_path():
 
 
 def test_vehicle_stops_behind_a_stopped_vehicle_without_collision():
-    agents = (TT.AgentSpec(x=10.0, y=3.5, vx=10.0), TT.AgentSpec(x=80.0, y=3.5))  # lead parked 70 m ahead
-    w = TT.straight_road(ego_speed=0.0, agents=agents)
+    agents = (testing.AgentSpec(x=10.0, y=3.5, vx=10.0), testing.AgentSpec(x=80.0, y=3.5))  # lead parked 70 m ahead
+    w = testing.straight_road(ego_speed=0.0, agents=agents)
     fr = run_reactive(w, 150, ego_xy=(40.0, 10.0))  # ego off the path
     xy = np.asarray(fr.xy)
     np.testing.assert_allclose(xy[:, 1], np.broadcast_to([80.0, 3.5], xy[:, 1].shape), atol=1e-4)  # the parked car stays parked
@@ -62,27 +61,27 @@ def test_vehicle_stops_behind_a_stopped_vehicle_without_collision():
 
 
 def test_vehicle_brakes_for_the_ego_on_its_path():
-    agents = (TT.AgentSpec(x=-60.0, y=0.0, vx=10.0),)  # 40 m behind the ego at the start, same lane
-    w = TT.straight_road(ego_speed=0.0, agents=agents)
+    agents = (testing.AgentSpec(x=-60.0, y=0.0, vx=10.0),)  # 40 m behind the ego at the start, same lane
+    w = testing.straight_road(ego_speed=0.0, agents=agents)
     fr = run_reactive(w, 100)
     ego_rear_edge = 1.461 - 5.176 / 2 + 0.0
     front = np.asarray(fr.xy[:, 0, 0]) + 2.25
     assert front.max() < ego_rear_edge - 0.5
     # without the ego on the path (ego in the other lane) it drives past
-    w2 = TT.straight_road(ego_speed=0.0, ego_y=3.5, agents=agents)
+    w2 = testing.straight_road(ego_speed=0.0, ego_y=3.5, agents=agents)
     fr2 = run_reactive(w2, 100)
     assert np.asarray(fr2.xy[:, 0, 0]).max() > 30.0
 
 
 def test_replay_types_and_late_vehicles():
-    agents = (TT.AgentSpec(x=10.0, y=3.5, vx=3.0, type=W.PEDESTRIAN), TT.AgentSpec(x=30.0, y=0.0, vx=8.0),
-              TT.AgentSpec(x=50.0, y=3.5, vx=4.0, type=W.BICYCLE))
-    w = TT.straight_road(agents=agents)
+    agents = (testing.AgentSpec(x=10.0, y=3.5, vx=3.0, type=datatypes.PEDESTRIAN), testing.AgentSpec(x=30.0, y=0.0, vx=8.0),
+              testing.AgentSpec(x=50.0, y=3.5, vx=4.0, type=datatypes.BICYCLE))
+    w = testing.straight_road(agents=agents)
     w.agents.valid[1, :NOW + 1] = False  # this vehicle appears after the start
     fr = run_reactive(w, 30)
-    wj = W.to_jax(w)
+    wj = datatypes.to_jax(w)
     for k, t in enumerate(range(NOW, NOW + 30)):
-        log = AG.log_replay(wj, t)
+        log = agents_lib.log_replay(wj, t)
         np.testing.assert_allclose(np.asarray(fr.xy[k, 0]), np.asarray(log.xy[0]), atol=1e-5)
         np.testing.assert_allclose(np.asarray(fr.xy[k, 2]), np.asarray(log.xy[2]), atol=1e-5)
         np.testing.assert_allclose(np.asarray(log.xy[1]), w.agents.xy[1, t], atol=1e-5)
@@ -91,7 +90,7 @@ def test_replay_types_and_late_vehicles():
 
 
 def test_agents_far_from_the_ego_are_removed():
-    w = TT.straight_road(ego_speed=0.0, agents=(TT.AgentSpec(x=60.0, y=3.5, vx=10.0),))
+    w = testing.straight_road(ego_speed=0.0, agents=(testing.AgentSpec(x=60.0, y=3.5, vx=10.0),))
     fr = run_reactive(w, 100, ego_xy=(0.0, 0.0))
     x = np.asarray(fr.xy[:, 0, 0])
     v = np.asarray(fr.valid[:, 0])

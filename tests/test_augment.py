@@ -6,27 +6,26 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from care_jax import geometry as G
-from care_jax import testing as TW
-from care_jax import world as W
-from care_jax.data import augment as AUG
-from care_jax.data import features as F
-
-SIZES = W.WorldSizes(num_steps=60, max_agents=6, max_lanes=4, lane_points=9, max_crosswalks=2, crosswalk_points=4,
+from care_jax import geometry
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.data import augment as augment_lib
+from care_jax.data import features
+SIZES = datatypes.WorldSizes(num_steps=60, max_agents=6, max_lanes=4, lane_points=9, max_crosswalks=2, crosswalk_points=4,
                      max_drivable=2, drivable_points=4, max_route=4)
-CFG = W.FeatureConfig(num_agents=4, future_steps=30, max_polylines=6, map_radius=50.0)
-BUILD = F.make_builder(CFG)
-ALWAYS = AUG.AugmentConfig(prob=1.0)
-PERTURB_ALWAYS = jax.jit(lambda x, k: AUG.perturb(x, k, ALWAYS))
-PERTURB_NEVER = jax.jit(lambda x, k: AUG.perturb(x, k, AUG.AugmentConfig(prob=0.0)))
+CFG = datatypes.FeatureConfig(num_agents=4, future_steps=30, max_polylines=6, map_radius=50.0)
+BUILD = features.make_builder(CFG)
+ALWAYS = augment_lib.AugmentConfig(prob=1.0)
+PERTURB_ALWAYS = jax.jit(lambda x, k: augment_lib.perturb(x, k, ALWAYS))
+PERTURB_NEVER = jax.jit(lambda x, k: augment_lib.perturb(x, k, augment_lib.AugmentConfig(prob=0.0)))
 
 
-def _sample(agents=(TW.AgentSpec(20.0, 3.5, 4.0), TW.AgentSpec(-15.0, 0.0, 6.0)), yaw=0.3):
-    w = TW.straight_road(SIZES, agents=agents, ego_speed=5.0)
+def _sample(agents=(testing.AgentSpec(20.0, 3.5, 4.0), testing.AgentSpec(-15.0, 0.0, 6.0)), yaw=0.3):
+    w = testing.straight_road(SIZES, agents=agents, ego_speed=5.0)
     # rotate the whole world so the ego frame is not the world frame
-    R = lambda p: np.asarray(G.rotate(jnp.asarray(p), yaw), np.float32) + np.float32([7.0, -3.0])  # noqa: E731
-    w = w.replace(ego=w.ego.replace(xy=R(w.ego.xy), vel=np.asarray(G.rotate(w.ego.vel, yaw), np.float32), yaw=w.ego.yaw + np.float32(yaw)),
-                  agents=w.agents.replace(xy=R(w.agents.xy), vel=np.asarray(G.rotate(w.agents.vel, yaw), np.float32), yaw=w.agents.yaw + np.float32(yaw)),
+    R = lambda p: np.asarray(geometry.rotate(jnp.asarray(p), yaw), np.float32) + np.float32([7.0, -3.0])  # noqa: E731
+    w = w.replace(ego=w.ego.replace(xy=R(w.ego.xy), vel=np.asarray(geometry.rotate(w.ego.vel, yaw), np.float32), yaw=w.ego.yaw + np.float32(yaw)),
+                  agents=w.agents.replace(xy=R(w.agents.xy), vel=np.asarray(geometry.rotate(w.agents.vel, yaw), np.float32), yaw=w.agents.yaw + np.float32(yaw)),
                   lanes=w.lanes.replace(centerline=R(w.lanes.centerline)))
     return BUILD(w, SIZES.now)
 
@@ -43,7 +42,7 @@ def test_probability_zero_is_identity():
 
 def test_rejected_when_colliding_is_identity():
     # an agent box around the ego: every perturbation overlaps it
-    s = _sample(agents=(TW.AgentSpec(1.461, 0.0, 5.0, length=12.0, width=6.0),))
+    s = _sample(agents=(testing.AgentSpec(1.461, 0.0, 5.0, length=12.0, width=6.0),))
     for i in range(5):
         _tree_equal(PERTURB_ALWAYS(s, jax.random.key(i)), s)
 
@@ -51,13 +50,13 @@ def test_rejected_when_colliding_is_identity():
 def _world_points(s):
     """World-frame positions of everything that must not move under re-centring."""
     o, a = np.asarray(s.origin), float(s.angle)
-    tw = lambda p: np.asarray(G.to_world(jnp.asarray(p), jnp.asarray(o), a))  # noqa: E731
+    tw = lambda p: np.asarray(geometry.to_world(jnp.asarray(p), jnp.asarray(o), a))  # noqa: E731
     fut_yaw = np.arctan2(s.ego_future[:, 3], s.ego_future[:, 2]) + a
     agent_now = np.asarray(s.agent_xy[:, -1])
     return dict(
         ego_future=tw(s.ego_future[:, :2]), ego_future_yaw=np.stack([np.cos(fut_yaw), np.sin(fut_yaw)], -1),
-        agents=tw(s.agent_xy), agent_future=tw(agent_now[:, None] + np.asarray(G.rotate(s.agent_future, 0.0))),
-        agent_vel=np.asarray(G.rotate(s.agent_vel, a)), map=tw(s.map_points), map_vec=np.asarray(G.rotate(s.map_vectors, a)),
+        agents=tw(s.agent_xy), agent_future=tw(agent_now[:, None] + np.asarray(geometry.rotate(s.agent_future, 0.0))),
+        agent_vel=np.asarray(geometry.rotate(s.agent_vel, a)), map=tw(s.map_points), map_vec=np.asarray(geometry.rotate(s.map_vectors, a)),
         map_pose=tw(s.map_pose[:, :2]),
     )
 
@@ -91,10 +90,10 @@ def test_accepted_sample_is_re_expressed_consistently():
 def test_noise_ranges_and_clipping():
     s = _sample(agents=())
     keys = jax.random.split(jax.random.key(7), 400)
-    out = jax.jit(jax.vmap(lambda k: AUG.perturb(s, k, ALWAYS)))(keys)
+    out = jax.jit(jax.vmap(lambda k: augment_lib.perturb(s, k, ALWAYS)))(keys)
     # the new origin expressed in the old ego frame is the pose noise
-    rel = np.asarray(G.to_local(out.origin, s.origin, s.angle))
-    dyaw = np.asarray(G.wrap_angle(out.angle - s.angle))
+    rel = np.asarray(geometry.to_local(out.origin, s.origin, s.angle))
+    dyaw = np.asarray(geometry.wrap_angle(out.angle - s.angle))
     assert np.all(np.abs(rel[:, 0]) <= 1.0 + 1e-4) and np.all(np.abs(rel[:, 1]) <= 0.75 + 1e-4)
     assert np.all(np.abs(dyaw) <= 0.35 + 1e-5)
     assert rel[:, 0].std() > 0.4  # actually random
@@ -102,7 +101,7 @@ def test_noise_ranges_and_clipping():
     np.testing.assert_array_equal(st[:, :3], 0.0)
     assert np.all(st[:, 3] >= 0) and np.all(np.abs(st[:, 3] - float(s.ego_state[3])) <= 1.0 + 1e-5)
     slow = s.replace(ego_state=s.ego_state.at[3].set(0.2))
-    v = jax.jit(jax.vmap(lambda k: AUG.perturb(slow, k, ALWAYS).ego_state[3]))(keys[:100])
+    v = jax.jit(jax.vmap(lambda k: augment_lib.perturb(slow, k, ALWAYS).ego_state[3]))(keys[:100])
     assert np.all(np.asarray(v) >= 0) and np.any(np.asarray(v) == 0)  # clipped
 
 
@@ -110,7 +109,7 @@ def test_half_of_the_samples_are_perturbed_and_no_nan():
     s = _sample(agents=())
     keys = jax.random.split(jax.random.key(1), 1000)
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (1000,) + x.shape), s)
-    out = jax.jit(jax.vmap(AUG.perturb))(batch, keys)
+    out = jax.jit(jax.vmap(augment_lib.perturb))(batch, keys)
     changed = np.asarray(jnp.any(out.origin != s.origin, -1))
     assert 0.44 < changed.mean() < 0.56
     for leaf in jax.tree_util.tree_leaves(out):
@@ -119,13 +118,13 @@ def test_half_of_the_samples_are_perturbed_and_no_nan():
 
 
 def test_config_from_mapping():
-    c = AUG.AugmentConfig.from_config({"augment": {"prob": 0.25}})
+    c = augment_lib.AugmentConfig.from_config({"augment": {"prob": 0.25}})
     assert c.prob == 0.25 and c.low[0] == -1.0
     with pytest.raises(ValueError):
-        AUG.AugmentConfig.from_config({"probability": 1})
+        augment_lib.AugmentConfig.from_config({"probability": 1})
 
 
-RECENTER = jax.jit(AUG.recenter)
+RECENTER = jax.jit(augment_lib.recenter)
 
 
 @settings(max_examples=10, deadline=None)
@@ -135,7 +134,7 @@ def test_recenter_round_trip(x, y, yaw):
     pose = jnp.array([x, y, yaw], jnp.float32)
     moved = RECENTER(s, pose)
     # the inverse pose, expressed in the moved frame
-    back_xy = -np.asarray(G.rotate(pose[:2], -yaw))
+    back_xy = -np.asarray(geometry.rotate(pose[:2], -yaw))
     back = RECENTER(moved, jnp.array([back_xy[0], back_xy[1], -yaw], jnp.float32))
     for name in ("agent_xy", "agent_vel", "agent_hist", "map_points", "map_vectors", "ego_future", "agent_future",
                  "origin"):

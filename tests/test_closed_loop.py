@@ -8,21 +8,22 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from care_jax import geometry as G
-from care_jax import testing as TS
-from care_jax import world as W
-from care_jax.metrics import closed_loop as CL
-from care_jax.metrics import geom as MG
+from care_jax import geometry as geometry_lib
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.metrics import closed_loop
+from care_jax.sim import expert_log
+from care_jax.metrics import geom
 from care_jax.metrics.savgol import savgol, savgol_matrix
 
-_lfw = jax.jit(CL.log_from_world)  # the log-replay SimLog of a world (compiled once per shape)
+_lfw = jax.jit(expert_log.log_from_world)  # the log-replay SimLog of a world (compiled once per shape)
 
-SIZES = W.WorldSizes(max_agents=4, max_lanes=4, max_drivable=2, max_route=4, max_crosswalks=2)
+SIZES = datatypes.WorldSizes(max_agents=4, max_lanes=4, max_drivable=2, max_route=4, max_crosswalks=2)
 DT = 0.1
 NOW = 20
 # One compiled function serves every test: a batch of 3 scenarios (vmap over worlds and logs,
 # `reactive` traced), so single-scene tests and the jit/vmap test share the compilation.
-_batched = jax.jit(jax.vmap(CL.score_details, in_axes=(0, 0, None)))
+_batched = jax.jit(jax.vmap(closed_loop.score_details, in_axes=(0, 0, None)))
 
 
 def _stack(xs):
@@ -41,7 +42,7 @@ def details(world, log, reactive=False):
 
 
 def road(agents=(), ego_speed=8.0, **kw):
-    return TS.straight_road(SIZES, ego_speed=ego_speed, agents=agents, **kw)
+    return testing.straight_road(SIZES, ego_speed=ego_speed, agents=agents, **kw)
 
 
 def with_ego(world, speed_fn=None, y=None, yaw=None, xy=None):
@@ -76,9 +77,9 @@ def scored(expert_world, driven_world, reactive=False):
 
 
 def test_log_replay_of_clean_road_scores_one():
-    w = road(agents=(TS.AgentSpec(x=-40, y=3.5, vx=8.0),))  # a car in the next lane, never close
+    w = road(agents=(testing.AgentSpec(x=-40, y=3.5, vx=8.0),))  # a car in the next lane, never close
     r = scored(w, w)
-    for k in CL.MULTIPLIERS + CL.WEIGHTED + ("score",):
+    for k in closed_loop.MULTIPLIERS + closed_loop.WEIGHTED + ("score",):
         assert r[k] == pytest.approx(1.0), k
     assert r["num_collisions"] == 0 and r["min_ttc"] == pytest.approx(3.0)
     assert r["ego_progress"] == pytest.approx(8.0 * 15.0, abs=0.05)
@@ -90,9 +91,9 @@ def test_log_replay_of_clean_road_scores_one():
 
 
 def test_head_on_collision_is_at_fault_and_zeroes_the_score():
-    w = road(agents=(TS.AgentSpec(x=60, y=0, vx=-8.0),))
+    w = road(agents=(testing.AgentSpec(x=60, y=0, vx=-8.0),))
     r = scored(w, w)
-    assert r["collision_type_agents"][0] == CL.ACTIVE_FRONT
+    assert r["collision_type_agents"][0] == closed_loop.ACTIVE_FRONT
     assert r["at_fault_agents"][0]
     assert r["num_at_fault_vehicle"] == 1
     assert r["no_at_fault_collisions"] == 0.0 and r["score"] == 0.0
@@ -103,46 +104,46 @@ def test_head_on_collision_is_at_fault_and_zeroes_the_score():
 
 def test_hit_from_behind_while_stopped_is_not_at_fault():
     # ego stopped at x = 0 (rear axle); a car comes from behind at 5 m/s and hits it
-    w = road(agents=(TS.AgentSpec(x=-30.0 - 5.0 * 2.0, y=0, vx=5.0),), ego_speed=0.0)
+    w = road(agents=(testing.AgentSpec(x=-30.0 - 5.0 * 2.0, y=0, vx=5.0),), ego_speed=0.0)
     r = scored(w, w)
     assert r["num_collisions"] == 1
-    assert r["collision_type_agents"][0] == CL.STOPPED_EGO
+    assert r["collision_type_agents"][0] == closed_loop.STOPPED_EGO
     assert not r["at_fault_agents"][0]
     assert r["no_at_fault_collisions"] == 1.0
     assert r["ttc_within_bound"] == 1.0  # stopped ego: TTC exempt; the collided track leaves the set
 
 
 def test_rear_end_hit_while_moving_is_active_rear_not_at_fault():
-    w = road(agents=(TS.AgentSpec(x=-30.0, y=0, vx=10.0),), ego_speed=4.0)
+    w = road(agents=(testing.AgentSpec(x=-30.0, y=0, vx=10.0),), ego_speed=4.0)
     r = scored(w, w)
-    assert r["collision_type_agents"][0] == CL.ACTIVE_REAR
+    assert r["collision_type_agents"][0] == closed_loop.ACTIVE_REAR
     assert r["no_at_fault_collisions"] == 1.0
 
 
 def test_rear_ending_a_stopped_car_and_objects():
     # a stopped vehicle ahead: STOPPED_TRACK, at fault, multiplier 0
-    w = road(agents=(TS.AgentSpec(x=40, y=0),))
+    w = road(agents=(testing.AgentSpec(x=40, y=0),))
     r = scored(w, w)
-    assert r["collision_type_agents"][0] == CL.STOPPED_TRACK and r["no_at_fault_collisions"] == 0.0
+    assert r["collision_type_agents"][0] == closed_loop.STOPPED_TRACK and r["no_at_fault_collisions"] == 0.0
     # one static object: 0.5; two: 0
-    one = road(agents=(TS.AgentSpec(x=40, y=0, length=0.5, width=0.5, type=W.STATIC),))
+    one = road(agents=(testing.AgentSpec(x=40, y=0, length=0.5, width=0.5, type=datatypes.STATIC),))
     assert scored(one, one)["no_at_fault_collisions"] == 0.5
-    two = road(agents=(TS.AgentSpec(x=40, y=0, length=0.5, width=0.5, type=W.STATIC),
-                       TS.AgentSpec(x=60, y=0.5, length=0.5, width=0.5, type=W.STATIC)))
+    two = road(agents=(testing.AgentSpec(x=40, y=0, length=0.5, width=0.5, type=datatypes.STATIC),
+                       testing.AgentSpec(x=60, y=0.5, length=0.5, width=0.5, type=datatypes.STATIC)))
     r2 = scored(two, two)
     assert r2["num_at_fault_object"] == 2 and r2["no_at_fault_collisions"] == 0.0
     # a pedestrian standing on the road: VRU, 0
-    ped = road(agents=(TS.AgentSpec(x=40, y=0.3, length=0.6, width=0.6, type=W.PEDESTRIAN),))
+    ped = road(agents=(testing.AgentSpec(x=40, y=0.3, length=0.6, width=0.6, type=datatypes.PEDESTRIAN),))
     assert scored(ped, ped)["num_at_fault_vru"] == 1
 
 
 def test_lateral_collision_fault_depends_on_lane_membership():
     # a car in the next lane drifts into the ego's side; ego drives inside its lane -> not at fault
-    spec = TS.AgentSpec(x=1.5, y=4.2, vx=8.0, vy=-0.5)  # beside the ego box centre
+    spec = testing.AgentSpec(x=1.5, y=4.2, vx=8.0, vy=-0.5)  # beside the ego box centre
     w = road(agents=(spec,))
     w.agents.yaw[0] = 0.0  # keep the box aligned with the road while it drifts
     r = scored(w, w)
-    assert r["collision_type_agents"][0] == CL.ACTIVE_LATERAL
+    assert r["collision_type_agents"][0] == closed_loop.ACTIVE_LATERAL
     k = r["collision_step_agents"][0]
     assert r["in_common_lane_steps"][k] and r["no_at_fault_collisions"] == 1.0
     # the same hit while the ego straddles both lanes -> at fault
@@ -151,12 +152,12 @@ def test_lateral_collision_fault_depends_on_lane_membership():
     w2.agents.xy[0, :, 1] += 1.75
     r2 = scored(w2, w2)
     k2 = r2["collision_step_agents"][0]
-    assert r2["collision_type_agents"][0] == CL.ACTIVE_LATERAL and not r2["in_common_lane_steps"][k2]
+    assert r2["collision_type_agents"][0] == closed_loop.ACTIVE_LATERAL and not r2["in_common_lane_steps"][k2]
     assert r2["no_at_fault_collisions"] == 0.0
 
 
 def test_reactive_drops_bicycles():
-    w = road(agents=(TS.AgentSpec(x=40, y=0, length=1.8, width=0.6, type=W.BICYCLE),))
+    w = road(agents=(testing.AgentSpec(x=40, y=0, length=1.8, width=0.6, type=datatypes.BICYCLE),))
     assert scored(w, w, reactive=False)["no_at_fault_collisions"] == 0.0
     assert scored(w, w, reactive=True)["no_at_fault_collisions"] == 1.0
 
@@ -171,7 +172,7 @@ def test_ttc_threshold(gap, ok):
     # lead and ego both at 8 m/s (no collision), but the ego's logged velocity says 13 m/s, so the
     # constant-velocity projection closes the bumper gap at 5 m/s: TTC = ceil(gap / 5 / 0.1) * 0.1
     ego_front = 1.461 + 5.176 / 2
-    w = road(agents=(TS.AgentSpec(x=ego_front + gap + 2.25, y=0, vx=8.0),))
+    w = road(agents=(testing.AgentSpec(x=ego_front + gap + 2.25, y=0, vx=8.0),))
     log = _lfw(w).replace(ego_vel=jnp.tile(jnp.array([[13.0, 0.0]]), (151, 1)))
     r = details(w, log)
     assert r["num_collisions"] == 0
@@ -266,7 +267,7 @@ def test_speed_limit_on_connector_uses_adjacent_lanes_max():
         L.left[i, :, 0], L.left[i, :, 1] = x, 1.75
         L.right[i, :, 0], L.right[i, :, 1] = x, -1.75
         L.point_valid[i], L.valid[i], L.on_route[i] = True, True, True
-    L.lane_type[1] = W.LANE_CONNECTOR
+    L.lane_type[1] = datatypes.LANE_CONNECTOR
     L.speed_limit[:3] = [10.0, 0.0, 14.0]
     L.has_speed_limit[:3] = [True, False, True]
     L.successors[0, 0], L.successors[1, 0] = 1, 2
@@ -335,9 +336,9 @@ def test_segment_box_and_boundary_distance_against_shapely():
     l, wd = rng.uniform(0.5, 5, n), rng.uniform(0.5, 3, n)
     p0, p1, q = rng.normal(size=(n, 2)) * 4, rng.normal(size=(n, 2)) * 4, rng.normal(size=(n, 2)) * 6
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    corners = np.asarray(G.box_corners(f32(c), f32(yaw), f32(l), f32(wd)))
-    hit = np.asarray(jax.jit(MG.segment_intersects_box)(f32(p0), f32(p1), f32(c), f32(yaw), f32(l), f32(wd)))
-    dist = np.asarray(jax.jit(jax.vmap(lambda pt, poly: MG.boundary_distance(pt, poly[None], jnp.ones((1, 4), bool))[0]))(
+    corners = np.asarray(geometry_lib.box_corners(f32(c), f32(yaw), f32(l), f32(wd)))
+    hit = np.asarray(jax.jit(geom.segment_intersects_box)(f32(p0), f32(p1), f32(c), f32(yaw), f32(l), f32(wd)))
+    dist = np.asarray(jax.jit(jax.vmap(lambda pt, poly: geom.boundary_distance(pt, poly[None], jnp.ones((1, 4), bool))[0]))(
         f32(q), f32(corners)))
     for i in range(n):
         box = Polygon(corners[i])
@@ -350,7 +351,7 @@ def _rigid(world, log, tx, ty, rot):
     R = np.array([[c, -s], [s, c]], np.float32)
     pt = lambda x: (np.asarray(x) @ R.T + [tx, ty]).astype(np.float32)  # noqa: E731
     vec = lambda x: (np.asarray(x) @ R.T).astype(np.float32)  # noqa: E731
-    ang = lambda a: np.asarray(G.wrap_angle(jnp.asarray(a) + rot))  # noqa: E731
+    ang = lambda a: np.asarray(geometry_lib.wrap_angle(jnp.asarray(a) + rot))  # noqa: E731
     w = world
     w = w.replace(
         ego=w.ego.replace(xy=pt(w.ego.xy), yaw=ang(w.ego.yaw), vel=vec(w.ego.vel)),
@@ -363,7 +364,7 @@ def _rigid(world, log, tx, ty, rot):
     return w, lg
 
 
-_INV_WORLD = road(agents=(TS.AgentSpec(x=70, y=0.3, vx=-3.0), TS.AgentSpec(x=-30, y=3.5, vx=9.0)))
+_INV_WORLD = road(agents=(testing.AgentSpec(x=70, y=0.3, vx=-3.0), testing.AgentSpec(x=-30, y=3.5, vx=9.0)))
 _INV_DRIVEN = with_ego(_INV_WORLD, y=-0.3, speed_fn=lambda t: np.clip(9.0 - 0.5 * np.clip(t - 50, 0, None), 3.0, 9.0))
 
 
@@ -374,13 +375,13 @@ def test_scores_invariant_to_rigid_motion(tx, ty, rot):
     base = details(_INV_WORLD, log)
     w2, l2 = _rigid(_INV_WORLD, log, tx, ty, rot)
     moved = details(w2, l2)
-    for k in CL.MULTIPLIERS + CL.WEIGHTED + ("score", "num_collisions", "min_ttc"):
+    for k in closed_loop.MULTIPLIERS + closed_loop.WEIGHTED + ("score", "num_collisions", "min_ttc"):
         assert moved[k] == pytest.approx(base[k], abs=2e-3), k
     assert moved["ego_progress"] == pytest.approx(base["ego_progress"], abs=0.05)
 
 
 def test_score_scenario_jit_vmap_matches_single():
-    ws = [road(agents=(TS.AgentSpec(x=60, y=0, vx=-8.0),)), road(), _INV_WORLD]
+    ws = [road(agents=(testing.AgentSpec(x=60, y=0, vx=-8.0),)), road(), _INV_WORLD]
     drv = [ws[0], with_ego(ws[1], speed_fn=lambda t: np.full(t.shape, 4.0)), _INV_DRIVEN]
     logs = [_lfw(d) for d in drv]
     batch = details_batch(ws, logs)
@@ -393,15 +394,14 @@ def test_score_scenario_jit_vmap_matches_single():
         for k, v in out.items():
             assert v.shape == (3,) and v.dtype == np.float32, k
             np.testing.assert_allclose(float(v[i]), float(permuted[j][k]), atol=1e-6, err_msg=k)
-    assert set(out) >= set(CL.MULTIPLIERS + CL.WEIGHTED + ("score", "min_ttc", "num_at_fault"))
+    assert set(out) >= set(closed_loop.MULTIPLIERS + closed_loop.WEIGHTED + ("score", "min_ttc", "num_at_fault"))
     # the public per-scenario function traces under jit(vmap) to exactly these 0-d float32 outputs
-    shapes = jax.eval_shape(jax.jit(jax.vmap(CL.score_scenario)), _stack(ws), _stack(logs))
+    shapes = jax.eval_shape(jax.jit(jax.vmap(closed_loop.score_scenario)), _stack(ws), _stack(logs))
     assert set(shapes) == set(out)
     assert all(v.shape == (3,) and v.dtype == jnp.float32 for v in shapes.values())
     assert out["score"][0] == 0.0 and 0.0 < out["score"][1] < 1.0
-    from care_jax.metrics import aggregate as AG
-
-    agg = AG.aggregate(out, np.array([W.SCENARIO_UNKNOWN, 3, 3]))
+    from care_jax.metrics import aggregate
+    agg = aggregate.aggregate(out, np.array([datatypes.SCENARIO_UNKNOWN, 3, 3]))
     assert agg["overall"]["score"] == pytest.approx(100 * float(jnp.mean(out["score"])), abs=1e-4)
     assert agg["per_type"]["unknown"]["no_at_fault_collisions"] == 0.0
     assert agg["overall"]["num_at_fault"] == pytest.approx(float(jnp.mean(out["num_at_fault"])))
@@ -413,30 +413,29 @@ def test_score_scenario_jit_vmap_matches_single():
 
 
 def test_aggregate_per_type_then_count_weighted_overall():
-    from care_jax.metrics import aggregate as AG
-
+    from care_jax.metrics import aggregate
     score = np.array([1.0, 0.0, 0.5, 0.25, 0.75, 0.9])
     ttc = np.array([1.0, 0.0, 1.0, 1.0, 0.0, 1.0])
     min_ttc = np.array([3.0, 0.0, 1.2, 2.0, 0.5, 0.1])
     types = np.array([3, 3, 5, 5, 5, 0])
     valid = np.array([True, True, True, True, True, False])
-    agg = AG.aggregate({"score": score, "ttc_within_bound": ttc, "min_ttc": min_ttc, "ttc_steps": np.zeros((6, 4))},
+    agg = aggregate.aggregate({"score": score, "ttc_within_bound": ttc, "min_ttc": min_ttc, "ttc_steps": np.zeros((6, 4))},
                        types, valid)
     assert agg["num_scenarios"] == 5
     pt = agg["per_type"]
-    assert set(pt) == {W.SCENARIO_TYPES[3], W.SCENARIO_TYPES[5]}  # the invalid type-0 scenario is dropped
-    assert pt[W.SCENARIO_TYPES[3]]["score"] == pytest.approx(50.0)
-    assert pt[W.SCENARIO_TYPES[5]]["score"] == pytest.approx(100 * 1.5 / 3)
-    assert pt[W.SCENARIO_TYPES[5]]["num_scenarios"] == 3
+    assert set(pt) == {datatypes.SCENARIO_TYPES[3], datatypes.SCENARIO_TYPES[5]}  # the invalid type-0 scenario is dropped
+    assert pt[datatypes.SCENARIO_TYPES[3]]["score"] == pytest.approx(50.0)
+    assert pt[datatypes.SCENARIO_TYPES[5]]["score"] == pytest.approx(100 * 1.5 / 3)
+    assert pt[datatypes.SCENARIO_TYPES[5]]["num_scenarios"] == 3
     # overall = sum(type mean * n) / N = plain mean over valid scenarios, in 0-100
     assert agg["overall"]["score"] == pytest.approx(100 * score[:5].mean())
     assert agg["overall"]["ttc_within_bound"] == pytest.approx(60.0)
     assert agg["overall"]["min_ttc"] == pytest.approx(min_ttc[:5].mean())  # raw: not scaled
     assert "ttc_steps" not in agg["overall"]
-    row = AG.table2_row(agg)
+    row = aggregate.table2_row(agg)
     assert row == {"TTC": pytest.approx(60.0)}
     with pytest.raises(ValueError):
-        AG.aggregate({"score": score[:3]}, types)
+        aggregate.aggregate({"score": score[:3]}, types)
 
 
 def test_speed_limit_score_decreases_with_overspeed():
@@ -517,13 +516,13 @@ def test_log_replay_on_real_scenes(shared_data):
     paths = sorted(shared_data.glob("*_scenarionet/*.pkl"))
     if not paths:
         pytest.skip("no ScenarioNet pickles")
-    f = jax.jit(CL.score_scenario)
-    lfw = jax.jit(CL.log_from_world)
+    f = jax.jit(closed_loop.score_scenario)
+    lfw = jax.jit(expert_log.log_from_world)
     for p in paths:
         w = SN.load(p)
         r = {k: float(v) for k, v in f(w, lfw(w)).items()}
         assert all(np.isfinite(v) for v in r.values()), p.name
-        for k in CL.MULTIPLIERS + CL.WEIGHTED + ("score",):
+        for k in closed_loop.MULTIPLIERS + closed_loop.WEIGHTED + ("score",):
             assert 0.0 <= r[k] <= 1.0, (p.name, k)
         # the ego is the expert: full progress; no at-fault collision in these logs (observed)
         assert r["progress"] == pytest.approx(1.0) and r["making_progress"] == 1.0, p.name

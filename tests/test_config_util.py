@@ -9,7 +9,7 @@ from care_jax.config_util import as_dict, dataclass_from
 from care_jax.data.build import BuildOptions
 from care_jax.risk import RiskConfig
 from care_jax.sim.rollout import SimConfig
-from care_jax.world import FeatureConfig, WorldSizes
+from care_jax.datatypes import FeatureConfig, WorldSizes
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,28 +9,28 @@ import ml_collections
 import numpy as np
 import pytest
 
-from care_jax import testing as TW
-from care_jax import world as W
-from care_jax.data import build as B
-from care_jax.data import dataset as D
-from care_jax.data import features as F
-from care_jax.data import loader as LD
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.data import build as build_lib
+from care_jax.data import dataset as dataset_lib
+from care_jax.data import features as features_lib
+from care_jax.data import loader as loader_lib
 from care_jax.data import parallel
 
-SIZES = W.WorldSizes(num_steps=64, max_agents=6, max_lanes=4, lane_points=9, max_successors=2, max_crosswalks=2,
+SIZES = datatypes.WorldSizes(num_steps=64, max_agents=6, max_lanes=4, lane_points=9, max_successors=2, max_crosswalks=2,
                      crosswalk_points=4, max_drivable=2, drivable_points=4, max_route=4)
-FCFG = W.FeatureConfig(num_agents=4, future_steps=20, max_polylines=6, map_radius=50.0)
+FCFG = datatypes.FeatureConfig(num_agents=4, future_steps=20, max_polylines=6, map_radius=50.0)
 CFG = ml_collections.ConfigDict({"world": {k: getattr(SIZES, k) for k in SIZES.__dataclass_fields__},
                                  "features": {k: getattr(FCFG, k) for k in FCFG.__dataclass_fields__}})
-BUILD = F.make_builder(FCFG)
-OPTS = B.BuildOptions(stride=8, frames_per_scene=3, val_fraction=0.2, test_fraction=0.2, tasks_per_job=5)
+BUILD = features_lib.make_builder(FCFG)
+OPTS = build_lib.BuildOptions(stride=8, frames_per_scene=3, val_fraction=0.2, test_fraction=0.2, tasks_per_job=5)
 
 
-def stub_world(seed: int) -> W.World:
+def stub_world(seed: int) -> datatypes.World:
     rng = np.random.default_rng(seed)
-    agents = tuple(TW.AgentSpec(float(rng.uniform(-30, 30)), float(rng.choice([0.0, 3.5])), float(rng.uniform(0, 8)))
+    agents = tuple(testing.AgentSpec(float(rng.uniform(-30, 30)), float(rng.choice([0.0, 3.5])), float(rng.uniform(0, 8)))
                    for _ in range(int(rng.integers(0, 5))))
-    return TW.straight_road(SIZES, agents=agents, ego_speed=float(rng.uniform(2, 10)), scenario_id=f"stub-{seed}")
+    return testing.straight_road(SIZES, agents=agents, ego_speed=float(rng.uniform(2, 10)), scenario_id=f"stub-{seed}")
 
 
 def _stub_tasks(args, cfg):
@@ -41,28 +41,28 @@ def _stub_load(seed, args, cfg):
     yield stub_world(seed)
 
 
-B.register_source("stub", _stub_tasks, _stub_load)
+build_lib.register_source("stub", _stub_tasks, _stub_load)
 
 
 def _build(tmp_path, name="ds", num=17, workers=1, opts=OPTS):
-    return B.build_dataset("stub", tmp_path / name, CFG, B.BuildOptions(**{**opts.__dict__, "workers": workers}),
+    return build_lib.build_dataset("stub", tmp_path / name, CFG, build_lib.BuildOptions(**{**opts.__dict__, "workers": workers}),
                            {"num": num}, progress=False)
 
 
 def test_build_manifest_splits_and_contents(tmp_path):
     out = _build(tmp_path)
-    m = D.load_manifest(out)
+    m = dataset_lib.load_manifest(out)
     assert m["source"] == "stub" and m["config"]["world"]["num_steps"] == 64
     # frames: t = 20, 28, ... with t + 20 < 64 -> 20, 28, 36 (3 frames, capped at 3)
     total = sum(c["samples"] for c in m["counts"].values())
     assert total == 17 * 3 and sum(c["scenarios"] for c in m["counts"].values()) == 17
     assert set(m["scenario_split"]) == {f"stub-{i}" for i in range(17)}
-    assert all(m["scenario_split"][n] == B.split_of(n, OPTS) for n in m["scenario_split"])
+    assert all(m["scenario_split"][n] == build_lib.split_of(n, OPTS) for n in m["scenario_split"])
     assert {c["scenarios"] > 0 for c in m["counts"].values()} == {True}  # all three splits used
     seen = {}
     for s in m["shards"]:
-        assert D.sha256_file(out / s["file"]) == s["sha256"]
-        z = D.read_shard(out / s["file"], s["sha256"])
+        assert dataset_lib.sha256_file(out / s["file"]) == s["sha256"]
+        z = dataset_lib.read_shard(out / s["file"], s["sha256"])
         with np.load(out / s["file"]) as raw:
             names = list(raw["scenario_names"])
         for n in names:  # a scenario never straddles splits
@@ -71,57 +71,57 @@ def test_build_manifest_splits_and_contents(tmp_path):
         i = 0
         w = stub_world(int(names[int(z["scenario"][i])].split("-")[1]))
         ref = BUILD(w, int(z["t"][i]))
-        for k in D.FIELDS:
+        for k in dataset_lib.FIELDS:
             np.testing.assert_allclose(z[k][i], np.asarray(getattr(ref, k)), atol=1e-5, err_msg=k)
         assert z["agent_xy"].shape == (s["num_samples"], 4, 21, 2)
 
 
 def test_build_resumes_after_interruption_and_damage(tmp_path, monkeypatch):
-    a = D.load_manifest(_build(tmp_path, "a"))
+    a = dataset_lib.load_manifest(_build(tmp_path, "a"))
     # an interrupted build: jobs 0 and 1 finished, then job 2 dies (as on Ctrl-C); no manifest
-    real = B.run_job
+    real = build_lib.run_job
 
     def dies_at_job_2(job):
         if job["job_id"] == 2:
             raise KeyboardInterrupt
         return real(job)
 
-    monkeypatch.setattr(B, "run_job", dies_at_job_2)
+    monkeypatch.setattr(build_lib, "run_job", dies_at_job_2)
     out_b = tmp_path / "b"
     with pytest.raises(KeyboardInterrupt):
         _build(tmp_path, "b")
-    monkeypatch.setattr(B, "run_job", real)
-    assert not (out_b / D.MANIFEST).exists()
+    monkeypatch.setattr(build_lib, "run_job", real)
+    assert not (out_b / dataset_lib.MANIFEST).exists()
     assert sorted(p.name for p in (out_b / "jobs").iterdir()) == ["job-000000.json", "job-000001.json"]
     kept = os.path.getmtime(out_b / "jobs" / "job-000001.json")
-    b = D.load_manifest(_build(tmp_path, "b"))
+    b = dataset_lib.load_manifest(_build(tmp_path, "b"))
     assert [s["sha256"] for s in b["shards"]] == [s["sha256"] for s in a["shards"]]  # byte-identical
     assert os.path.getmtime(out_b / "jobs" / "job-000001.json") == kept  # not redone
     # a damaged build: manifest gone, one shard deleted, another corrupted
-    os.remove(out_b / D.MANIFEST)
+    os.remove(out_b / dataset_lib.MANIFEST)
     victims = b["shards"][0], b["shards"][-1]
     os.remove(out_b / victims[0]["file"])
     (out_b / victims[1]["file"]).write_bytes(b"garbage")
     hit_jobs = {v["file"].split("/")[1] for v in victims}
     untouched = next(s for s in b["shards"] if s["file"].split("/")[1] not in hit_jobs)
     mtime = os.path.getmtime(out_b / untouched["file"])
-    c = D.load_manifest(_build(tmp_path, "b"))
+    c = dataset_lib.load_manifest(_build(tmp_path, "b"))
     assert [s["sha256"] for s in c["shards"]] == [s["sha256"] for s in a["shards"]]
     assert os.path.getmtime(out_b / untouched["file"]) == mtime  # finished job skipped
-    with pytest.raises(D.DatasetError, match="different source/config"):
+    with pytest.raises(dataset_lib.DatasetError, match="different source/config"):
         _build(tmp_path, "b", num=5)
 
 
 @pytest.mark.slow
 def test_parallel_build_is_byte_identical(tmp_path):
-    a = D.load_manifest(_build(tmp_path, "a", workers=1))
-    b = D.load_manifest(_build(tmp_path, "b", workers=2))  # spawned workers
+    a = dataset_lib.load_manifest(_build(tmp_path, "a", workers=1))
+    b = dataset_lib.load_manifest(_build(tmp_path, "b", workers=2))  # spawned workers
     assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
 
 
 def _loader(out, **kw):
     kw = {"batch_size": 4, "seed": 3, "workers": 0, "shards_per_group": 2, "process_index": 0, "process_count": 1, **kw}
-    return LD.Loader(out, "train", **kw)
+    return loader_lib.Loader(out, "train", **kw)
 
 
 def _ids(batch):  # the world pose of the frame identifies a sample
@@ -147,7 +147,7 @@ def test_loader_epoch_covers_split_once_and_is_deterministic(built):
     assert again == e0
     unshuffled = sum((_ids(b) for b in _loader(built, num_epochs=1, shuffle=False)), [])
     assert unshuffled != e0 and sorted(unshuffled) == sorted(set(unshuffled))
-    assert isinstance(next(iter(_loader(built, as_inputs=True))), W.ModelInputs)
+    assert isinstance(next(iter(_loader(built, as_inputs=True))), datatypes.ModelInputs)
 
 
 def test_loader_host_sharding(built):
@@ -179,27 +179,27 @@ def test_loader_worker_processes_match_inline(built):
 
 def test_corrupted_shard_is_named(tmp_path):
     out = _build(tmp_path, num=10)
-    shard = D.shards(out, "train")[0]["file"]
+    shard = dataset_lib.shards(out, "train")[0]["file"]
     data = bytearray(open(shard, "rb").read())
     data[len(data) // 2] ^= 0xFF
     open(shard, "wb").write(bytes(data))
-    with pytest.raises(D.DatasetError, match=os.path.basename(shard)):
+    with pytest.raises(dataset_lib.DatasetError, match=os.path.basename(shard)):
         list(_loader(out, num_epochs=1))
-    with pytest.raises(D.DatasetError, match="manifest"):
-        LD.Loader(tmp_path, "train", process_index=0, process_count=1)
+    with pytest.raises(dataset_lib.DatasetError, match="manifest"):
+        loader_lib.Loader(tmp_path, "train", process_index=0, process_count=1)
 
 
 def test_default_dataset_is_cached(tmp_path):
     cfg = ml_collections.ConfigDict(CFG.to_dict())
     cfg.data = dict(source="stub", num_scenes=6, stride=8, frames_per_scene=2, val_fraction=0.0, test_fraction=0.0,
                     tasks_per_job=3)
-    p1 = B.default_dataset(cfg, cache_dir=tmp_path, progress=False)
-    m1 = os.path.getmtime(p1 / D.MANIFEST)
-    assert B.default_dataset(cfg, cache_dir=tmp_path, progress=False) == p1
-    assert os.path.getmtime(p1 / D.MANIFEST) == m1
+    p1 = build_lib.default_dataset(cfg, cache_dir=tmp_path, progress=False)
+    m1 = os.path.getmtime(p1 / dataset_lib.MANIFEST)
+    assert build_lib.default_dataset(cfg, cache_dir=tmp_path, progress=False) == p1
+    assert os.path.getmtime(p1 / dataset_lib.MANIFEST) == m1
     cfg.data.num_scenes = 7
-    assert B.default_dataset(cfg, cache_dir=tmp_path, progress=False) != p1
-    assert D.load_manifest(p1)["counts"]["train"]["samples"] == 12
+    assert build_lib.default_dataset(cfg, cache_dir=tmp_path, progress=False) != p1
+    assert dataset_lib.load_manifest(p1)["counts"]["train"]["samples"] == 12
 
 
 def test_run_tasks_order_and_errors():
@@ -213,7 +213,7 @@ def test_run_tasks_order_and_errors():
 
 def test_cli_synthetic_requires_num(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        B.main(["--source", "synthetic", "--out", str(tmp_path / "x")])
+        build_lib.main(["--source", "synthetic", "--out", str(tmp_path / "x")])
 
 
 @pytest.mark.realdata
@@ -224,12 +224,12 @@ def test_cli_scenarionet_end_to_end(tmp_path, shared_data, capsys):
         f"def get_config():\n    return ml_collections.ConfigDict({CFG.to_dict()!r})\n")
     args = ["--source", "scenarionet", "--input", str(shared_data / "womd_scenarionet"), "--num", "2",
             "--out", str(tmp_path / "sn"), "--config", str(cfg_file), "--tasks-per-job", "1", "--stride", "10"]
-    assert B.main(args) == 0
-    m = D.load_manifest(tmp_path / "sn")
+    assert build_lib.main(args) == 0
+    m = dataset_lib.load_manifest(tmp_path / "sn")
     assert sum(c["scenarios"] for c in m["counts"].values()) == 2 and m["config"]["world"]["num_steps"] == 64
     assert sum(c["samples"] for c in m["counts"].values()) > 0
-    assert B.main(args) == 0  # a second run finds the finished dataset
-    assert B.main(["--source", "scenarionet", "--input", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 1
+    assert build_lib.main(args) == 0  # a second run finds the finished dataset
+    assert build_lib.main(["--source", "scenarionet", "--input", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 1
     assert "does not exist" in capsys.readouterr().err
 
 
@@ -243,8 +243,8 @@ def test_cli_ray_build_equals_local_build(tmp_path, shared_data):
         f"def get_config():\n    return ml_collections.ConfigDict({CFG.to_dict()!r})\n")
     common = ["--source", "scenarionet", "--input", str(shared_data / "womd_scenarionet"), "--num", "3",
               "--config", str(cfg_file), "--tasks-per-job", "1", "--stride", "10"]
-    assert B.main(common + ["--out", str(tmp_path / "local"), "--workers", "2"]) == 0
-    assert B.main(common + ["--out", str(tmp_path / "ray"), "--ray"]) == 0  # a local Ray instance
-    a, b = D.load_manifest(tmp_path / "local"), D.load_manifest(tmp_path / "ray")
+    assert build_lib.main(common + ["--out", str(tmp_path / "local"), "--workers", "2"]) == 0
+    assert build_lib.main(common + ["--out", str(tmp_path / "ray"), "--ray"]) == 0  # a local Ray instance
+    a, b = dataset_lib.load_manifest(tmp_path / "local"), dataset_lib.load_manifest(tmp_path / "ray")
     assert a["shards"] and [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
     assert a["scenario_split"] == b["scenario_split"]

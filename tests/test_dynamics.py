@@ -2,8 +2,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from care_jax.sim import dynamics as D
-
+from care_jax.sim import dynamics
 L = 3.089
 
 
@@ -22,14 +21,14 @@ def np_step(s, a_cmd, sr_cmd, dt=0.1, tau_a=0.2, tau_d=0.05, max_steer=np.pi / 3
 
 def state(x=0.0, y=0.0, yaw=0.0, v=0.0, a=0.0, d=0.0):
     f = jnp.float32
-    return D.EgoState(x=f(x), y=f(y), yaw=f(yaw), v=f(v), accel=f(a), steer=f(d), steer_rate=f(0), yaw_rate=f(0))
+    return dynamics.EgoState(x=f(x), y=f(y), yaw=f(yaw), v=f(v), accel=f(a), steer=f(d), steer_rate=f(0), yaw_rate=f(0))
 
 
 def test_bicycle_matches_numpy_reference_over_random_commands():
     rng = np.random.default_rng(0)
     s_np = np.array([1.0, -2.0, 0.3, 5.0, 0.0, 0.0])
     s = state(*s_np)
-    step = jax.jit(lambda s, a, r: D.bicycle_step(s, a, r, jnp.float32(L)))
+    step = jax.jit(lambda s, a, r: dynamics.bicycle_step(s, a, r, jnp.float32(L)))
     for _ in range(100):
         a, r = rng.uniform(-3, 2), rng.uniform(-0.5, 0.5)
         s_np = np_step(s_np, a, r)
@@ -41,7 +40,7 @@ def test_bicycle_matches_numpy_reference_over_random_commands():
 def test_constant_steer_drives_a_circle_of_radius_L_over_tan_delta():
     d = 0.1
     s = state(v=8.0, d=d)
-    step = jax.jit(lambda s: D.bicycle_step(s, 0.0, 0.0, jnp.float32(L)))
+    step = jax.jit(lambda s: dynamics.bicycle_step(s, 0.0, 0.0, jnp.float32(L)))
     pts = []
     for _ in range(200):
         s = step(s)
@@ -57,11 +56,11 @@ def test_constant_steer_drives_a_circle_of_radius_L_over_tan_delta():
 def test_steering_is_clipped_and_lags_are_first_order():
     s = state(v=1.0)
     for _ in range(50):
-        s = D.bicycle_step(s, 1.0, 10.0, jnp.float32(L))
+        s = dynamics.bicycle_step(s, 1.0, 10.0, jnp.float32(L))
     assert abs(float(s.steer) - np.pi / 3) < 1e-6
     # acceleration approaches the command geometrically with factor dt/(dt+tau) = 1/3 per step
     s = state(v=1.0)
-    s1 = D.bicycle_step(s, 3.0, 0.0, jnp.float32(L))
+    s1 = dynamics.bicycle_step(s, 3.0, 0.0, jnp.float32(L))
     np.testing.assert_allclose(float(s1.accel), 1.0, rtol=1e-6)
     # the position update uses the speed before the step
     np.testing.assert_allclose(float(s1.x), 0.1, rtol=1e-6)

@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from care_jax import testing as TT
-from care_jax import world as W
+from care_jax import testing
+from care_jax import datatypes
 from care_jax.evaluation import plots, report, runner, splits
-from care_jax.sim import planners as PL
+from care_jax.sim import planners as planners_lib
 from care_jax.sim.rollout import SimConfig
 from test_rollout import BUILD, curved_world
 
@@ -44,16 +44,16 @@ def test_default_metrics_are_the_project_metrics():
 
 
 def worlds():
-    a = TT.straight_road(ego_speed=6.0, agents=(TT.AgentSpec(x=40.0, y=3.5, vx=5.0),), scenario_id="road_a")
+    a = testing.straight_road(ego_speed=6.0, agents=(testing.AgentSpec(x=40.0, y=3.5, vx=5.0),), scenario_id="road_a")
     b = curved_world()
-    b = b.replace(scenario_id=W.encode_id("curve_b"), scenario_type=np.int32(3))
-    return [a, b, a.replace(scenario_id=W.encode_id("road_c"))]
+    b = b.replace(scenario_id=datatypes.encode_id("curve_b"), scenario_type=np.int32(3))
+    return [a, b, a.replace(scenario_id=datatypes.encode_id("road_c"))]
 
 
 def test_runner_and_report_fast(tmp_path):
     """One planner, one mode, two scenarios (the default-run version of the test below)."""
     cfg = SimConfig(num_steps=STEPS)
-    r = runner.evaluate_planner(PL.LogReplayPlanner(), worlds()[:2], ("ols",), FNS, cfg, BUILD, batch_size=2)
+    r = runner.evaluate_planner(planners_lib.LogReplayPlanner(), worlds()[:2], ("ols",), FNS, cfg, BUILD, batch_size=2)
     assert [x["id"] for x in r["per_scenario"]] == ["road_a", "curve_b"]
     assert r["overall"]["ols"]["score"] > 0.999 and r["overall"]["ols"]["num_scenarios"] == 2
     md = report.write_report({"log_replay": {"toy": r}}, tmp_path / "report.md")
@@ -64,7 +64,7 @@ def test_runner_and_report_fast(tmp_path):
 def test_runner_scores_reference_planners_and_log_replay_wins(tmp_path):
     cfg = SimConfig(num_steps=STEPS)
     res = {}
-    for p, modes in ((PL.LogReplayPlanner(), ("ols", "r_cls")), (PL.ConstantVelocityPlanner(), ("ols",))):
+    for p, modes in ((planners_lib.LogReplayPlanner(), ("ols", "r_cls")), (planners_lib.ConstantVelocityPlanner(), ("ols",))):
         res[p.name] = {"toy": runner.evaluate_planner(p, worlds(), modes, FNS, cfg, BUILD, batch_size=2)}
     lr, cv = res["log_replay"]["toy"], res["constant_velocity"]["toy"]
     assert len(lr["per_scenario"]) == 3 and lr["per_scenario"][1]["id"] == "curve_b"
@@ -73,7 +73,7 @@ def test_runner_scores_reference_planners_and_log_replay_wins(tmp_path):
     # on the curve, constant velocity leaves the log (lower OLS)
     assert cv["per_scenario"][1]["ols"]["score"] < lr["per_scenario"][1]["ols"]["score"] - 0.1
     assert lr["clearance"]["r_cls"].shape == (3, STEPS + 1)
-    assert set(lr["per_type"]) == {W.SCENARIO_TYPES[3], "unknown"}
+    assert set(lr["per_type"]) == {datatypes.SCENARIO_TYPES[3], "unknown"}
 
     data = report.write_metrics_json(res, tmp_path / "metrics.json")
     back = json.loads((tmp_path / "metrics.json").read_text())
@@ -100,7 +100,7 @@ def test_tail_risk_curves_match_numpy():
 
 def test_gif_and_builtin_split_files(tmp_path):
     w = worlds()[0]
-    log = runner.simulate_one(PL.ConstantVelocityPlanner(), w, "nr_cls", SimConfig(num_steps=12), BUILD)
+    log = runner.simulate_one(planners_lib.ConstantVelocityPlanner(), w, "nr_cls", SimConfig(num_steps=12), BUILD)
     f = plots.animate(w, log, tmp_path / "a.gif", every=6)
     from PIL import Image
 
@@ -117,11 +117,10 @@ def test_gif_and_builtin_split_files(tmp_path):
 @pytest.mark.slow
 def test_eval_cli_end_to_end_with_standins(tmp_path, monkeypatch):
     import eval as ev
-    from care_jax.sim import rollout as RO
-
+    from care_jax.sim import rollout
     monkeypatch.setattr(splits, "iter_split", lambda *a, **k: iter(worlds()[:2]))
     monkeypatch.setattr(runner, "default_metric_fns", lambda: FNS)
-    monkeypatch.setattr(RO, "default_build_fn", lambda cfg=None: BUILD)
+    monkeypatch.setattr(rollout, "default_build_fn", lambda cfg=None: BUILD)
     rc = ev.main(["--planner", "log_replay,constant_velocity", "--split", "toy", "--out", str(tmp_path),
                   "--num-steps", str(STEPS), "--batch-size", "2", "--quiet", "--modes", "nr_cls", "--gif-every", "45"])
     assert rc == 0

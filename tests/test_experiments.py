@@ -4,17 +4,15 @@ import re
 
 import pytest
 
-from experiments import make_results as MR
-from experiments import run_study as RS
-from experiments import study as S
-
-
+from experiments import make_results
+from experiments import run_study
+from experiments import study as study_lib
 def test_study_runs_are_unique_and_their_overrides_exist():
     from configs.common import variant_config
 
-    runs = S.all_runs()
+    runs = study_lib.all_runs()
     assert len({r.name for r in runs}) == len(runs)
-    assert sum(r.group == "main" for r in runs) == len(S.VARIANTS) * len(S.SEEDS) >= 15
+    assert sum(r.group == "main" for r in runs) == len(study_lib.VARIANTS) * len(study_lib.SEEDS) >= 15
     for r in runs:
         c = variant_config(r.variant, "study")
         for o in r.overrides:
@@ -23,27 +21,27 @@ def test_study_runs_are_unique_and_their_overrides_exist():
             for part in key.split("."):
                 assert part in node, f"{r.name}: override {o} names no config field"
                 node = node[part]
-    evs = S.evals()
+    evs = study_lib.evals()
     assert len({e.name for e in evs}) == len(evs)
-    assert all(e.run is None or S.run_by_name(e.run) for e in evs)
+    assert all(e.run is None or study_lib.run_by_name(e.run) for e in evs)
     with pytest.raises(KeyError, match="no study run"):
-        S.run_by_name("nope")
+        study_lib.run_by_name("nope")
 
 
 def test_dry_run_prints_train_and_eval_commands(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(S, "RUNS_DIR", tmp_path)
-    assert RS.main(["--dry-run", "--only", "care-lcvar4-s0"]) == 0
+    monkeypatch.setattr(study_lib, "RUNS_DIR", tmp_path)
+    assert run_study.main(["--dry-run", "--only", "care-lcvar4-s0"]) == 0
     out = capsys.readouterr().out
     assert "train.py --config=configs/care.py:study" in out and "--config.risk.lambda_cvar=4.0" in out
     assert "--config.seed=0" in out and f"--workdir={tmp_path / 'care-lcvar4-s0'}" in out
     assert "eval.py" in out and "--modes=nr_cls,r_cls" in out and "--split=test-hard" in out
     with pytest.raises(SystemExit, match="unknown run"):
-        RS.main(["--dry-run", "--only", "nope"])
+        run_study.main(["--dry-run", "--only", "nope"])
 
 
 def _fake_summary():
     def ev(run, nr, select="logit"):
-        overall = {m: {"score": nr, "no_at_fault_collisions": 0.5} for m in MR.MODES}
+        overall = {m: {"score": nr, "no_at_fault_collisions": 0.5} for m in make_results.MODES}
         split = {"overall": overall, "per_type": {"starting_right_turn": {"r_cls": nr}},
                  "scores": [["sc-1", "starting_right_turn", 0.1, nr, nr]]}
         return {"run": run, "select": select, "what": run or "Log replay (expert)", "elapsed_s": 1.0,
@@ -66,12 +64,12 @@ def _fake_summary():
 
 
 def test_render_writes_tables_with_mean_and_sd_and_figures(tmp_path, monkeypatch):
-    monkeypatch.setattr(S, "RESULTS_DIR", tmp_path / "results")
-    monkeypatch.setattr(S, "ROOT", tmp_path)
-    monkeypatch.setattr(MR, "RESULTS_MD", tmp_path / "RESULTS.md")
+    monkeypatch.setattr(study_lib, "RESULTS_DIR", tmp_path / "results")
+    monkeypatch.setattr(study_lib, "ROOT", tmp_path)
+    monkeypatch.setattr(make_results, "RESULTS_MD", tmp_path / "RESULTS.md")
     (tmp_path / "discussion.md").write_text("## Discussion\n\nhand-written\n")
-    monkeypatch.setattr(MR, "DISCUSSION", tmp_path / "discussion.md")
-    MR.render(_fake_summary())
+    monkeypatch.setattr(make_results, "DISCUSSION", tmp_path / "discussion.md")
+    make_results.render(_fake_summary())
     md = (tmp_path / "RESULTS.md").read_text()
     # CAR: 20 and 40 -> mean 30, sample sd 14.1; CARE: 50 and 70 -> 60 ± 14.1
     assert re.search(r"\| CAR \| 2 \| 30\.0 ± 14\.1 \|", md)

@@ -10,21 +10,20 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from shapely.geometry import MultiPoint
 
-from care_jax import testing as TW
-from care_jax import world as W
-from care_jax.data import features as F
-
-SIZES = W.WorldSizes(num_steps=48, history_steps=21, max_agents=10, max_lanes=7, lane_points=9, max_successors=2,
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.data import features as features_lib
+SIZES = datatypes.WorldSizes(num_steps=48, history_steps=21, max_agents=10, max_lanes=7, lane_points=9, max_successors=2,
                      max_crosswalks=3, crosswalk_points=5, max_drivable=2, drivable_points=4, max_route=4)
-CFG = W.FeatureConfig(num_agents=6, history_steps=21, future_steps=20, max_polylines=7, polyline_points=21,
+CFG = datatypes.FeatureConfig(num_agents=6, history_steps=21, future_steps=20, max_polylines=7, polyline_points=21,
                       map_radius=30.0)
 
 
-def random_world(seed: int, sizes=SIZES) -> W.World:
+def random_world(seed: int, sizes=SIZES) -> datatypes.World:
     """A straight road, then randomised: wiggly lanes of varying length, random agents with gaps,
     a random ego walk, random crosswalk quadrilaterals, lights and limits."""
     rng = np.random.default_rng(seed)
-    w = TW.straight_road(sizes, num_lanes=3, length=120.0)
+    w = testing.straight_road(sizes, num_lanes=3, length=120.0)
     T, A, L, P = sizes.num_steps, sizes.max_agents, sizes.max_lanes, sizes.lane_points
     e, ag, ln, cw = w.ego, w.agents, w.lanes, w.crosswalks
     yaw = np.cumsum(rng.normal(0, 0.05, T)) + rng.uniform(-np.pi, np.pi)
@@ -74,7 +73,7 @@ def random_world(seed: int, sizes=SIZES) -> W.World:
         cw.point_valid[c] = np.arange(Q) < n
         cw.valid[c] = rng.uniform() > 0.2
     w = w.replace(num_valid_steps=np.int32(rng.integers(SIZES.now + 5, T + 1)))
-    return W.validate_world(W.to_numpy(jax.tree_util.tree_map(lambda x: np.asarray(x).copy(), w)))
+    return datatypes.validate_world(datatypes.to_numpy(jax.tree_util.tree_map(lambda x: np.asarray(x).copy(), w)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -121,7 +120,7 @@ def _crosswalk_line(pts_local, n):
     return np.array([centre + s * half * axis for s in np.linspace(-1, 1, n)])
 
 
-def reference(w: W.World, t: int, cfg: W.FeatureConfig):
+def reference(w: datatypes.World, t: int, cfg: datatypes.FeatureConfig):
     N, H, Fs, M, K1, R = cfg.num_agents, cfg.history_steps, cfg.future_steps, cfg.max_polylines, cfg.polyline_points, cfg.map_radius
     T = w.ego.xy.shape[0]
     o = w.ego.xy[t].astype(np.float64)
@@ -180,7 +179,7 @@ def reference(w: W.World, t: int, cfg: W.FeatureConfig):
         if not w.crosswalks.valid[c] or n < 2:
             continue
         pts = [_local(p, o, a) for p in w.crosswalks.polygon[c, :n]]
-        polys.append((_crosswalk_line(pts, K1), 2, False, W.TL_UNKNOWN, 0.0, False))
+        polys.append((_crosswalk_line(pts, K1), 2, False, datatypes.TL_UNKNOWN, 0.0, False))
     kept = []
     for p in polys:
         starts = p[0][:-1]
@@ -207,10 +206,10 @@ def reference(w: W.World, t: int, cfg: W.FeatureConfig):
     return out
 
 
-BUILD = F.make_builder(CFG)
+BUILD = features_lib.make_builder(CFG)
 
 
-def _compare(got: W.ModelInputs, ref: dict, label: str):
+def _compare(got: datatypes.ModelInputs, ref: dict, label: str):
     for name, want in ref.items():
         g = np.asarray(getattr(got, name))
         assert g.shape == np.shape(want), (label, name, g.shape, np.shape(want))
@@ -237,15 +236,15 @@ def test_matches_numpy_reference(seed):
 
 
 def test_more_slots_than_entities():
-    cfg = W.FeatureConfig(num_agents=16, history_steps=21, future_steps=20, max_polylines=14, polyline_points=21,
+    cfg = datatypes.FeatureConfig(num_agents=16, history_steps=21, future_steps=20, max_polylines=14, polyline_points=21,
                           map_radius=60.0)
     w = random_world(11)
-    got = F.make_builder(cfg)(w, SIZES.now)
+    got = features_lib.make_builder(cfg)(w, SIZES.now)
     _compare(got, reference(w, SIZES.now, cfg), "padded slots")
     assert got.agent_xy.shape == (16, 21, 2) and got.map_points.shape == (14, 20, 2)
 
 
-def _rigid(w: W.World, theta: float, shift) -> W.World:
+def _rigid(w: datatypes.World, theta: float, shift) -> datatypes.World:
     rot = lambda p: np.asarray(TW_rotate(p, theta) + shift, np.float32)  # noqa: E731
     vrot = lambda v: np.asarray(TW_rotate(v, theta), np.float32)  # noqa: E731
     return w.replace(
@@ -293,10 +292,10 @@ def test_jit_vmap_compiles_once():
 
     def fn(w, t):
         traces.append(1)
-        return F.build(w, t, CFG)
+        return features_lib.build(w, t, CFG)
 
     batched = jax.jit(jax.vmap(fn))
-    worlds = W.stack_worlds([random_world(s) for s in range(3)])
+    worlds = datatypes.stack_worlds([random_world(s) for s in range(3)])
     out = batched(worlds, jnp.array([20, 25, 30], jnp.int32))
     out2 = batched(worlds, jnp.array([5, 21, 40], jnp.int32))
     assert len(traces) == 1
@@ -309,7 +308,7 @@ def test_traced_t_inside_scan():
     w = random_world(5)
 
     def step(c, t):
-        return c, F.build(w, t, CFG, with_targets=False).agent_valid.sum()
+        return c, features_lib.build(w, t, CFG, with_targets=False).agent_valid.sum()
 
     _, counts = jax.lax.scan(step, 0, jnp.arange(0, 30, dtype=jnp.int32))
     want = [BUILD(w, t).agent_valid.sum() for t in range(0, 30, 7)]
@@ -318,7 +317,7 @@ def test_traced_t_inside_scan():
 
 def test_edge_cases_no_agents_no_map_all_finite():
     sizes = SIZES
-    w = TW.straight_road(sizes)
+    w = testing.straight_road(sizes)
     w = w.replace(lanes=w.lanes.replace(valid=np.zeros_like(w.lanes.valid), point_valid=np.zeros_like(w.lanes.point_valid)))
     f = BUILD(w, sizes.now)
     assert not np.asarray(f.agent_valid).any() and not np.asarray(f.map_valid).any()
@@ -330,9 +329,9 @@ def test_edge_cases_no_agents_no_map_all_finite():
 
 
 def test_ego_at_map_edge_and_end_of_data():
-    w = TW.straight_road(SIZES, length=120.0)  # lanes from x = -50 to 70
+    w = testing.straight_road(SIZES, length=120.0)  # lanes from x = -50 to 70
     w = w.replace(num_valid_steps=np.int32(30))
-    f = F.make_builder(W.FeatureConfig(future_steps=20, map_radius=1.0, num_agents=2, max_polylines=4))(w, 25)
+    f = features_lib.make_builder(datatypes.FeatureConfig(future_steps=20, map_radius=1.0, num_agents=2, max_polylines=4))(w, 25)
     fv = np.asarray(f.ego_future_valid)
     assert fv[:4].all() and not fv[4:].any()  # steps 26..29 exist, 30+ do not
     assert np.asarray(f.ego_future)[4:].sum() == 0.0
@@ -344,8 +343,8 @@ def test_config_forms():
     from configs import common
 
     cfg = common.get_config()
-    assert F.feature_config(cfg) == W.FeatureConfig()
-    assert F.feature_config(cfg.features) == W.FeatureConfig()
-    assert F.feature_config(None) == W.FeatureConfig()
+    assert features_lib.feature_config(cfg) == datatypes.FeatureConfig()
+    assert features_lib.feature_config(cfg.features) == datatypes.FeatureConfig()
+    assert features_lib.feature_config(None) == datatypes.FeatureConfig()
     with pytest.raises(ValueError):
-        F.feature_config({"num_agentz": 3})
+        features_lib.feature_config({"num_agentz": 3})

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from care_jax import risk as risk_lib
-from care_jax.model import PlannerOutput
+from care_jax.datatypes import PlannerOutput
 from care_jax.training.losses import compute_loss, smooth_l1
 from helpers import tiny_batch, tiny_config
 

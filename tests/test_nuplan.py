@@ -15,9 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from care_jax import world as W
-from care_jax.data import nuplan as N
-from care_jax.data.nuplan_db import NuPlanError, read_tables
+from care_jax import datatypes
+from care_jax.data import nuplan as nuplan_lib
+from care_jax.data.nuplan.db import NuPlanError, read_tables
 from test_nuplan_map import BASE, EPSG, write_log, write_map
 
 LOCATION = "us-pa-pittsburgh-hazelwood"
@@ -45,9 +45,9 @@ def test_real_logs_every_window_reads(shared_data):
     timestamps are monotonic at 10 Hz, the ego is smooth and its speed agrees with its poses."""
     for db in _real_dbs(shared_data):
         t = read_tables(db)
-        recs = list(N.iter_records(db, all_scenes=True))
+        recs = list(nuplan_lib.iter_records(db, all_scenes=True))
         assert len(recs) == t.num_rows  # no type filter: every row is a candidate
-        H = W.WorldSizes().now
+        H = datatypes.WorldSizes().now
         for i, rec in enumerate(recs):
             w, info = rec.world, rec.info
             ts = np.asarray(info["row_timestamps_us"])
@@ -88,7 +88,7 @@ def test_real_logs_every_window_reads(shared_data):
 def test_real_logs_agents_keep_track_ids(shared_data):
     for db in _real_dbs(shared_data):
         t = read_tables(db)
-        recs = list(N.iter_records(db, all_scenes=True, timestamp_threshold_s=5.0))
+        recs = list(nuplan_lib.iter_records(db, all_scenes=True, timestamp_threshold_s=5.0))
         assert len(recs) >= 10
         pos_by_track_row: dict = {}
         n_checked = 0
@@ -124,10 +124,10 @@ def test_real_logs_devkit_filters(shared_data):
         t = read_tables(db)
         # 4 scenes per log: the devkit's valid scenes (2 before and 2 after) leave none
         assert len(t.scene_name) == 4
-        assert list(N.scenarios(db)) == []
+        assert list(nuplan_lib.scenarios(db)) == []
     tagged = [db for db in _real_dbs(shared_data) if len(read_tables(db).tag_row)]
     assert tagged, "one of the real logs has scenario tags"
-    recs = list(N.iter_records(tagged[0], all_scenes=True, scenario_types=["high_magnitude_speed", "starting_left_turn"],
+    recs = list(nuplan_lib.iter_records(tagged[0], all_scenes=True, scenario_types=["high_magnitude_speed", "starting_left_turn"],
                                timestamp_threshold_s=15))
     types = {r.info["scenario_type"] for r in recs}
     assert types <= {"high_magnitude_speed", "starting_left_turn"} and len(recs) >= 2
@@ -144,7 +144,7 @@ def test_real_logs_devkit_filters(shared_data):
 def test_read_log_10hz(shared_data):
     db = _real_dbs(shared_data)[0]
     t = read_tables(db)
-    log = N.read_log(db)
+    log = nuplan_lib.read_log(db)
     assert len(log.timestamp_us) == (t.num_rows + 1) // 2
     np.testing.assert_array_equal(log.timestamp_us, t.timestamp[::2])
     np.testing.assert_allclose(log.ego_xy, t.ego_xy[::2])
@@ -189,68 +189,68 @@ def test_candidates_and_filters_follow_the_devkit(nuplan_root):
     assert len(t.scene_name) == 6
     valid_rows = np.isin(meta["scene_of"], [2, 3])  # scenes ranked 3 and 4 of 6
     # no type filter: every row of a valid scene, untagged ones 'unknown'
-    c = N.candidates(t, N.ScenarioFilter())
+    c = nuplan_lib.candidates(t, nuplan_lib.ScenarioFilter())
     assert [x.row for x in c] == list(np.flatnonzero(valid_rows))
     assert {x.scenario_type for x in c if x.row == 200} == {"stopping_with_lead"}  # MAX of the two tags
     assert sum(x.scenario_type == "unknown" for x in c) == len(c) - 3
     # challenge types: the tagged rows only
-    f = N.ScenarioFilter(scenario_types=N.CHALLENGE_TYPES)
-    c = N.candidates(t, f)
+    f = nuplan_lib.ScenarioFilter(scenario_types=nuplan_lib.CHALLENGE_TYPES)
+    c = nuplan_lib.candidates(t, f)
     assert [(x.row, x.scenario_type) for x in c] == [(200, "stopping_with_lead"), (260, "high_magnitude_speed"),
                                                       (300, "stopping_with_lead")]
     # the lexicographic MAX among the *allowed* types: only 'following_lane_with_lead' allowed at row 200
-    c = N.candidates(t, N.ScenarioFilter(scenario_types=("following_lane_with_lead",)))
+    c = nuplan_lib.candidates(t, nuplan_lib.ScenarioFilter(scenario_types=("following_lane_with_lead",)))
     assert [(x.row, x.scenario_type) for x in c] == [(200, "following_lane_with_lead")]
     # 15 s threshold per type: 300 (5 s after 200) dropped
-    kept = N.apply_filters(N.candidates(t, f), N.ScenarioFilter(timestamp_threshold_s=15))
+    kept = nuplan_lib.apply_filters(nuplan_lib.candidates(t, f), nuplan_lib.ScenarioFilter(timestamp_threshold_s=15))
     assert sorted(x.row for x in kept) == [200, 260]
     assert [x.token for x in kept] == sorted(x.token for x in kept)  # the devkit's list is token-sorted
     # tokens filter
-    c = N.candidates(t, N.ScenarioFilter(scenario_types=N.CHALLENGE_TYPES, scenario_tokens=[meta["tokens"][260]]))
+    c = nuplan_lib.candidates(t, nuplan_lib.ScenarioFilter(scenario_types=nuplan_lib.CHALLENGE_TYPES, scenario_tokens=[meta["tokens"][260]]))
     assert [x.row for x in c] == [260]
     # all_scenes keeps the first/last scenes
-    assert len(N.candidates(t, N.ScenarioFilter(all_scenes=True))) == t.num_rows
+    assert len(nuplan_lib.candidates(t, nuplan_lib.ScenarioFilter(all_scenes=True))) == t.num_rows
 
 
 def test_equisampling_and_threshold_exact():
-    cands = [N.Candidate(0, i, f"{i:016x}", i * 5_000_000, "a") for i in range(10)]
-    out = N.apply_filters(cands, N.ScenarioFilter(num_scenarios_per_type=3))
+    cands = [nuplan_lib.Candidate(0, i, f"{i:016x}", i * 5_000_000, "a") for i in range(10)]
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(num_scenarios_per_type=3))
     assert [c.row for c in out] == [0, 3, 6]  # every 10 // 3 = 3rd, truncated to 3
-    out = N.apply_filters(cands, N.ScenarioFilter(num_scenarios_per_type=4))
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(num_scenarios_per_type=4))
     assert [c.row for c in out] == [0, 2, 4, 6]
-    out = N.apply_filters(cands, N.ScenarioFilter(num_scenarios_per_type=20))
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(num_scenarios_per_type=20))
     assert len(out) == 10
     ts = [0.0, 5.0, 14.9, 15.0, 31.0, 45.9, 46.0]
-    cands = [N.Candidate(0, i, "", int(x * 1e6), "b") for i, x in enumerate(ts)]
-    out = N.apply_filters(cands, N.ScenarioFilter(timestamp_threshold_s=15))
+    cands = [nuplan_lib.Candidate(0, i, "", int(x * 1e6), "b") for i, x in enumerate(ts)]
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(timestamp_threshold_s=15))
     assert [c.row for c in out] == [0, 3, 4, 6]
     # cap first, then threshold (devkit order)
-    cands = [N.Candidate(0, i, "", i * 1_000_000, "c") for i in range(40)]
-    out = N.apply_filters(cands, N.ScenarioFilter(num_scenarios_per_type=20, timestamp_threshold_s=15))
+    cands = [nuplan_lib.Candidate(0, i, "", i * 1_000_000, "c") for i in range(40)]
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(num_scenarios_per_type=20, timestamp_threshold_s=15))
     assert [c.row for c in out] == [0, 16, 32]
     with pytest.raises(ValueError, match="shuffle"):
-        N.ScenarioFilter(shuffle=True)
+        nuplan_lib.ScenarioFilter(shuffle=True)
 
 
 def test_limit_total_scenarios_drops_unknown_first():
-    mk = lambda i, ty: N.Candidate(0, i, f"{i:016x}", i * 1_000_000, ty)  # noqa: E731
+    mk = lambda i, ty: nuplan_lib.Candidate(0, i, f"{i:016x}", i * 1_000_000, ty)  # noqa: E731
     cands = [mk(i, "unknown") for i in range(10)] + [mk(10 + i, "changing_lane") for i in range(4)]
-    out = N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=8))
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(limit_total_scenarios=8))
     # 14 -> 8: remove 6 unknown by equisampling 10 -> 4 (every 2nd, truncated), keep all 4 known
     assert sorted(c.row for c in out) == [0, 2, 4, 6, 10, 11, 12, 13]
-    out = N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=2))
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(limit_total_scenarios=2))
     assert sorted(c.row for c in out) == [10, 12]  # all unknown gone, then every 2nd known
-    out = N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=0.5))
+    out = nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(limit_total_scenarios=0.5))
     assert len(out) == 7 and sum(c.scenario_type == "changing_lane" for c in out) == 4
-    assert len(N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=100))) == 14
+    assert len(nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(limit_total_scenarios=100))) == 14
     with pytest.raises(ValueError, match="fraction"):
-        N.apply_filters(cands, N.ScenarioFilter(limit_total_scenarios=1.5))
+        nuplan_lib.apply_filters(cands, nuplan_lib.ScenarioFilter(limit_total_scenarios=1.5))
 
 
 def test_window_layout_and_world_with_map(nuplan_root):
     _, db, maps, meta = nuplan_root
     t = read_tables(db)
-    recs = list(N.iter_records(db, maps, scenario_types=N.CHALLENGE_TYPES, timestamp_threshold_s=15))
+    recs = list(nuplan_lib.iter_records(db, maps, scenario_types=nuplan_lib.CHALLENGE_TYPES, timestamp_threshold_s=15))
     assert [r.info["token"] for r in recs] == sorted([meta["tokens"][200], meta["tokens"][260]])
     rec = next(r for r in recs if r.info["token"] == meta["tokens"][200])
     w, info = rec.world, rec.info
@@ -280,7 +280,7 @@ def test_window_layout_and_world_with_map(nuplan_root):
     a = w.agents
     tokens = sorted(meta["track_tokens"].values())
     assert [int(x) for x in a.track_id[:3]] == [tokens.index(meta["track_tokens"][k]) for k in ("car", "ped", "cone")]
-    assert list(a.type[:3]) == [W.VEHICLE, W.PEDESTRIAN, W.STATIC] and not a.valid[3:].any()
+    assert list(a.type[:3]) == [datatypes.VEHICLE, datatypes.PEDESTRIAN, datatypes.STATIC] and not a.valid[3:].any()
     assert np.all(np.asarray(a.vel[2]) == 0)  # static objects carry no velocity (stored 0.5 m/s)
     ped_t = (ts[rows[a.valid[1]]] - ts[0]) * 1e-6
     assert ped_t.min() >= 5 - 0.01 and ped_t.max() <= 15 + 0.01
@@ -293,10 +293,10 @@ def test_window_layout_and_world_with_map(nuplan_root):
     assert list(ln.successors[ids[30]][ln.successors[ids[30]] >= 0]) == [ids[20]]
     tl = np.asarray(ln.tl_state[ids[30]])
     red = ((ts[np.where(exp_valid, rows, 0)] - ts[0]) * 1e-6 < 8) & exp_valid
-    np.testing.assert_array_equal(tl[red], W.TL_RED)
-    np.testing.assert_array_equal(tl[exp_valid & ~red], W.TL_GREEN)
-    np.testing.assert_array_equal(tl[~exp_valid], W.TL_UNKNOWN)
-    assert np.all(np.asarray(ln.tl_state[ids[10]]) == W.TL_UNKNOWN)
+    np.testing.assert_array_equal(tl[red], datatypes.TL_RED)
+    np.testing.assert_array_equal(tl[exp_valid & ~red], datatypes.TL_GREEN)
+    np.testing.assert_array_equal(tl[~exp_valid], datatypes.TL_UNKNOWN)
+    assert np.all(np.asarray(ln.tl_state[ids[10]]) == datatypes.TL_UNKNOWN)
     # map in the same frame as the ego: the ego rear axle lies on lane 10 / connector 30 / lane 20
     c10 = np.asarray(ln.centerline[ids[10]])
     assert abs(c10[:, 1]).max() < 1e-3 + abs(origin[1] - BASE[1])
@@ -305,7 +305,7 @@ def test_window_layout_and_world_with_map(nuplan_root):
 
 def test_no_map_still_yields_ego_and_agents(nuplan_root):
     _, db, _, _ = nuplan_root
-    ws = list(N.scenarios(db, None, scenario_types=N.CHALLENGE_TYPES))
+    ws = list(nuplan_lib.scenarios(db, None, scenario_types=nuplan_lib.CHALLENGE_TYPES))
     assert len(ws) == 3
     for w in ws:
         assert not np.asarray(w.lanes.valid).any() and not np.asarray(w.route.valid).any()
@@ -315,9 +315,9 @@ def test_no_map_still_yields_ego_and_agents(nuplan_root):
 def test_remove_invalid_goals(tmp_path):
     db = tmp_path / "nogoal.db"
     write_log(str(db), with_goal=False)
-    assert len(list(N.scenarios(db, scenario_types=N.CHALLENGE_TYPES))) == 3
-    assert list(N.scenarios(db, scenario_types=N.CHALLENGE_TYPES, remove_invalid_goals=True)) == []
-    w = next(N.scenarios(db, scenario_types=N.CHALLENGE_TYPES))
+    assert len(list(nuplan_lib.scenarios(db, scenario_types=nuplan_lib.CHALLENGE_TYPES))) == 3
+    assert list(nuplan_lib.scenarios(db, scenario_types=nuplan_lib.CHALLENGE_TYPES, remove_invalid_goals=True)) == []
+    w = next(nuplan_lib.scenarios(db, scenario_types=nuplan_lib.CHALLENGE_TYPES))
     assert not bool(w.route.has_goal) and np.all(np.asarray(w.route.goal) == 0)
 
 
@@ -326,11 +326,11 @@ def test_map_errors_in_conversion(nuplan_root, tmp_path):
     empty = tmp_path / "empty_maps"
     empty.mkdir()
     with pytest.raises(NuPlanError, match=LOCATION):
-        list(N.scenarios(db, empty, scenario_types=N.CHALLENGE_TYPES))
+        list(nuplan_lib.scenarios(db, empty, scenario_types=nuplan_lib.CHALLENGE_TYPES))
     wrong = tmp_path / "wrong_crs.db"
     write_log(str(wrong), epsg=32618)
     with pytest.raises(NuPlanError, match="ego_pose.epsg") as ei:
-        list(N.scenarios(wrong, maps, scenario_types=N.CHALLENGE_TYPES))
+        list(nuplan_lib.scenarios(wrong, maps, scenario_types=nuplan_lib.CHALLENGE_TYPES))
     assert str(wrong) in str(ei.value)
 
 
@@ -406,15 +406,15 @@ def test_fuzz_corrupted_database_only_nuplan_error(tmp_path, small_log_bytes, ed
 def test_convert_log_roundtrip_and_atomic(nuplan_root, tmp_path):
     _, db, maps, _ = nuplan_root
     out = tmp_path / "out"
-    cfg = {"filter": {"scenario_types": list(N.CHALLENGE_TYPES)}, "world": {"max_agents": 8}}
-    s = N.convert_log(db, maps, out, cfg)
+    cfg = {"filter": {"scenario_types": list(nuplan_lib.CHALLENGE_TYPES)}, "world": {"max_agents": 8}}
+    s = nuplan_lib.convert_log(db, maps, out, cfg)
     assert s["num_scenarios"] == 3 and s["has_map"] and Path(s["path"]).name == "synthetic_log.npz"
-    worlds, infos = N.load_worlds(s["path"])
-    ref = list(N.iter_records(db, maps, W.WorldSizes(max_agents=8), scenario_types=N.CHALLENGE_TYPES))
+    worlds, infos = nuplan_lib.load_worlds(s["path"])
+    ref = list(nuplan_lib.iter_records(db, maps, datatypes.WorldSizes(max_agents=8), scenario_types=nuplan_lib.CHALLENGE_TYPES))
     import jax
 
     for i, r in enumerate(ref):
-        got = W.index_world(worlds, i)
+        got = datatypes.index_world(worlds, i)
         for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(r.world)):
             np.testing.assert_array_equal(a, b)
         assert infos[i]["token"] == r.info["token"]
@@ -424,31 +424,31 @@ def test_convert_log_roundtrip_and_atomic(nuplan_root, tmp_path):
     bad.write_bytes(db.read_bytes()[:5000])
     out2 = tmp_path / "out2"
     with pytest.raises(NuPlanError):
-        N.convert_log(bad, None, out2, cfg)
+        nuplan_lib.convert_log(bad, None, out2, cfg)
     assert not out2.exists() or list(out2.iterdir()) == []
 
 
 def test_split_scenarios_from_installation(nuplan_root):
     root, _, _, meta = nuplan_root
-    ws = list(N.split_scenarios("test14-random", root))
+    ws = list(nuplan_lib.split_scenarios("test14-random", root))
     # 14 types, 20 per type, 15 s threshold, invalid goals removed: rows 200 and 260
     assert [w.scenario_name().split("/")[1] for w in ws] == sorted([meta["tokens"][200], meta["tokens"][260]])
     assert all(np.asarray(w.lanes.valid).any() for w in ws)
     with pytest.raises(NuPlanError, match="none of the 272 test14-hard tokens found"):
-        list(N.split_scenarios("test14-hard", root))
+        list(nuplan_lib.split_scenarios("test14-hard", root))
     with pytest.raises(NuPlanError, match="no .db logs"):
-        list(N.split_scenarios("val14", root))
+        list(nuplan_lib.split_scenarios("val14", root))
     with pytest.raises(ValueError, match="unknown nuPlan split"):
-        list(N.split_scenarios("val15", root))
+        list(nuplan_lib.split_scenarios("val15", root))
     db = root / "nuplan-v1.1" / "splits" / "test" / "synthetic_log.db"
-    assert N._has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not N._has_any_token(db, ["00" * 8])
+    assert nuplan_lib._has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not nuplan_lib._has_any_token(db, ["00" * 8])
     light = read_tables(db, light=True)
     assert len(light.box_row) == 0 and len(light.tl_row) == 0 and light.num_rows == len(meta["tokens"])
 
 
 def test_shipped_token_lists():
-    hard = N.read_token_list("test14-hard")
-    val = N.read_token_list("val14")
+    hard = nuplan_lib.read_token_list("test14-hard")
+    val = nuplan_lib.read_token_list("val14")
     assert len(hard) == len(set(hard)) == 272 and len(val) == len(set(val)) == 1118
     for tok in hard + val:
         assert len(tok) == 16 and int(tok, 16) >= 0
@@ -462,14 +462,14 @@ def test_plan_logs_global_selection_then_per_log_conversion(tmp_path):
         p = tmp_path / f"log{seed}.db"
         write_log(str(p), seed=seed)
         paths.append(p)
-    f = N.ScenarioFilter(scenario_types=N.CHALLENGE_TYPES, num_scenarios_per_type=2)
-    plan = N.plan_logs(paths, f)
+    f = nuplan_lib.ScenarioFilter(scenario_types=nuplan_lib.CHALLENGE_TYPES, num_scenarios_per_type=2)
+    plan = nuplan_lib.plan_logs(paths, f)
     # globally: 4 stopping_with_lead (2 per log) -> every 2nd -> 2; 2 high_magnitude_speed -> 2
-    all_chosen = N.select_scenarios([read_tables(p) for p in paths], f)
+    all_chosen = nuplan_lib.select_scenarios([read_tables(p) for p in paths], f)
     assert len(all_chosen) == 4
     got = []
     for path, per_log in plan:
-        s = N.convert_log(path, None, tmp_path / "out", {"filter": per_log, "compress": True})
-        _, infos = N.load_worlds(s["path"])
+        s = nuplan_lib.convert_log(path, None, tmp_path / "out", {"filter": per_log, "compress": True})
+        _, infos = nuplan_lib.load_worlds(s["path"])
         got += [i["token"] for i in infos]
     assert sorted(got) == sorted(c.token for c in all_chosen)

@@ -27,8 +27,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon, box
 
-from care_jax.data import nuplan_map as NM
-
+from care_jax.data.nuplan import city_map
 EPSG = 32617
 BASE = np.array([589000.0, 4474000.0])  # UTM 17N, Pittsburgh
 
@@ -122,7 +121,7 @@ def _to_stored(geom, geographic: bool):
     def fn(xy):
         xy = xy + BASE
         if geographic:
-            lon, lat = NM.utm_to_lonlat(xy[:, 0], xy[:, 1], EPSG)
+            lon, lat = city_map.utm_to_lonlat(xy[:, 0], xy[:, 1], EPSG)
             return np.stack([lon, lat], -1)
         return xy
     return shapely.transform(geom, fn)
@@ -168,7 +167,7 @@ def write_map(path, geographic: bool = True, features=None, drop_layers=(), drop
                     (layer, layer, srs_id))
         con.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (layer, gtype, srs_id))
         for fields, geom in features.get(layer, []):
-            vals = [fields.get(c) for c in cols] + [NM.to_gpkg_blob(_to_stored(geom, geographic), srs_id)]
+            vals = [fields.get(c) for c in cols] + [city_map.to_gpkg_blob(_to_stored(geom, geographic), srs_id)]
             ph = ", ".join("?" * len(vals))
             con.execute(f'INSERT INTO "{layer}" ({", ".join(chr(34) + c + chr(34) for c in cols)}, geom) VALUES ({ph})', vals)
     con.commit()
@@ -289,8 +288,8 @@ import pytest  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from care_jax import world as W  # noqa: E402
-from care_jax.data.nuplan_db import NuPlanError  # noqa: E402
+from care_jax import datatypes  # noqa: E402
+from care_jax.data.nuplan.db import NuPlanError  # noqa: E402
 
 
 def _snyder_utm(lon, lat, zone):
@@ -315,7 +314,7 @@ def test_utm_matches_independent_formula_and_meridian_arc():
     rng = np.random.default_rng(0)
     lon = -81 + rng.uniform(-2.5, 2.5, 200)
     lat = rng.uniform(38, 43, 200)
-    e, n = NM.lonlat_to_utm(lon, lat, 32617)
+    e, n = city_map.lonlat_to_utm(lon, lat, 32617)
     e_ref, n_ref = _snyder_utm(lon, lat, 17)
     assert np.max(np.hypot(e - e_ref, n - n_ref)) < 0.05  # Snyder's series is good to cm within 2.5 deg
     # on the central meridian northing = k0 * meridian arc, integrated numerically (Simpson)
@@ -324,21 +323,21 @@ def test_utm_matches_independent_formula_and_meridian_arc():
     p = np.linspace(0.0, math.radians(40.0), 20001)
     g = a * (1 - e2) / (1 - e2 * np.sin(p) ** 2) ** 1.5
     arc = (p[1] - p[0]) / 3 * (g[0] + g[-1] + 4 * g[1:-1:2].sum() + 2 * g[2:-1:2].sum())
-    e40, n40 = NM.lonlat_to_utm(np.array([-81.0]), np.array([40.0]), 32617)
+    e40, n40 = city_map.lonlat_to_utm(np.array([-81.0]), np.array([40.0]), 32617)
     assert abs(n40[0] - 0.9996 * arc) < 1e-3 and abs(e40[0] - 500000) < 1e-6
     # inverse
-    lon2, lat2 = NM.utm_to_lonlat(e, n, 32617)
+    lon2, lat2 = city_map.utm_to_lonlat(e, n, 32617)
     assert np.max(np.abs(lon2 - lon)) < 1e-9 and np.max(np.abs(lat2 - lat)) < 1e-9
     with pytest.raises(ValueError):
-        NM.utm_zone_of_epsg(4326)
+        city_map.utm_zone_of_epsg(4326)
 
 
 def test_parse_epsg():
-    assert NM.parse_epsg("epsg:32617") == 32617
-    assert NM.parse_epsg("EPSG: 32648") == 32648
-    assert NM.parse_epsg("+proj=utm +zone=11 +datum=WGS84") == 32611
-    assert NM.parse_epsg("+proj=utm +zone=11 +south") == 32711
-    assert NM.parse_epsg("web mercator") is None
+    assert city_map.parse_epsg("epsg:32617") == 32617
+    assert city_map.parse_epsg("EPSG: 32648") == 32648
+    assert city_map.parse_epsg("+proj=utm +zone=11 +datum=WGS84") == 32611
+    assert city_map.parse_epsg("+proj=utm +zone=11 +south") == 32711
+    assert city_map.parse_epsg("web mercator") is None
 
 
 @given(st.sampled_from([0, 1, 2, 3, 4]), st.booleans())
@@ -347,44 +346,44 @@ def test_gpkg_header_strip(env_kind, big_endian):
     geom = LineString([(1.0, 2.0), (3.5, -4.0)])
     wkb = shapely.to_wkb(geom, byte_order=0 if big_endian else 1)
     flags = (env_kind << 1) | (0 if big_endian else 1)
-    blob = b"GP" + bytes([0, flags]) + struct.pack(">i" if big_endian else "<i", 4326) + bytes(NM._ENVELOPE_BYTES[env_kind]) + wkb
-    assert shapely.from_wkb(NM.strip_gpkg_header(blob)).equals(geom)
+    blob = b"GP" + bytes([0, flags]) + struct.pack(">i" if big_endian else "<i", 4326) + bytes(city_map._ENVELOPE_BYTES[env_kind]) + wkb
+    assert shapely.from_wkb(city_map.strip_gpkg_header(blob)).equals(geom)
 
 
 def test_gpkg_header_errors():
     with pytest.raises(ValueError, match="magic"):
-        NM.strip_gpkg_header(b"XX\x00\x01abcdefgh")
+        city_map.strip_gpkg_header(b"XX\x00\x01abcdefgh")
     with pytest.raises(ValueError, match="envelope"):
-        NM.strip_gpkg_header(b"GP\x00" + bytes([7 << 1]) + b"\x00" * 20)
-    blob = NM.to_gpkg_blob(LineString([(0, 0), (1, 1)]), 4326)
-    assert blob[:2] == b"GP" and shapely.from_wkb(NM.strip_gpkg_header(blob)).equals(LineString([(0, 0), (1, 1)]))
+        city_map.strip_gpkg_header(b"GP\x00" + bytes([7 << 1]) + b"\x00" * 20)
+    blob = city_map.to_gpkg_blob(LineString([(0, 0), (1, 1)]), 4326)
+    assert blob[:2] == b"GP" and shapely.from_wkb(city_map.strip_gpkg_header(blob)).equals(LineString([(0, 0), (1, 1)]))
 
 
 @pytest.fixture(params=[True, False], ids=["lonlat", "utm"])
 def fixture_map(request, tmp_path):
-    return NM.load_map(write_map(str(tmp_path / "map.gpkg"), geographic=request.param)), request.param
+    return city_map.load_map(write_map(str(tmp_path / "map.gpkg"), geographic=request.param)), request.param
 
 
 def test_map_reads_lanes_connectors_graph(fixture_map):
     m, geographic = fixture_map
     assert m.epsg == EPSG and m.stored_srs == ("EPSG:4326" if geographic else f"EPSG:{EPSG}")
     k = {(int(t), int(i)): j for j, (t, i) in enumerate(zip(m.obj_type, m.obj_id))}
-    assert set(k) == {(W.LANE, 10), (W.LANE, 11), (W.LANE, 20), (W.LANE, 40), (W.LANE_CONNECTOR, 30), (W.LANE_CONNECTOR, 31)}
+    assert set(k) == {(datatypes.LANE, 10), (datatypes.LANE, 11), (datatypes.LANE, 20), (datatypes.LANE, 40), (datatypes.LANE_CONNECTOR, 30), (datatypes.LANE_CONNECTOR, 31)}
     succ = {m.obj_id[j]: sorted(int(m.obj_id[s]) for s in m.obj_successors[j]) for j in range(m.num_objects)}
     assert succ == {10: [30], 11: [31], 20: [], 40: [], 30: [20], 31: [20]}
     pred = {m.obj_id[j]: sorted(int(m.obj_id[s]) for s in m.obj_predecessors[j]) for j in range(m.num_objects)}
     assert pred[20] == [30, 31] and pred[30] == [10]
-    assert m.obj_roadblock[k[(W.LANE, 10)]] == 100 and m.obj_roadblock[k[(W.LANE_CONNECTOR, 31)]] == 300
-    assert m.obj_speed[k[(W.LANE, 10)]] == 15.0 and np.isnan(m.obj_speed[k[(W.LANE, 11)]])
+    assert m.obj_roadblock[k[(datatypes.LANE, 10)]] == 100 and m.obj_roadblock[k[(datatypes.LANE_CONNECTOR, 31)]] == 300
+    assert m.obj_speed[k[(datatypes.LANE, 10)]] == 15.0 and np.isnan(m.obj_speed[k[(datatypes.LANE, 11)]])
     # geometry (back in local metres): centre lines in the direction of travel, boundaries oriented
     tol = 1e-6 if geographic else 1e-9
-    c10 = m.obj_center[k[(W.LANE, 10)]] - BASE
+    c10 = m.obj_center[k[(datatypes.LANE, 10)]] - BASE
     np.testing.assert_allclose(c10[[0, -1]], [[0, 0], [100, 0]], atol=tol * 1e3)
-    np.testing.assert_allclose((m.obj_right[k[(W.LANE, 10)]] - BASE)[[0, -1]], [[0, -1.75], [100, -1.75]], atol=1e-3)
-    np.testing.assert_allclose((m.obj_left[k[(W.LANE, 10)]] - BASE)[[0, -1]], [[0, 1.75], [100, 1.75]], atol=1e-3)
-    c40 = m.obj_center[k[(W.LANE, 40)]] - BASE
+    np.testing.assert_allclose((m.obj_right[k[(datatypes.LANE, 10)]] - BASE)[[0, -1]], [[0, -1.75], [100, -1.75]], atol=1e-3)
+    np.testing.assert_allclose((m.obj_left[k[(datatypes.LANE, 10)]] - BASE)[[0, -1]], [[0, 1.75], [100, 1.75]], atol=1e-3)
+    c40 = m.obj_center[k[(datatypes.LANE, 40)]] - BASE
     assert c40[0, 0] > c40[-1, 0]  # westbound
-    np.testing.assert_allclose((m.obj_left[k[(W.LANE, 40)]] - BASE)[0], [100, -21.75], atol=1e-3)
+    np.testing.assert_allclose((m.obj_left[k[(datatypes.LANE, 40)]] - BASE)[0], [100, -21.75], atol=1e-3)
     # the drivable layers come back as polygons in metres
     rs = m.layers["road_segments"].geometry
     assert len(rs) == 2 and abs(rs[0].area - 100 * 28) < 0.05
@@ -392,11 +391,11 @@ def test_map_reads_lanes_connectors_graph(fixture_map):
 
 def test_fill_map_crops_into_world(fixture_map):
     m, _ = fixture_map
-    sizes = W.WorldSizes(max_lanes=5)
-    w = W.empty_world(sizes)
+    sizes = datatypes.WorldSizes(max_lanes=5)
+    w = datatypes.empty_world(sizes)
     path = BASE + np.stack([np.linspace(-10, 80, 50), np.zeros(50)], -1)
     origin = BASE + np.array([5.0, 0.0])
-    w, idx = NM.fill_map(w, m, path, origin, ["100", "300", "200"], sizes, radius=50.0)
+    w, idx = city_map.fill_map(w, m, path, origin, ["100", "300", "200"], sizes, radius=50.0)
     ln = w.lanes
     ids = {int(ln.lane_id[j]): j for j in range(5) if ln.valid[j]}
     # within 50 m of the path: 10, 11 (on it / 3.5 m), 40 (20 m), connectors 30/31 (20 m), lane 20 (40 m):
@@ -409,7 +408,7 @@ def test_fill_map_crops_into_world(fixture_map):
     np.testing.assert_allclose(seg, 100 / (sizes.lane_points - 1), rtol=1e-4)
     assert list(ln.successors[j10][ln.successors[j10] >= 0]) == [j30]
     assert list(ln.successors[j30][ln.successors[j30] >= 0]) == []  # lane 20 was cropped away
-    assert ln.lane_type[j30] == W.LANE_CONNECTOR and ln.speed_limit[j10] == 15.0 and ln.has_speed_limit[j10]
+    assert ln.lane_type[j30] == datatypes.LANE_CONNECTOR and ln.speed_limit[j10] == 15.0 and ln.has_speed_limit[j10]
     assert not ln.has_speed_limit[ids[11]] and ln.speed_limit[ids[11]] == 0
     on = {int(ln.lane_id[j]) for j in range(5) if ln.on_route[j]}
     assert on == {10, 11, 30, 31}
@@ -424,7 +423,7 @@ def test_fill_map_crops_into_world(fixture_map):
     assert inside.all()  # the nearest drivable polygon (the road segment under the path) holds lane 10
     assert w.crosswalks.valid.sum() == 1
     np.testing.assert_allclose(w.crosswalks.polygon[0][w.crosswalks.point_valid[0]].min(0), [105, -25], atol=1e-3)
-    W.validate_world(W.to_numpy(w), sizes)
+    datatypes.validate_world(datatypes.to_numpy(w), sizes)
 
 
 def test_find_map_layout(tmp_path):
@@ -432,13 +431,13 @@ def test_find_map_layout(tmp_path):
     d = tmp_path / "maps" / loc / "9.17.1937"
     d.mkdir(parents=True)
     write_map(str(d / "map.gpkg"))
-    assert NM.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
+    assert city_map.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
     (tmp_path / "maps" / "nuplan-maps-v1.0.json").write_text('{"%s": {"version": "9.17.1937"}}' % loc)
-    assert NM.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
+    assert city_map.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
     with pytest.raises(NuPlanError, match="us-ma-boston"):
-        NM.find_map(tmp_path / "maps", "us-ma-boston")
+        city_map.find_map(tmp_path / "maps", "us-ma-boston")
     with pytest.raises(NuPlanError, match="map root not found"):
-        NM.find_map(tmp_path / "nowhere", loc)
+        city_map.find_map(tmp_path / "nowhere", loc)
 
 
 @pytest.mark.parametrize("kind,match", [
@@ -471,29 +470,29 @@ def test_map_errors_name_file_and_expectation(tmp_path, kind, match):
     elif kind == "not_sqlite":
         p.write_bytes(b"PK\x03\x04 this is a zip, not a map" * 10)
     with pytest.raises(NuPlanError, match=match) as ei:
-        NM.load_map(p)
+        city_map.load_map(p)
     assert str(p) in str(ei.value)
 
 
 def test_ego_crs_checked(tmp_path):
-    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
+    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
     xy = BASE + np.array([[10.0, 0.0], [50.0, 1.0]])
-    NM.check_log_crs(m, xy, np.array([EPSG, EPSG]), "log.db")
+    city_map.check_log_crs(m, xy, np.array([EPSG, EPSG]), "log.db")
     with pytest.raises(NuPlanError, match="EPSG:32617"):
-        NM.check_log_crs(m, xy, np.array([32618, 32618]), "log.db")
+        city_map.check_log_crs(m, xy, np.array([32618, 32618]), "log.db")
     with pytest.raises(NuPlanError, match="outside map"):
-        NM.check_log_crs(m, xy + 5000.0, np.array([EPSG, EPSG]), "log.db")
+        city_map.check_log_crs(m, xy + 5000.0, np.array([EPSG, EPSG]), "log.db")
 
 
 def test_polygon_points_caps_vertices():
     circle = shapely.Point(0, 0).buffer(10.0, quad_segs=64)
-    pts = NM.polygon_points(circle, 16)
+    pts = city_map.polygon_points(circle, 16)
     assert 3 <= len(pts) <= 16
     assert shapely.Polygon(pts).area == pytest.approx(circle.area, rel=0.05)
 
 
 def test_roadblock_graph_direction(tmp_path):
-    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
+    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
     assert m.rb_out[("rb", 100)] == [("rbc", 300)] and m.rb_out[("rbc", 300)] == [("rb", 200)]
     assert m.rb_in[("rb", 200)] == [("rbc", 300)] and m.rb_out[("rb", 200)] == []
     lanes_of = {n: sorted(int(m.obj_id[k]) for k in ks) for n, ks in m.rb_lanes.items()}
@@ -510,19 +509,19 @@ def test_roadblock_graph_direction(tmp_path):
     (["9999", "200"], (50.0, 0.0), 0.0, ["100", "300", "200"]),  # unknown ids are dropped
 ])
 def test_route_correction(tmp_path, route, ego, yaw, expected):
-    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
-    assert NM.correct_route(m, route, BASE + np.array(ego), yaw) == expected
+    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
+    assert city_map.correct_route(m, route, BASE + np.array(ego), yaw) == expected
 
 
 def test_route_correction_in_world(tmp_path):
-    m = NM.load_map(write_map(str(tmp_path / "map.gpkg")))
-    sizes = W.WorldSizes()
+    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
+    sizes = datatypes.WorldSizes()
     path = BASE + np.stack([np.linspace(10, 200, 40), np.zeros(40)], -1)
-    route = NM.correct_route(m, ["200"], path[0], 0.0)
-    w, _ = NM.fill_map(W.empty_world(sizes), m, path, BASE, route, sizes)
+    route = city_map.correct_route(m, ["200"], path[0], 0.0)
+    w, _ = city_map.fill_map(datatypes.empty_world(sizes), m, path, BASE, route, sizes)
     on = {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)}
     assert on == {10, 11, 30, 31, 20}
-    w, _ = NM.fill_map(W.empty_world(sizes), m, path, BASE, ["200"], sizes)
+    w, _ = city_map.fill_map(datatypes.empty_world(sizes), m, path, BASE, ["200"], sizes)
     assert {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)} == {20}
 
 
@@ -545,7 +544,7 @@ def test_fuzz_corrupted_map_only_nuplan_error(tmp_path_factory, small_map_bytes,
     p = tmp_path_factory.getbasetemp() / f"corrupt_map_{next(_FUZZ)}.gpkg"
     p.write_bytes(bytes(data))
     try:
-        m = NM.load_map(p)
+        m = city_map.load_map(p)
     except NuPlanError:
         return
     assert m.epsg == EPSG
@@ -557,4 +556,4 @@ def test_fuzz_random_bytes_map(tmp_path_factory, data):
     p = tmp_path_factory.getbasetemp() / f"random_map_{next(_FUZZ)}.gpkg"
     p.write_bytes(data)
     with pytest.raises(NuPlanError):
-        NM.load_map(p)
+        city_map.load_map(p)

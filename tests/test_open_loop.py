@@ -6,11 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from care_jax import testing as TS
-from care_jax.metrics import open_loop as OL
-
-
-_ols = jax.jit(OL.ols)
+from care_jax import testing
+from care_jax.metrics import open_loop
+_ols = jax.jit(open_loop.ols)
 
 
 def np_ols(plans, expert):
@@ -72,12 +70,12 @@ def test_masked_frames_are_ignored_and_vmap():
     valid = np.arange(10) < 6
     garbage = plans.copy()
     garbage[6:] += 100.0
-    masked = jax.jit(OL.ols_masked)
+    masked = jax.jit(open_loop.ols_masked)
     a = masked(garbage, expert, valid)
     b = _ols(plans[:6], expert[:6])
     for k in ("ade", "fde", "ahe", "fhe", "miss", "ols"):
         np.testing.assert_allclose(float(a[k]), float(b[k]), atol=1e-6)
-    batched = jax.jit(jax.vmap(OL.ols_masked))(np.stack([garbage, plans]), np.stack([expert, expert]),
+    batched = jax.jit(jax.vmap(open_loop.ols_masked))(np.stack([garbage, plans]), np.stack([expert, expert]),
                                               np.stack([valid, np.ones(10, bool)]))
     np.testing.assert_allclose(float(batched["ols"][0]), float(b["ols"]), atol=1e-6)
     empty = masked(plans, expert, np.zeros(10, bool))
@@ -92,7 +90,7 @@ def test_ols_rigid_motion_invariant(tx, ty, rot, seed):
     plans = (expert + rng.normal(size=expert.shape) * [3, 3, 0.3]).astype(np.float32)
 
     def move(p):
-        xy = np.asarray(OL.G.rotate(jnp.asarray(p[..., :2]), rot)) + [tx, ty]
+        xy = np.asarray(open_loop.G.rotate(jnp.asarray(p[..., :2]), rot)) + [tx, ty]
         return np.concatenate([xy, p[..., 2:] + rot], -1).astype(np.float32)
 
     a, b = _ols(plans, expert), _ols(move(plans), move(expert))
@@ -100,14 +98,14 @@ def test_ols_rigid_motion_invariant(tx, ty, rot, seed):
         np.testing.assert_allclose(float(a[k]), float(b[k]), atol=2e-4)
 
 
-_from_plans = jax.jit(OL.ols_from_plans)
+_from_plans = jax.jit(open_loop.ols_from_plans)
 
 
 def test_horizon_points_and_ols_from_plans_on_log_replay():
-    idx = np.asarray(OL.horizon_points(np.arange(80 * 3, dtype=np.float32).reshape(80, 3)))[:, 0] / 3
+    idx = np.asarray(open_loop.horizon_points(np.arange(80 * 3, dtype=np.float32).reshape(80, 3)))[:, 0] / 3
     np.testing.assert_array_equal(idx, [9, 19, 29, 39, 49, 59, 69, 79])
     # a plan that reproduces the logged future exactly scores 1
-    w = TS.straight_road(ego_speed=8.0)
+    w = testing.straight_road(ego_speed=8.0)
     w.ego.yaw[:] = 0.0
     frames = np.arange(20, 171, 10)
     plans = np.zeros((len(frames), 80, 3), np.float32)
@@ -127,7 +125,7 @@ def test_ols_rear_axle_converts_to_centres():
     plans = expert.copy()
     plans[..., 2] = 0.2  # rotated about the rear axle
     raw = _ols(plans, expert)
-    conv = jax.jit(OL.ols_rear_axle)(plans, expert, 1.461)
+    conv = jax.jit(open_loop.ols_rear_axle)(plans, expert, 1.461)
     assert float(raw["mean_ade"]) == 0.0
     lever = 1.461 * np.hypot(1 - np.cos(0.2), np.sin(0.2))
     assert float(conv["mean_ade"]) == pytest.approx(lever, abs=1e-5)

@@ -7,12 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from care_jax import risk as R
+from care_jax import risk as risk_lib
 from care_jax.evaluation import report
-from care_jax.model.planner import PlannerOutput
-from care_jax.sim import planners as PL
+from care_jax.datatypes import PlannerOutput
+from care_jax.sim import planners
 from care_jax.sim.rollout import default_build_fn
-from care_jax.world import FeatureConfig, ModelInputs
+from care_jax.datatypes import FeatureConfig, ModelInputs
 
 
 def _inputs(n_agents=2, T=10):
@@ -39,12 +39,12 @@ def test_risk_aware_plan_trades_probability_for_risk_like_numpy():
     out, inp = _output(), _inputs()
     logp = np.asarray(jax.nn.log_softmax(out.logits))[0]
     obs = np.asarray(inp.agent_xy[0, :, -1])[:, None] + np.zeros((1, 10, 1))
-    r = np.asarray(R.tail_risk(out.trajectory[..., :2], jnp.asarray(obs[None], jnp.float32),
+    r = np.asarray(risk_lib.tail_risk(out.trajectory[..., :2], jnp.asarray(obs[None], jnp.float32),
                                jnp.asarray(np.broadcast_to(np.asarray(inp.agent_valid[0, :, -1:]), (2, 10))[None]),
-                               R.RiskConfig()))[0]
+                               risk_lib.RiskConfig()))[0]
     assert r[0] > 0.5 and r[1] < 0.05  # through the agent vs 6 m beside it
     for lam, want in ((0.0, 0), (1.0, int(np.argmin(-logp + r))), (10.0, 1)):
-        plan = np.asarray(PL.risk_aware_plan(out, inp, dataclasses.replace(R.RiskConfig(), lambda_cvar=lam)))[0]
+        plan = np.asarray(planners.risk_aware_plan(out, inp, dataclasses.replace(risk_lib.RiskConfig(), lambda_cvar=lam)))[0]
         np.testing.assert_allclose(plan[:, 1], np.asarray(out.trajectory)[0, want, :, 1])
         assert np.allclose(plan[:, 2], 0.0)  # yaw from (cos, sin) = (1, 0)
 
@@ -60,12 +60,12 @@ def test_learned_planners_share_a_compiled_rollout_per_architecture():
         def __hash__(self):
             return hash(self.dim)
 
-    a, b = PL.LearnedPlanner(M(32), {"w": 1}, "a"), PL.LearnedPlanner(M(32), {"w": 2}, "b")
+    a, b = planners.LearnedPlanner(M(32), {"w": 1}, "a"), planners.LearnedPlanner(M(32), {"w": 2}, "b")
     assert a == b and hash(a) == hash(b)  # seeds of one variant: one program
-    assert a != PL.LearnedPlanner(M(64), {"w": 1})
-    assert a != PL.LearnedPlanner(M(32), {"w": 1}, select="risk")
+    assert a != planners.LearnedPlanner(M(64), {"w": 1})
+    assert a != planners.LearnedPlanner(M(32), {"w": 1}, select="risk")
     with pytest.raises(ValueError, match="select"):
-        PL.LearnedPlanner(M(32), {}, select="best")
+        planners.LearnedPlanner(M(32), {}, select="best")
 
 
 def test_feature_build_fns_are_equal_by_config_value():

@@ -11,15 +11,15 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from care_jax.data import nuplan as N  # noqa: E402
-from care_jax.data.nuplan_db import NuPlanError  # noqa: E402
+from care_jax.data import nuplan  # noqa: E402
+from care_jax.data.nuplan.db import NuPlanError  # noqa: E402
 from care_jax.data.ray_backend import run_tasks_ray  # noqa: E402
 from test_nuplan_map import write_log  # noqa: E402
 
 
 def _assert_same_npz(a, b):
-    wa, ia = N.load_worlds(a)
-    wb, ib = N.load_worlds(b)
+    wa, ia = nuplan.load_worlds(a)
+    wb, ib = nuplan.load_worlds(b)
     for x, y in zip(jax.tree_util.tree_leaves(wa), jax.tree_util.tree_leaves(wb)):
         np.testing.assert_array_equal(x, y)
     assert ia == ib
@@ -37,15 +37,14 @@ def test_ray_matches_local_run(tmp_path):
     d = shared_data_dir()
     logs += [str(p) for p in sorted((d / "nuplan_db").glob("*/*.db"))] if d else []
     cfg = {"filter": {"all_scenes": True, "timestamp_threshold_s": 4.0}}
-    local = [N.convert_log(p, None, tmp_path / "local", cfg) for p in logs]
-    fn = functools.partial(N.convert_log, map_root=None, out_dir=str(tmp_path / "ray"), cfg=cfg)
+    local = [nuplan.convert_log(p, None, tmp_path / "local", cfg) for p in logs]
+    fn = functools.partial(nuplan.convert_log, map_root=None, out_dir=str(tmp_path / "ray"), cfg=cfg)
     # 1) run_tasks_ray starts a local instance itself and shuts it down again
     assert run_tasks_ray(abs, [-3, 1, -2, 0], num_cpus=2) == [3, 1, 2, 0]
     assert not ray.is_initialized()
     # 2) an instance started by the caller is used (and left running)
-    import care_jax.data.ray_backend as RB
-
-    ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": RB._REPO}})
+    from care_jax.data import ray_backend
+    ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": ray_backend._REPO}})
     try:
         _rest(fn, logs, local, tmp_path)
         assert ray.is_initialized()

@@ -7,9 +7,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
-from care_jax import risk as R
-
-CFG = R.RiskConfig()
+from care_jax import risk as risk_lib
+CFG = risk_lib.RiskConfig()
 
 # ---------------------------------------------------------------------------------------------
 # NumPy references (loops, straight from the equations)
@@ -107,15 +106,15 @@ def test_clearance_softmin_framerisk_match_numpy(seed):
     valid[0, :, 3] = False  # a frame with no valid obstacle
     for i in range(ego.shape[0]):
         e, o, v = ego[i, 0], obs[i], valid[i]
-        clr = np.asarray(R.pairwise_clearance(e, o, CFG.r_eff))
+        clr = np.asarray(risk_lib.pairwise_clearance(e, o, CFG.r_eff))
         np.testing.assert_allclose(clr, np_clearance(e, o, CFG.r_eff), rtol=1e-5, atol=1e-5)
-        soft = np.asarray(R.soft_min_clearance(clr, v, CFG.beta_clr))
+        soft = np.asarray(risk_lib.soft_min_clearance(clr, v, CFG.beta_clr))
         ref = np_soft_min(clr.astype(np.float64), v, CFG.beta_clr)
         assert np.array_equal(np.isinf(soft), np.isinf(ref))
         np.testing.assert_allclose(soft[np.isfinite(ref)], ref[np.isfinite(ref)], rtol=1e-5, atol=1e-5)
-        z = np.asarray(R.frame_risk(soft, CFG.margin_clr))
+        z = np.asarray(risk_lib.frame_risk(soft, CFG.margin_clr))
         np.testing.assert_allclose(z, np_frame_risk(ref, CFG.margin_clr), rtol=1e-5, atol=1e-6)
-    assert np.all(np.asarray(R.frame_risk(jnp.array([jnp.inf]), 1.0)) == 0.0)
+    assert np.all(np.asarray(risk_lib.frame_risk(jnp.array([jnp.inf]), 1.0)) == 0.0)
 
 
 @pytest.mark.parametrize("alpha", [0.01, 0.3, 0.5, 0.9, 0.99])
@@ -124,16 +123,16 @@ def test_var_mean_excess_cvar_match_numpy(alpha, seed):
     rng = np.random.default_rng(seed)
     z = rng.exponential(size=20).astype(np.float32)
     for valid in (np.ones(20, bool), rng.random(20) < 0.5, np.eye(1, 20, 7, dtype=bool)[0]):
-        var = float(R.value_at_risk(z, alpha, valid))
-        me = float(R.mean_excess(z, alpha, valid))
+        var = float(risk_lib.value_at_risk(z, alpha, valid))
+        me = float(risk_lib.mean_excess(z, alpha, valid))
         assert var == pytest.approx(np_var(z, alpha, valid), rel=1e-5, abs=1e-6)
         assert me == pytest.approx(np_mean_excess(z, alpha, valid), rel=1e-4, abs=1e-6)
-        assert float(R.cvar(z, alpha, valid)) == pytest.approx(var + me, rel=1e-5, abs=1e-6)
+        assert float(risk_lib.cvar(z, alpha, valid)) == pytest.approx(var + me, rel=1e-5, abs=1e-6)
     # default valid=None means all frames
-    assert float(R.value_at_risk(z, alpha)) == pytest.approx(np_var(z, alpha, np.ones(20, bool)), rel=1e-5)
+    assert float(risk_lib.value_at_risk(z, alpha)) == pytest.approx(np_var(z, alpha, np.ones(20, bool)), rel=1e-5)
     # no valid frame: everything 0
     none = np.zeros(20, bool)
-    assert float(R.value_at_risk(z, alpha, none)) == 0.0 and float(R.mean_excess(z, alpha, none)) == 0.0
+    assert float(risk_lib.value_at_risk(z, alpha, none)) == 0.0 and float(risk_lib.mean_excess(z, alpha, none)) == 0.0
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -141,9 +140,9 @@ def test_tail_risk_matches_numpy(seed):
     ego, obs, valid = random_case(seed, spread=3.0)
     valid[1] = False  # a sample with no valid obstacle at all
     frame_valid = np.random.default_rng(seed).random((ego.shape[0], ego.shape[2])) < 0.7
-    got = np.asarray(R.tail_risk(ego, obs, valid, CFG))
+    got = np.asarray(risk_lib.tail_risk(ego, obs, valid, CFG))
     np.testing.assert_allclose(got, np_tail_risk(ego, obs, valid, CFG), rtol=1e-4, atol=1e-5)
-    got_fv = np.asarray(R.tail_risk(ego, obs, valid, CFG, frame_valid=frame_valid))
+    got_fv = np.asarray(risk_lib.tail_risk(ego, obs, valid, CFG, frame_valid=frame_valid))
     np.testing.assert_allclose(got_fv, np_tail_risk(ego, obs, valid, CFG, frame_valid), rtol=1e-4, atol=1e-5)
     assert np.all(got[1] == 0.0)
 
@@ -154,36 +153,36 @@ def test_mode_choice_soft_target_kl_match_numpy():
     r = rng.exponential(size=(5, 6)).astype(np.float32)
     for lam in (0.0, 0.5, 2.0):
         ref = np.argmin(-np.log(np_softmax(logits)) + lam * r, -1)
-        np.testing.assert_array_equal(np.asarray(R.risk_aware_mode(logits, r, lam)), ref)
-        q = np.asarray(R.risk_soft_target(logits, r, lam, 3.0))
+        np.testing.assert_array_equal(np.asarray(risk_lib.risk_aware_mode(logits, r, lam)), ref)
+        q = np.asarray(risk_lib.risk_soft_target(logits, r, lam, 3.0))
         np.testing.assert_allclose(q, np_soft_target(logits, r, lam, 3.0), rtol=1e-5, atol=1e-6)
-        assert float(R.kl_soft_target(logits, q)) == pytest.approx(np_kl(logits, q), rel=1e-4, abs=1e-6)
-    np.testing.assert_allclose(np.asarray(R.normalize_risk(r, 1.0)), np_normalize(r, 1.0), rtol=1e-5, atol=1e-6)
+        assert float(risk_lib.kl_soft_target(logits, q)) == pytest.approx(np_kl(logits, q), rel=1e-4, abs=1e-6)
+    np.testing.assert_allclose(np.asarray(risk_lib.normalize_risk(r, 1.0)), np_normalize(r, 1.0), rtol=1e-5, atol=1e-6)
 
 
 def test_ties_go_to_lowest_index_and_all_equal_normalizes_to_zero():
     logits = jnp.zeros((2, 4))
     r = jnp.array([[1.0, 0.5, 0.5, 2.0], [0.0, 0.0, 0.0, 0.0]])
-    np.testing.assert_array_equal(np.asarray(R.risk_aware_mode(logits, r, 1.0)), [1, 0])
+    np.testing.assert_array_equal(np.asarray(risk_lib.risk_aware_mode(logits, r, 1.0)), [1, 0])
     same = jnp.full((3, 6), 0.1)
-    assert np.all(np.asarray(R.normalize_risk(same, 3.0)) == 0.0)
+    assert np.all(np.asarray(risk_lib.normalize_risk(same, 3.0)) == 0.0)
 
 
 def test_kl_zero_log_zero_and_zero_when_target_equals_p():
     logits = jnp.array([[0.0, 1.0, -1.0]])
     q = jnp.array([[0.0, 1.0, 0.0]])
-    assert np.isfinite(float(R.kl_soft_target(logits, q)))
+    assert np.isfinite(float(risk_lib.kl_soft_target(logits, q)))
     p = jax.nn.softmax(logits)
-    assert float(R.kl_soft_target(logits, p)) == pytest.approx(0.0, abs=1e-6)
+    assert float(risk_lib.kl_soft_target(logits, p)) == pytest.approx(0.0, abs=1e-6)
 
 
 def test_risk_config_validation_and_pytree():
     with pytest.raises(ValueError, match="alpha"):
-        R.RiskConfig(alpha=1.0)
+        risk_lib.RiskConfig(alpha=1.0)
     with pytest.raises(ValueError, match="beta_clr"):
-        R.RiskConfig(beta_clr=0.0)
+        risk_lib.RiskConfig(beta_clr=0.0)
     with pytest.raises(ValueError, match="unknown"):
-        R.RiskConfig.from_config({"alpha": 0.5, "bogus": 1})
+        risk_lib.RiskConfig.from_config({"alpha": 0.5, "bogus": 1})
     leaves, treedef = jax.tree_util.tree_flatten(CFG)
     assert len(leaves) == 7 and jax.tree_util.tree_unflatten(treedef, leaves) == CFG
     hash(CFG)  # usable as a static argument
@@ -202,14 +201,14 @@ coords = hnp.arrays(np.float32, (3, 8, 2), elements=st.floats(-20, 20, width=32)
 def test_obstacle_permutation_and_invalid_obstacle_change_nothing(obs, ego, perm_seed):
     ego_modes = ego[None, None]
     valid = np.ones((1, 3, 8), bool)
-    base = np.asarray(R.frame_risk_sequences(ego_modes, obs[None], valid, CFG))
+    base = np.asarray(risk_lib.frame_risk_sequences(ego_modes, obs[None], valid, CFG))
     perm = np.random.default_rng(perm_seed).permutation(3)
-    permuted = np.asarray(R.frame_risk_sequences(ego_modes, obs[perm][None], valid, CFG))
+    permuted = np.asarray(risk_lib.frame_risk_sequences(ego_modes, obs[perm][None], valid, CFG))
     np.testing.assert_allclose(permuted, base, rtol=1e-5, atol=1e-5)
     # an extra invalid obstacle sitting right on the ego changes nothing
     extra = np.concatenate([obs, ego[None]], 0)[None]
     extra_valid = np.concatenate([valid, np.zeros((1, 1, 8), bool)], 1)
-    np.testing.assert_allclose(np.asarray(R.frame_risk_sequences(ego_modes, extra, extra_valid, CFG)), base,
+    np.testing.assert_allclose(np.asarray(risk_lib.frame_risk_sequences(ego_modes, extra, extra_valid, CFG)), base,
                                rtol=1e-6, atol=1e-6)
 
 
@@ -218,11 +217,11 @@ def test_obstacle_permutation_and_invalid_obstacle_change_nothing(obs, ego, perm
        scale=st.floats(1.0, 5.0))
 def test_moving_obstacles_farther_never_raises_risk(obs, ego, scale):
     valid = np.ones((1, 3, 8), bool)
-    near = np.asarray(R.frame_risk_sequences(ego[None, None], obs[None], valid, CFG))
+    near = np.asarray(risk_lib.frame_risk_sequences(ego[None, None], obs[None], valid, CFG))
     far_obs = ego[None] + (obs - ego[None]) * np.float32(scale)  # push every obstacle away from the ego
-    far = np.asarray(R.frame_risk_sequences(ego[None, None], far_obs[None], valid, CFG))
+    far = np.asarray(risk_lib.frame_risk_sequences(ego[None, None], far_obs[None], valid, CFG))
     assert np.all(far <= near + 1e-5)
-    r = np.asarray(R.tail_risk(ego[None, None], obs[None], valid, CFG))
+    r = np.asarray(risk_lib.tail_risk(ego[None, None], obs[None], valid, CFG))
     assert np.all(r >= 0)
 
 
@@ -233,7 +232,7 @@ def test_soft_min_below_true_min_and_converges(clr):
     true_min = clr.min(0)
     prev_gap = None
     for beta in (1.0, 5.0, 50.0):
-        soft = np.asarray(R.soft_min_clearance(clr, valid, beta))
+        soft = np.asarray(risk_lib.soft_min_clearance(clr, valid, beta))
         assert np.all(soft <= true_min + 1e-4)
         gap = true_min - soft
         assert np.all(gap <= np.log(5) / beta + 1e-4)
@@ -247,10 +246,10 @@ def test_soft_min_below_true_min_and_converges(clr):
        r=hnp.arrays(np.float32, (4, 6), elements=st.floats(0, 10, width=32)),
        lam=st.floats(0.1, 3.0))
 def test_soft_targets_sum_to_one_and_shift_mass_from_riskier_mode(logits, r, lam):
-    q = np.asarray(R.risk_soft_target(logits, r, lam, 3.0))
+    q = np.asarray(risk_lib.risk_soft_target(logits, r, lam, 3.0))
     p = np.asarray(jax.nn.softmax(logits))
     np.testing.assert_allclose(q.sum(-1), 1.0, atol=1e-5)
-    rt = np.asarray(R.normalize_risk(r, 3.0))
+    rt = np.asarray(risk_lib.normalize_risk(r, 3.0))
     # relative to p, a riskier mode never gains mass against a safer one
     ratio = q / np.maximum(p, 1e-30)
     for b in range(4):
@@ -276,46 +275,46 @@ def test_gradients_finite(case):
     elif case == "coincident":
         obs[:, 0] = ego[:, 0]  # zero distance: the norm's gradient must stay finite
     elif case == "alpha_edges":
-        cfg = R.RiskConfig(alpha=0.999)
-    g_ego, g_obs = jax.grad(lambda e, o: jnp.sum(R.tail_risk(e, o, valid, cfg)), argnums=(0, 1))(ego, obs)
+        cfg = risk_lib.RiskConfig(alpha=0.999)
+    g_ego, g_obs = jax.grad(lambda e, o: jnp.sum(risk_lib.tail_risk(e, o, valid, cfg)), argnums=(0, 1))(ego, obs)
     assert np.all(np.isfinite(g_ego)) and np.all(np.isfinite(g_obs))
     logits = jnp.asarray(np.random.default_rng(0).normal(size=(3, 4)), jnp.float32)
-    r = R.tail_risk(ego, obs, valid, cfg)
+    r = risk_lib.tail_risk(ego, obs, valid, cfg)
 
     def kl_loss(lg):
-        return R.kl_soft_target(lg, R.risk_soft_target(lg, r, 1.0, 3.0))
+        return risk_lib.kl_soft_target(lg, risk_lib.risk_soft_target(lg, r, 1.0, 3.0))
 
     g = jax.grad(kl_loss)(logits)
     assert np.all(np.isfinite(g))
     # the target carries no gradient: d KL / d logits equals p - q
-    q = R.risk_soft_target(logits, r, 1.0, 3.0)
+    q = risk_lib.risk_soft_target(logits, r, 1.0, 3.0)
     np.testing.assert_allclose(np.asarray(g), np.asarray(jax.nn.softmax(logits) - q) / 3, atol=1e-5)
 
 
 def test_functions_under_jit_and_extra_vmap():
     ego, obs, valid = random_case(2)
-    jitted = jax.jit(R.tail_risk, static_argnums=3)
+    jitted = jax.jit(risk_lib.tail_risk, static_argnums=3)
     np.testing.assert_allclose(np.asarray(jitted(ego, obs, valid, CFG)),
-                               np.asarray(R.tail_risk(ego, obs, valid, CFG)), rtol=1e-5, atol=1e-6)
+                               np.asarray(risk_lib.tail_risk(ego, obs, valid, CFG)), rtol=1e-5, atol=1e-6)
     # extra leading axis through vmap
-    stacked = jax.vmap(lambda e, o, v: R.tail_risk(e, o, v, CFG))(ego[None].repeat(2, 0), obs[None].repeat(2, 0),
+    stacked = jax.vmap(lambda e, o, v: risk_lib.tail_risk(e, o, v, CFG))(ego[None].repeat(2, 0), obs[None].repeat(2, 0),
                                                                    valid[None].repeat(2, 0))
     assert stacked.shape == (2, ego.shape[0], ego.shape[1])
     z = jnp.asarray(np.random.default_rng(0).random((3, 10)), jnp.float32)
-    for fn in (R.value_at_risk, R.mean_excess, R.cvar):
+    for fn in (risk_lib.value_at_risk, risk_lib.mean_excess, risk_lib.cvar):
         out = jax.jit(jax.vmap(lambda x: fn(x, 0.8)))(z)
         np.testing.assert_allclose(np.asarray(out), [float(fn(x, 0.8)) for x in z], rtol=1e-5, atol=1e-6)
     logits = jnp.zeros((2, 3, 6))
     r = jnp.ones((2, 3, 6))
-    assert jax.jit(jax.vmap(lambda lg, rr: R.risk_aware_mode(lg, rr, 1.0)))(logits, r).shape == (2, 3)
-    assert jax.vmap(lambda lg, rr: R.risk_soft_target(lg, rr, 1.0, 3.0))(logits, r).shape == (2, 3, 6)
-    assert jax.vmap(R.kl_soft_target)(logits, jax.nn.softmax(logits)).shape == (2,)
+    assert jax.jit(jax.vmap(lambda lg, rr: risk_lib.risk_aware_mode(lg, rr, 1.0)))(logits, r).shape == (2, 3)
+    assert jax.vmap(lambda lg, rr: risk_lib.risk_soft_target(lg, rr, 1.0, 3.0))(logits, r).shape == (2, 3, 6)
+    assert jax.vmap(risk_lib.kl_soft_target)(logits, jax.nn.softmax(logits)).shape == (2,)
     clr = jnp.ones((2, 4, 5))
-    assert jax.jit(jax.vmap(lambda c: R.soft_min_clearance(c, jnp.ones((4, 5), bool), 5.0)))(clr).shape == (2, 5)
+    assert jax.jit(jax.vmap(lambda c: risk_lib.soft_min_clearance(c, jnp.ones((4, 5), bool), 5.0)))(clr).shape == (2, 5)
 
 
 def test_tail_risk_compiles_once_for_repeated_calls():
-    fn = jax.jit(R.tail_risk, static_argnums=3)
+    fn = jax.jit(risk_lib.tail_risk, static_argnums=3)
     for seed in range(4):
         ego, obs, valid = random_case(seed)
         fn(ego, obs, valid, CFG).block_until_ready()

@@ -6,12 +6,11 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from care_jax import geometry as G
-from care_jax import testing as TT
-from care_jax import world as W
-from care_jax.sim import planners as PL
-from care_jax.sim import rollout as RO
-
+from care_jax import geometry
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.sim import planners
+from care_jax.sim import rollout as rollout_lib
 NOW = 20
 
 
@@ -19,21 +18,21 @@ def standin_build(world, t, N=8, H=21, F=80, M=4, K=20):
     e, a = world.ego, world.agents
     T = e.xy.shape[0]
     origin, angle = e.xy[t], e.yaw[t]
-    v = G.rotate(e.vel[t], -angle)[0]
+    v = geometry.rotate(e.vel[t], -angle)[0]
     fi = t + 1 + jnp.arange(F)
     fok = (fi < world.num_valid_steps) & e.valid[jnp.clip(fi, 0, T - 1)]
     fc = jnp.clip(fi, 0, T - 1)
-    fxy = jnp.where(fok[:, None], G.to_local(e.xy[fc], origin, angle), 0.0)
+    fxy = jnp.where(fok[:, None], geometry.to_local(e.xy[fc], origin, angle), 0.0)
     fyaw = e.yaw[fc] - angle
     fut = jnp.where(fok[:, None], jnp.concatenate([fxy, jnp.cos(fyaw)[:, None], jnp.sin(fyaw)[:, None]], -1), 0.0)
     hi = jnp.clip(t - H + 1 + jnp.arange(H), 0, T - 1)
     hok = a.valid[:N][:, hi] & ((t - H + 1 + jnp.arange(H)) >= 0)[None]
-    axy = jnp.where(hok[..., None], G.to_local(a.xy[:N][:, hi], origin, angle), 0.0)
-    avel = jnp.where(hok[..., None], G.rotate(a.vel[:N][:, hi], -angle), 0.0)
-    ayaw = jnp.where(hok, G.wrap_angle(a.yaw[:N][:, hi] - angle), 0.0)
+    axy = jnp.where(hok[..., None], geometry.to_local(a.xy[:N][:, hi], origin, angle), 0.0)
+    avel = jnp.where(hok[..., None], geometry.rotate(a.vel[:N][:, hi], -angle), 0.0)
+    ayaw = jnp.where(hok, geometry.wrap_angle(a.yaw[:N][:, hi] - angle), 0.0)
     ashape = jnp.where(hok[..., None], jnp.stack([a.width[:N][:, hi], a.length[:N][:, hi]], -1), 0.0)
     z = jnp.zeros
-    return W.ModelInputs(
+    return datatypes.ModelInputs(
         ego_state=jnp.stack([0.0, 0.0, 0.0, v, e.accel[t], e.steer[t]]).astype(jnp.float32),
         ego_shape=jnp.stack([e.width, e.length]), agent_xy=axy, agent_yaw=ayaw, agent_vel=avel,
         agent_shape=ashape, agent_valid=hok, agent_type=a.type[:N], agent_hist=z((N, H - 1, 9)),
@@ -53,9 +52,9 @@ except ImportError:
     BUILD = standin_build
 
 
-def curved_world(v=8.0, kappa=0.01, acc=0.3, sizes=W.WorldSizes()):
+def curved_world(v=8.0, kappa=0.01, acc=0.3, sizes=datatypes.WorldSizes()):
     """Ego on a constant-curvature arc with acceleration, agents from straight_road."""
-    w = TT.straight_road(sizes, ego_speed=v, agents=(TT.AgentSpec(x=30.0, y=3.5, vx=6.0),))
+    w = testing.straight_road(sizes, ego_speed=v, agents=(testing.AgentSpec(x=30.0, y=3.5, vx=6.0),))
     t = np.arange(sizes.num_steps) * 0.1
     s = v * t + 0.5 * acc * t ** 2
     yaw = kappa * s
@@ -67,26 +66,26 @@ def curved_world(v=8.0, kappa=0.01, acc=0.3, sizes=W.WorldSizes()):
     w.ego.vel[:, 1] = sp * np.sin(yaw)
     w.ego.accel[:] = acc
     w.ego.steer[:] = np.arctan(kappa * 3.089)
-    return W.validate_world(w)
+    return datatypes.validate_world(w)
 
 
-def run(worlds, planner, cfg=RO.SimConfig(), build=None):
-    stacked = W.stack_worlds(worlds)
-    return RO.simulate(stacked, planner, cfg, build_fn=build or BUILD)
+def run(worlds, planner, cfg=rollout_lib.SimConfig(), build=None):
+    stacked = datatypes.stack_worlds(worlds)
+    return rollout_lib.simulate(stacked, planner, cfg, build_fn=build or BUILD)
 
 
 def test_log_replay_reproduces_the_log():
     # constant speed on a curve: tracks the log within a few centimetres
     w0 = curved_world(acc=0.0)
-    log0 = run([w0], PL.LogReplayPlanner())
+    log0 = run([w0], planners.LogReplayPlanner())
     err0 = np.linalg.norm(np.asarray(log0.ego_xy[0]) - w0.ego.xy[NOW:NOW + 151], axis=-1)
     assert err0.max() < 0.1, err0.max()
     # accelerating at 0.3 m/s^2 on a curve: nuPlan's LQR lags a speed ramp by ~0.015 m/s
     # (no longitudinal position feedback), so the along-track error grows to ~0.5 m in 15 s
     w = curved_world()
-    log = run([w], PL.LogReplayPlanner())
+    log = run([w], planners.LogReplayPlanner())
     err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + 151], axis=-1)
-    yaw_err = np.abs(np.asarray(G.wrap_angle(log.ego_yaw[0] - w.ego.yaw[NOW:NOW + 151])))
+    yaw_err = np.abs(np.asarray(geometry.wrap_angle(log.ego_yaw[0] - w.ego.yaw[NOW:NOW + 151])))
     assert err[0] == 0.0
     assert err.max() < 0.65, err.max()
     assert yaw_err.max() < 0.02
@@ -98,7 +97,7 @@ def test_log_replay_reproduces_the_log():
 
 def test_constant_velocity_drifts_from_a_curved_log_and_plans_are_in_the_ego_frame():
     w = curved_world(kappa=0.02)
-    log = run([w], PL.ConstantVelocityPlanner())
+    log = run([w], planners.ConstantVelocityPlanner())
     err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + 151], axis=-1)
     assert err[-1] > 20.0
     # the executed heading barely changes: the plan is straight ahead in the ego frame
@@ -111,9 +110,9 @@ def test_constant_velocity_drifts_from_a_curved_log_and_plans_are_in_the_ego_fra
 @pytest.mark.slow
 def test_batched_rollout_equals_single_rollouts_and_reactive_agents_react():
     w1 = curved_world()
-    w2 = TT.straight_road(ego_speed=0.0, agents=(TT.AgentSpec(x=-60.0, y=0.0, vx=10.0),))
-    cfg = RO.SimConfig(num_steps=60, reactive=True)
-    planner = PL.LogReplayPlanner()
+    w2 = testing.straight_road(ego_speed=0.0, agents=(testing.AgentSpec(x=-60.0, y=0.0, vx=10.0),))
+    cfg = rollout_lib.SimConfig(num_steps=60, reactive=True)
+    planner = planners.LogReplayPlanner()
     both = run([w1, w2], planner, cfg)
     swapped = run([w2, w1], planner, cfg)  # same shapes: one compilation; results follow the scenario
     one = jax.tree_util.tree_map(lambda x: x[0], swapped)
@@ -129,9 +128,9 @@ def test_batched_rollout_equals_single_rollouts_and_reactive_agents_react():
 
 @pytest.mark.slow
 def test_rule_based_planner_follows_the_route_and_stops_for_a_stopped_car():
-    w = TT.straight_road(ego_speed=8.0, agents=(TT.AgentSpec(x=70.0, y=0.0, vx=0.0),), speed_limit=10.0)
-    cfg = RO.SimConfig(num_steps=100)
-    log = run([w], PL.RuleBasedPlanner(), cfg)
+    w = testing.straight_road(ego_speed=8.0, agents=(testing.AgentSpec(x=70.0, y=0.0, vx=0.0),), speed_limit=10.0)
+    cfg = rollout_lib.SimConfig(num_steps=100)
+    log = run([w], planners.RuleBasedPlanner(), cfg)
     xy = np.asarray(log.ego_xy[0])
     assert np.abs(xy[:, 1]).max() < 0.6 or xy[-1, 1] > 0.5  # stays in lane or swerves left
     front = xy[:, 0] + 1.461 + 2.588
@@ -140,13 +139,13 @@ def test_rule_based_planner_follows_the_route_and_stops_for_a_stopped_car():
 
 
 def test_sim_config_from_mapping_rejects_unknown_fields():
-    c = RO.SimConfig.from_config({"num_steps": 10, "reactive": True, "idm": {"headway": 2.0}})
+    c = rollout_lib.SimConfig.from_config({"num_steps": 10, "reactive": True, "idm": {"headway": 2.0}})
     assert c.num_steps == 10 and c.reactive and c.idm.headway == 2.0
     with pytest.raises(ValueError, match="unknown"):
-        RO.SimConfig.from_config({"nope": 1})
+        rollout_lib.SimConfig.from_config({"nope": 1})
     with pytest.raises(ValueError, match="world steps"):
-        RO.rollout_scenario(TT.straight_road(), PL.LogReplayPlanner(), None, jax.random.PRNGKey(0),
-                   RO.SimConfig(num_steps=151), build_fn=BUILD)
+        rollout_lib.rollout_scenario(testing.straight_road(), planners.LogReplayPlanner(), None, jax.random.PRNGKey(0),
+                   rollout_lib.SimConfig(num_steps=151), build_fn=BUILD)
 
 
 @pytest.mark.slow
@@ -163,7 +162,7 @@ def test_log_replay_on_real_scenarionet_scenes(shared_data):
         n = int(w.num_valid_steps) - NOW - 1
         if n < 20:
             continue
-        log = run([w], PL.LogReplayPlanner(), RO.SimConfig(num_steps=min(150, n)))
+        log = run([w], planners.LogReplayPlanner(), rollout_lib.SimConfig(num_steps=min(150, n)))
         m = np.asarray(log.valid[0]) & w.ego.valid[NOW:NOW + log.ego_xy.shape[1]]
         err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + log.ego_xy.shape[1]], axis=-1)[m]
         assert np.median(err) < 0.5 and err.max() < 3.0, (f.name, np.median(err), err.max())

@@ -7,11 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from care_jax import geometry as G
-from care_jax import world as W
-from care_jax.data import scenarionet as S
-
-
+from care_jax import geometry
+from care_jax import datatypes
+from care_jax.data import scenarionet as scenarionet_lib
 def _files(shared_data):
     files = sorted((shared_data / "womd_scenarionet").glob("*.pkl")) + sorted((shared_data / "nuscenes_scenarionet").glob("*.pkl"))
     if not files:
@@ -26,10 +24,10 @@ def loaded():
     d = shared_data_dir()
     if d is None:
         pytest.skip("real data folder ../shared/data not found")
-    return {f.name: S.load(f) for f in _files(d)}
+    return {f.name: scenarionet_lib.load(f) for f in _files(d)}
 
 
-def _lane_distance(w: W.World, xy: np.ndarray) -> np.ndarray:
+def _lane_distance(w: datatypes.World, xy: np.ndarray) -> np.ndarray:
     ln = w.lanes
     a = ln.centerline[:, :-1].astype(np.float64)
     ab = ln.centerline[:, 1:] - ln.centerline[:, :-1]
@@ -41,10 +39,10 @@ def _lane_distance(w: W.World, xy: np.ndarray) -> np.ndarray:
 
 @pytest.mark.realdata
 def test_every_file_loads_and_validates(shared_data, loaded):
-    sizes = W.WorldSizes()
+    sizes = datatypes.WorldSizes()
     assert len(loaded) == len(_files(shared_data))
     for name, w in loaded.items():
-        W.validate_world(w, sizes, name)
+        datatypes.validate_world(w, sizes, name)
         assert w.ego.valid[sizes.now], name
         assert np.allclose(w.ego.xy[sizes.now], 0.0, atol=3.0), name  # re-centred near the ego
         assert w.lanes.valid.sum() > 10 and w.agents.valid.any(1).sum() > 5, name
@@ -76,7 +74,7 @@ def test_agents_do_not_overlap_ego_at_start(loaded):
         c = e.xy[t0] + e.rear_to_center * np.array([np.cos(e.yaw[t0]), np.sin(e.yaw[t0])], np.float32)
         A = a.xy.shape[0]
         b = lambda x: jnp.broadcast_to(jnp.asarray(x), (A,) + np.shape(x))  # noqa: E731
-        hit = np.asarray(G.box_overlap(b(c), b(e.yaw[t0]), b(e.length), b(e.width), a.xy[:, t0], a.yaw[:, t0],
+        hit = np.asarray(geometry.box_overlap(b(c), b(e.yaw[t0]), b(e.length), b(e.width), a.xy[:, t0], a.yaw[:, t0],
                                        a.length[:, t0], a.width[:, t0])) & a.valid[:, t0]
         assert not hit.any(), (name, np.flatnonzero(hit))
         assert e.length > e.width  # nuScenes' swapped ego box is fixed
@@ -89,18 +87,18 @@ def test_headings_agree_with_motion(loaded):
         v = np.diff(e.xy, axis=0) / 0.1
         ok = e.valid[1:] & e.valid[:-1] & (np.linalg.norm(v, axis=1) > 2.0)
         if ok.any():
-            err = np.abs(G.wrap_angle(np.arctan2(v[:, 1], v[:, 0]) - e.yaw[:-1]))[ok]
+            err = np.abs(geometry.wrap_angle(np.arctan2(v[:, 1], v[:, 0]) - e.yaw[:-1]))[ok]
             assert np.percentile(err, 95) < 0.15, (name, "ego")
         a = w.agents
-        moving = a.valid & (np.linalg.norm(a.vel, axis=-1) > 2.0) & (a.type[:, None] == W.VEHICLE)
-        err = np.abs(G.wrap_angle(np.arctan2(a.vel[..., 1], a.vel[..., 0]) - a.yaw))[moving]
+        moving = a.valid & (np.linalg.norm(a.vel, axis=-1) > 2.0) & (a.type[:, None] == datatypes.VEHICLE)
+        err = np.abs(geometry.wrap_angle(np.arctan2(a.vel[..., 1], a.vel[..., 0]) - a.yaw))[moving]
         assert np.median(err) < 0.1 and np.percentile(err, 90) < 0.3, (name, "agents")
         assert np.all(np.abs(a.yaw) <= np.pi + 1e-5) and np.all(np.abs(e.yaw) <= np.pi + 1e-5)
 
 
 @pytest.mark.realdata
 def test_traffic_lights_and_speed_limits(loaded):
-    with_lights = [n for n, w in loaded.items() if (w.lanes.tl_state != W.TL_UNKNOWN).any()]
+    with_lights = [n for n, w in loaded.items() if (w.lanes.tl_state != datatypes.TL_UNKNOWN).any()]
     assert len(with_lights) >= 4  # 6 WOMD files carry light states
     for name, w in loaded.items():
         sl = w.lanes.speed_limit[w.lanes.has_speed_limit]
@@ -112,18 +110,18 @@ def test_traffic_lights_and_speed_limits(loaded):
 @pytest.mark.realdata
 def test_sizes_from_config_and_cropping(shared_data):
     f = _files(shared_data)[0]
-    small = W.WorldSizes(num_steps=60, max_agents=5, max_lanes=12, lane_points=9, max_route=4)
-    w = S.load(f, small)
-    W.validate_world(w, small)
+    small = datatypes.WorldSizes(num_steps=60, max_agents=5, max_lanes=12, lane_points=9, max_route=4)
+    w = scenarionet_lib.load(f, small)
+    datatypes.validate_world(w, small)
     assert w.agents.valid.any(1).sum() == 5 and w.lanes.valid.sum() == 12
-    big = S.load(f)
+    big = scenarionet_lib.load(f)
     # the kept agents are the nearest ones of the big world
     d_small = np.nanmin(np.where(w.agents.valid, np.linalg.norm(w.agents.xy - w.ego.xy[None, :60], axis=-1), np.inf), 1)
     d_big = np.nanmin(np.where(big.agents.valid[:, :60], np.linalg.norm(big.agents.xy[:, :60] - big.ego.xy[None, :60], axis=-1), np.inf), 1)
     assert d_small.max() <= np.sort(d_big)[5] + 1e-3
     from configs import common
 
-    W.validate_world(S.load(f, common.get_config()), W.WorldSizes())
+    datatypes.validate_world(scenarionet_lib.load(f, common.get_config()), datatypes.WorldSizes())
 
 
 class _Evil:
@@ -138,8 +136,8 @@ def test_refuses_code_execution(tmp_path):
     marker = tmp_path / "pwned"
     bad = tmp_path / "evil.pkl"
     bad.write_bytes(pickle.dumps({"tracks": _Evil(marker)}))
-    with pytest.raises(S.ScenarioNetError, match=r"evil\.pkl.*(posix|os|nt)\.system"):
-        S.load(bad)
+    with pytest.raises(scenarionet_lib.ScenarioNetError, match=r"evil\.pkl.*(posix|os|nt)\.system"):
+        scenarionet_lib.load(bad)
     assert not marker.exists()
 
 
@@ -148,14 +146,14 @@ def test_truncated_and_malformed_files(tmp_path, shared_data):
     f = _files(shared_data)[0]
     cut = tmp_path / "cut.pkl"
     cut.write_bytes(f.read_bytes()[: 5000])
-    with pytest.raises(S.ScenarioNetError, match="cut.pkl"):
-        S.load(cut)
+    with pytest.raises(scenarionet_lib.ScenarioNetError, match="cut.pkl"):
+        scenarionet_lib.load(cut)
     other = tmp_path / "list.pkl"
     other.write_bytes(pickle.dumps([1, 2, 3]))
-    with pytest.raises(S.ScenarioNetError, match="expected a dict"):
-        S.load(other)
-    with pytest.raises(S.ScenarioNetError, match="cannot read"):
-        S.load(tmp_path / "missing.pkl")
+    with pytest.raises(scenarionet_lib.ScenarioNetError, match="expected a dict"):
+        scenarionet_lib.load(other)
+    with pytest.raises(scenarionet_lib.ScenarioNetError, match="cannot read"):
+        scenarionet_lib.load(tmp_path / "missing.pkl")
 
 
 @pytest.mark.realdata
@@ -174,8 +172,8 @@ def test_successor_links_are_geometrically_continuous(loaded):
 
 def _light_code(s):
     if not isinstance(s, str) or "FLASHING_STOP" in s or "UNKNOWN" in s:
-        return W.TL_UNKNOWN
-    return W.TL_RED if "STOP" in s else W.TL_YELLOW if "CAUTION" in s else W.TL_GREEN if "GO" in s else W.TL_UNKNOWN
+        return datatypes.TL_UNKNOWN
+    return datatypes.TL_RED if "STOP" in s else datatypes.TL_YELLOW if "CAUTION" in s else datatypes.TL_GREEN if "GO" in s else datatypes.TL_UNKNOWN
 
 
 @pytest.mark.realdata
@@ -183,10 +181,10 @@ def test_time_alignment_and_lights_follow_the_file(shared_data, loaded):
     f = shared_data / "womd_scenarionet" / "sd_waymo_2a1e44d405a6833f.pkl"
     if not f.exists():
         pytest.skip("file not present")
-    raw = S.read_raw(f)
+    raw = scenarionet_lib.read_raw(f)
     w = loaded[f.name]
     cti = int(raw["metadata"]["current_time_index"])  # 10: world index 20 = scene index 10
-    offset = W.WorldSizes().now - cti
+    offset = datatypes.WorldSizes().now - cti
     assert not w.ego.valid[:offset].any() and w.ego.valid[offset: offset + raw["length"]].all()
     assert int(w.num_valid_steps) == offset + raw["length"]
     ego = raw["tracks"][raw["metadata"]["sdc_id"]]["state"]

@@ -10,19 +10,18 @@ import ml_collections
 import numpy as np
 import pytest
 
-from care_jax import geometry as G
-from care_jax import world as W
-from care_jax.data import synth_checks as C
-from care_jax.data import synth_map as sm
-from care_jax.data import synth_sim as ss
-from care_jax.data import synthetic as S
-
-TYPES = S.SYNTHETIC_TYPES
+from care_jax import geometry
+from care_jax import datatypes
+from care_jax.data.synthetic import checks
+from care_jax.data.synthetic import road_map
+from care_jax.data.synthetic import simulation
+from care_jax.data import synthetic as synthetic_lib
+TYPES = synthetic_lib.SYNTHETIC_TYPES
 
 
 @functools.lru_cache(maxsize=None)
 def world_of(seed: int, stype: str | None = None):
-    return S.generate(seed, None, stype)
+    return synthetic_lib.generate(seed, None, stype)
 
 
 def leaves(w):
@@ -35,15 +34,15 @@ def leaves(w):
 
 
 def test_types_match_world_vocabulary():
-    assert TYPES == W.SCENARIO_TYPES[:14]
+    assert TYPES == datatypes.SCENARIO_TYPES[:14]
     assert len(set(TYPES)) == 14
 
 
 def test_same_seed_identical_and_different_seeds_differ():
-    a, b = S.generate(123), S.generate(123)
+    a, b = synthetic_lib.generate(123), synthetic_lib.generate(123)
     for (path, x), (_, y) in zip(leaves(a), leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=jax.tree_util.keystr(path))
-    c = S.generate(123 + 14)  # same type, different seed
+    c = synthetic_lib.generate(123 + 14)  # same type, different seed
     assert a.scenario_type == c.scenario_type
     assert not np.array_equal(a.ego.xy, c.ego.xy)
     assert a.scenario_name() == "synthetic-00000123" and c.scenario_name() == "synthetic-00000137"
@@ -56,7 +55,7 @@ def test_type_from_seed_covers_all_types_evenly():
 @pytest.mark.parametrize("stype", TYPES)
 def test_every_type_is_a_valid_world(stype):
     w = world_of(7, stype)
-    W.validate_world(w, W.WorldSizes())
+    datatypes.validate_world(w, datatypes.WorldSizes())
     assert w.scenario_type_name() == stype
     assert w.source_name() == "synthetic"
     assert int(w.num_valid_steps) == 171 and w.ego.valid.all()
@@ -67,7 +66,7 @@ def test_every_type_is_a_valid_world(stype):
 
 def test_unknown_type_is_rejected():
     with pytest.raises(ValueError, match="scenario_type"):
-        S.generate(0, None, "parking_lot_ballet")
+        synthetic_lib.generate(0, None, "parking_lot_ballet")
 
 
 def test_config_forms_and_small_sizes():
@@ -75,18 +74,18 @@ def test_config_forms_and_small_sizes():
     cfg.world = ml_collections.ConfigDict(dict(max_agents=8, max_lanes=12, lane_points=9, max_route=6, max_crosswalks=2,
                                                max_drivable=1))
     cfg.synthetic = ml_collections.ConfigDict(dict(p_risk=0.0, traffic_gap=30.0))
-    sizes = W.WorldSizes.from_config(cfg.world)
+    sizes = datatypes.WorldSizes.from_config(cfg.world)
     for stype in ("starting_left_turn", "near_multiple_vehicles", "traversing_pickup_dropoff"):
-        w = S.generate(5, cfg, stype)
-        W.validate_world(w, sizes)
+        w = synthetic_lib.generate(5, cfg, stype)
+        datatypes.validate_world(w, sizes)
         assert w.agents.xy.shape == (8, 171, 2) and w.lanes.centerline.shape == (12, 9, 2)
         # the kept agents are the nearest: every dropped one would be farther than the kept ones
         assert w.agents.valid.any(1).all()
         # route lanes are always kept and valid
         r = np.asarray(w.route.lanes)[np.asarray(w.route.valid)]
         assert len(r) > 0 and w.lanes.valid[r].all() and w.lanes.on_route[r].all()
-    w2 = S.generate(5, S.SyntheticConfig(random_transform=False), "changing_lane")
-    W.validate_world(w2)
+    w2 = synthetic_lib.generate(5, synthetic_lib.SyntheticConfig(random_transform=False), "changing_lane")
+    datatypes.validate_world(w2)
 
 
 def test_padding_is_zero_and_masks_consistent():
@@ -105,7 +104,7 @@ def test_padding_is_zero_and_masks_consistent():
         lv = np.asarray(ln.valid)
         assert np.all(np.asarray(ln.centerline)[~lv] == 0) and np.all(np.asarray(ln.successors)[~lv] == -1)
         assert np.all(np.asarray(ln.point_valid)[lv])  # synthetic lanes fill every point
-        assert np.all(np.asarray(ln.tl_state)[~lv] == W.TL_UNKNOWN)
+        assert np.all(np.asarray(ln.tl_state)[~lv] == datatypes.TL_UNKNOWN)
         rv = np.asarray(w.route.valid)
         assert np.all(np.asarray(w.route.lanes)[~rv] == -1)
         assert np.all(rv[: rv.sum()])  # valid entries are a prefix
@@ -151,23 +150,23 @@ def test_traffic_lights_valid_codes_and_only_on_connectors():
         w = world_of(seed)
         ln = w.lanes
         tl = np.asarray(ln.tl_state)
-        assert np.isin(tl, [W.TL_GREEN, W.TL_YELLOW, W.TL_RED, W.TL_UNKNOWN]).all()
-        lanes_only = np.asarray(ln.lane_type) == W.LANE
-        assert np.all(tl[lanes_only] == W.TL_UNKNOWN)
+        assert np.isin(tl, [datatypes.TL_GREEN, datatypes.TL_YELLOW, datatypes.TL_RED, datatypes.TL_UNKNOWN]).all()
+        lanes_only = np.asarray(ln.lane_type) == datatypes.LANE
+        assert np.all(tl[lanes_only] == datatypes.TL_UNKNOWN)
         seen |= set(np.unique(tl[~lanes_only & np.asarray(ln.valid)]).tolist())
-    assert {W.TL_GREEN, W.TL_YELLOW, W.TL_RED} <= seen
+    assert {datatypes.TL_GREEN, datatypes.TL_YELLOW, datatypes.TL_RED} <= seen
 
 
 def test_light_schedule_never_greens_both_groups():
     rng = np.random.default_rng(0)
     for sw in (-5.0, 0.0, 3.0, 12.0):
-        st = sm.traffic_light_schedule(rng, 171, 0.1, 1, sw)
-        assert not np.any((st[0] == W.TL_GREEN) & (st[1] == W.TL_GREEN))
-        assert not np.any((st[0] != W.TL_RED) & (st[1] != W.TL_RED))  # at most one non-red group
+        st = road_map.traffic_light_schedule(rng, 171, 0.1, 1, sw)
+        assert not np.any((st[0] == datatypes.TL_GREEN) & (st[1] == datatypes.TL_GREEN))
+        assert not np.any((st[0] != datatypes.TL_RED) & (st[1] != datatypes.TL_RED))  # at most one non-red group
 
 
 def test_quintic_connector_has_zero_end_curvature():
-    pts = sm.resample_uniform(sm.quintic_bezier((0, 0), 0.0, (15, 15), np.pi / 2, 400), 0.25)
+    pts = road_map.resample_uniform(road_map.quintic_bezier((0, 0), 0.0, (15, 15), np.pi / 2, 400), 0.25)
     hd = np.unwrap(np.arctan2(*np.diff(pts, axis=0).T[::-1]))
     kappa = np.diff(hd) / 0.25
     assert abs(kappa[0]) < 0.01 and abs(kappa[-1]) < 0.01
@@ -184,7 +183,7 @@ def test_quintic_connector_has_zero_end_curvature():
 def _jax_overlaps(ego_xy, ego_yaw, r2c, length, width, axy, ayaw, alen, awid, avalid):
     ctr = ego_xy + r2c * jnp.stack([jnp.cos(ego_yaw), jnp.sin(ego_yaw)], -1)
     shape = ayaw.shape
-    ov = G.box_overlap(jnp.broadcast_to(ctr, shape + (2,)), jnp.broadcast_to(ego_yaw, shape),
+    ov = geometry.box_overlap(jnp.broadcast_to(ctr, shape + (2,)), jnp.broadcast_to(ego_yaw, shape),
                        jnp.full(shape, length), jnp.full(shape, width), axy, ayaw, alen, awid)
     return ov & avalid
 
@@ -204,8 +203,8 @@ def test_no_expert_collisions_small_sweep():
 @pytest.mark.slow
 def test_no_expert_collisions_large_sweep():
     for seed in range(1000, 1420):
-        w = S.generate(seed)
-        assert not C.ego_collisions(w).any(), (seed, w.scenario_type_name())
+        w = synthetic_lib.generate(seed)
+        assert not checks.ego_collisions(w).any(), (seed, w.scenario_type_name())
 
 
 def test_no_agent_overlaps_at_start():
@@ -215,19 +214,19 @@ def test_no_agent_overlaps_at_start():
         v0 = np.nonzero(np.asarray(a.valid[:, 0]))[0]
         xy, yaw = np.asarray(a.xy[v0, 0]), np.asarray(a.yaw[v0, 0])
         ln, wd = np.asarray(a.length[v0, 0]), np.asarray(a.width[v0, 0])
-        ov = S.boxes_overlap(xy[:, None], yaw[:, None], ln[:, None], wd[:, None], xy[None], yaw[None], ln[None], wd[None])
+        ov = synthetic_lib.boxes_overlap(xy[:, None], yaw[:, None], ln[:, None], wd[:, None], xy[None], yaw[None], ln[None], wd[None])
         np.fill_diagonal(ov, False)
         assert not ov.any(), seed
         assert not _jax_collisions(w)[:, 0].any()
 
 
 def test_comfort_statistics():
-    ok = {k: 0 for k in C.COMFORT_BOUNDS}
+    ok = {k: 0 for k in checks.COMFORT_BOUNDS}
     n = 0
     for seed in range(42):
         w = world_of(seed)
         n += 1
-        for k, v in C.comfort_ok(w).items():
+        for k, v in checks.comfort_ok(w).items():
             ok[k] += v
         # hard limits that hold for every scene, not only most of them
         acc = np.asarray(w.ego.accel)
@@ -272,16 +271,16 @@ def test_agent_headings_follow_motion():
 
 @jax.jit
 def _inside_any(points, polys, masks):
-    return jax.vmap(lambda poly, m: G.point_in_polygon(points, poly, m))(polys, masks).any(0)
+    return jax.vmap(lambda poly, m: geometry.point_in_polygon(points, poly, m))(polys, masks).any(0)
 
 
 def test_ego_inside_drivable_area_with_geometry_point_in_polygon():
-    sizes = W.WorldSizes()
+    sizes = datatypes.WorldSizes()
     n_poly = sizes.max_lanes + sizes.max_drivable
     q = max(2 * sizes.lane_points, sizes.drivable_points)
     for seed in range(0, 42, 3):
         w = world_of(seed)
-        polys = C.drivable_polygons(w)
+        polys = checks.drivable_polygons(w)
         pad = np.zeros((n_poly, q, 2), np.float32)  # fixed shape: one compilation
         mask = np.zeros((n_poly, q), bool)
         for k, p in enumerate(polys):
@@ -292,19 +291,19 @@ def test_ego_inside_drivable_area_with_geometry_point_in_polygon():
         pts = np.concatenate([np.asarray(e.xy), ctr]).astype(np.float32)
         assert bool(jnp.all(_inside_any(jnp.asarray(pts), jnp.asarray(pad), jnp.asarray(mask)))), seed
         # and the NumPy helper used by the benchmark agrees
-        assert C.inside_drivable(w, pts).all()
+        assert checks.inside_drivable(w, pts).all()
     # the check can fail: a point 2 km away from the map is outside
     far = np.asarray(_inside_any(jnp.asarray(pts[:1] + 2000.0), jnp.asarray(pad), jnp.asarray(mask)))
-    assert not far.any() and not C.inside_drivable(w, pts[:1] + 2000.0).any()
+    assert not far.any() and not checks.inside_drivable(w, pts[:1] + 2000.0).any()
 
 
 def test_ego_stops_at_red_lights():
     checked = 0
     for seed in range(0, 70, 14):
         for stype in ("starting_straight_traffic_light_intersection_traversal", "stationary_in_traffic", "stopping_with_lead"):
-            w = S.generate(seed, None, stype)
-            assert C.red_light_crossings(w) == 0, (seed, stype)
-            checked += int((np.asarray(w.lanes.tl_state) == W.TL_RED).any())
+            w = synthetic_lib.generate(seed, None, stype)
+            assert checks.red_light_crossings(w) == 0, (seed, stype)
+            checked += int((np.asarray(w.lanes.tl_state) == datatypes.TL_RED).any())
     assert checked >= 3  # the sweep did meet red lights
 
 
@@ -313,10 +312,10 @@ def test_red_light_check_detects_a_violation():
     w = world_of(2)  # starting_straight..., the ego crosses a connector
     ln = w.lanes
     tl = np.asarray(ln.tl_state).copy()
-    conn = np.asarray(ln.lane_type) == W.LANE_CONNECTOR
-    tl[conn & np.asarray(ln.on_route)] = W.TL_RED
+    conn = np.asarray(ln.lane_type) == datatypes.LANE_CONNECTOR
+    tl[conn & np.asarray(ln.on_route)] = datatypes.TL_RED
     bad = w.replace(lanes=ln.replace(tl_state=tl))
-    assert C.red_light_crossings(bad) > 0
+    assert checks.red_light_crossings(bad) > 0
 
 
 def test_collision_check_detects_an_overlap():
@@ -329,7 +328,7 @@ def test_collision_check_detects_an_overlap():
     valid[0, 50] = True
     bad = w.replace(agents=a.replace(xy=xy, valid=valid, length=np.maximum(np.asarray(a.length), 4.0),
                                      width=np.maximum(np.asarray(a.width), 1.8)))
-    assert C.ego_collisions(bad)[0] and _jax_collisions(bad)[0].any()
+    assert checks.ego_collisions(bad)[0] and _jax_collisions(bad)[0].any()
 
 
 def test_scenario_types_behave_as_named():
@@ -337,21 +336,21 @@ def test_scenario_types_behave_as_named():
         return np.linalg.norm(np.asarray(w.ego.vel), axis=1)
 
     for seed in (0, 14, 28):
-        hs = S.generate(seed, None, "high_magnitude_speed")
+        hs = synthetic_lib.generate(seed, None, "high_magnitude_speed")
         assert ego_speed(hs)[20:].max() > 17.0
-        lo = S.generate(seed, None, "low_magnitude_speed")
+        lo = synthetic_lib.generate(seed, None, "low_magnitude_speed")
         assert ego_speed(lo)[20:].max() < 6.0
-        st = S.generate(seed, None, "stationary_in_traffic")
+        st = synthetic_lib.generate(seed, None, "stationary_in_traffic")
         assert ego_speed(st)[20:60].min() < 0.5
-        sl = S.generate(seed, None, "starting_left_turn")
+        sl = synthetic_lib.generate(seed, None, "starting_left_turn")
         conns = np.asarray(sl.route.lanes)[np.asarray(sl.route.valid)]
-        assert (np.asarray(sl.lanes.lane_type)[conns] == W.LANE_CONNECTOR).any()
-        cl = S.generate(seed, None, "changing_lane")
+        assert (np.asarray(sl.lanes.lane_type)[conns] == datatypes.LANE_CONNECTOR).any()
+        cl = synthetic_lib.generate(seed, None, "changing_lane")
         assert 2.8 < np.ptp(_lateral_offsets(cl)) < 4.5, seed  # one lane width
-        fl = S.generate(seed, None, "following_lane_with_lead")
+        fl = synthetic_lib.generate(seed, None, "following_lane_with_lead")
         assert np.ptp(_lateral_offsets(fl)) < 0.5, seed
-        ha = S.generate(seed, None, "high_lateral_acceleration")
-        assert np.abs(C.comfort_signals(ha)["lat_accel"]).max() > 2.0
+        ha = synthetic_lib.generate(seed, None, "high_lateral_acceleration")
+        assert np.abs(checks.comfort_signals(ha)["lat_accel"]).max() > 2.0
 
 
 def _lateral_offsets(w):
@@ -381,7 +380,7 @@ def test_risky_moments_are_frequent():
     for seed in range(56):
         w = world_of(seed)
         hard += np.asarray(w.ego.accel).min() < -2.0
-        near += (C.box_distances(w)[:, 20:].min(0) < 5.0).mean() > 0.3
+        near += (checks.box_distances(w)[:, 20:].min(0) < 5.0).mean() > 0.3
     assert hard >= 5 and near >= 30, (hard, near)
 
 
@@ -391,28 +390,28 @@ def test_risky_moments_are_frequent():
 
 
 def test_acc_model_free_road_and_stopping():
-    a = ss.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = simulation.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert 0 < a[0] < 1.5
     # a stationary obstacle exactly at the standstill gap: no acceleration from rest
-    a = ss.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = simulation.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert abs(a[0]) < 1e-6
     # closing fast on a stopped car 20 m ahead: brake at least kinematically
-    a = ss.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = simulation.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert a[0] < -12.0 ** 2 / (2 * 20.0)
 
 
 def test_speed_profile_respects_curvature_and_braking():
     rng = np.random.default_rng(1)
-    m = sm.build_road(rng, 300.0, "sharp", 1, 1, 3.5, 20.0)
+    m = road_map.build_road(rng, 300.0, "sharp", 1, 1, 3.5, 20.0)
     lane = m.info["ids"]["fwd"][0]
-    spec = ss.VehicleSpec(lanes=lane, s=0.0, v=10.0, v_des=20.0, alat=2.0)
-    paths = ss.build_paths(m, [spec])
-    vp = ss.speed_profile(paths, [spec], m, b_plan=1.0)[0]
+    spec = simulation.VehicleSpec(lanes=lane, s=0.0, v=10.0, v_des=20.0, alat=2.0)
+    paths = simulation.build_paths(m, [spec])
+    vp = simulation.speed_profile(paths, [spec], m, b_plan=1.0)[0]
     k = np.abs(paths["kappa"][0])
     assert np.all(vp ** 2 * k <= 2.0 + 1e-6)
     assert np.all(vp <= 20.0 + 1e-9)
     # never needs more than b_plan to follow it
-    assert np.all(np.diff(vp ** 2) / ss.DS_PATH >= -2 * 1.0 - 1e-6)
+    assert np.all(np.diff(vp ** 2) / simulation.DS_PATH >= -2 * 1.0 - 1e-6)
 
 
 def test_ego_stays_on_its_route_lanes():
@@ -432,8 +431,8 @@ def test_ego_stays_on_its_route_lanes():
         for pts in (np.asarray(e.xy, float), ctr):
             inside = np.zeros(len(pts), bool)
             for p in polys:
-                inside |= C._in_poly(pts, p)
+                inside |= checks._in_poly(pts, p)
             assert inside.all(), (seed, np.nonzero(~inside)[0][:5])
         k0 = int(w.route.lanes[0])
         first = np.concatenate([np.asarray(ln.left[k0]), np.asarray(ln.right[k0])[::-1]])
-        assert C._in_poly(np.asarray(e.xy[:1], float), first)[0], seed
+        assert checks._in_poly(np.asarray(e.xy[:1], float), first)[0], seed

@@ -6,18 +6,19 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from care_jax import risk as R
-from care_jax import testing as TS
-from care_jax import world as W
-from care_jax.metrics import closed_loop as CL
-from care_jax.metrics import tail_risk as TR
-from care_jax.sim.log import SimLog
+from care_jax import risk as risk_lib
+from care_jax import testing
+from care_jax import datatypes
+from care_jax.metrics import closed_loop
+from care_jax.sim import expert_log
+from care_jax.metrics import tail_risk
+from care_jax.datatypes import SimLog
 
-_lfw = jax.jit(CL.log_from_world)  # the log-replay SimLog of a world (compiled once per shape)
+_lfw = jax.jit(expert_log.log_from_world)  # the log-replay SimLog of a world (compiled once per shape)
 
-CFG = R.RiskConfig()
-_plan = jax.jit(TR.plan_risk)
-_exec = jax.jit(TR.executed_risk, static_argnames=("ego_point", "window", "min_frames"))
+CFG = risk_lib.RiskConfig()
+_plan = jax.jit(tail_risk.plan_risk)
+_exec = jax.jit(tail_risk.executed_risk, static_argnames=("ego_point", "window", "min_frames"))
 
 
 def random_log(rng, S=30, F=12, A=3):
@@ -76,12 +77,12 @@ def test_plan_and_executed_risk_match_numpy_reference():
             assert not bool(er["valid"][k]) and float(er["cvar"][k]) == 0.0
 
 
-SIZES = W.WorldSizes(max_agents=4, max_lanes=2, max_drivable=1, max_route=2, max_crosswalks=1)
+SIZES = datatypes.WorldSizes(max_agents=4, max_lanes=2, max_drivable=1, max_route=2, max_crosswalks=1)
 
 
 def test_log_replay_plan_risk_equals_executed_risk_and_danger_ordering():
     # a car approaching head-on in the ego lane: risk rises towards the encounter
-    w = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=0.0, vx=-8.0),))
+    w = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=0.0, vx=-8.0),))
     log = _lfw(w)
     pr, er = _plan(log), _exec(log)
     full = np.asarray(er["valid"])
@@ -89,29 +90,29 @@ def test_log_replay_plan_risk_equals_executed_risk_and_danger_ordering():
     np.testing.assert_allclose(np.asarray(pr["cvar"])[full], np.asarray(er["cvar"])[full], atol=1e-4)
     assert float(jnp.max(er["cvar"])) > 1.0
     # the same car one lane over is much less risky; far away it is harmless
-    w2 = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=3.5, vx=-8.0),))
-    w3 = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=40.0, vx=-8.0),))
+    w2 = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=3.5, vx=-8.0),))
+    w3 = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=40.0, vx=-8.0),))
     c1 = float(jnp.max(_exec(log)["cvar"]))
     c2 = float(jnp.max(_exec(_lfw(w2))["cvar"]))
     c3 = float(jnp.max(_exec(_lfw(w3))["cvar"]))
     assert c1 > c2 > c3 and c3 < 1e-6
-    rep = jax.jit(TR.tail_risk_report)(log)
+    rep = jax.jit(tail_risk.tail_risk_report)(log)
     assert rep["plan_cvar_max"] == pytest.approx(float(jnp.max(pr["cvar"])))
     v, p = rep["exec_cvar_ecdf"]
     assert p[-1] == 1.0 and np.all(np.diff(np.asarray(v)) >= 0)
 
 
 def test_center_point_option_shifts_ego():
-    w = TS.straight_road(SIZES, ego_speed=8.0, agents=(TS.AgentSpec(x=150, y=0.0, vx=-8.0),))
+    w = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=0.0, vx=-8.0),))
     log = _lfw(w)
     a = _exec(log, ego_point="rear")
     b = _exec(log, ego_point="center", rear_to_center=0.0)
     np.testing.assert_allclose(np.asarray(a["cvar"]), np.asarray(b["cvar"]), atol=1e-6)
     with pytest.raises(ValueError):
-        TR.executed_risk(log, ego_point="nose")
+        tail_risk.executed_risk(log, ego_point="nose")
 
 
-_ecdf = jax.jit(TR.ecdf)
+_ecdf = jax.jit(tail_risk.ecdf)
 
 
 @settings(max_examples=20, deadline=None)
@@ -147,6 +148,6 @@ def test_tail_risk_rigid_invariance(tx, ty, rot):
 def test_vmap_over_scenarios():
     logs = [random_log(np.random.default_rng(i), S=20, F=10) for i in range(3)]
     batched = jax.tree_util.tree_map(lambda *x: np.stack(x), *logs)
-    out = jax.jit(jax.vmap(TR.plan_risk))(batched)
+    out = jax.jit(jax.vmap(tail_risk.plan_risk))(batched)
     for i in range(3):
         np.testing.assert_allclose(np.asarray(out["cvar"][i]), np.asarray(_plan(logs[i])["cvar"]), atol=1e-6)

@@ -9,6 +9,8 @@ import jax
 import numpy as np
 import pytest
 
+from care_jax import inference
+
 from care_jax.training import checkpoint as ckpt
 from care_jax.training.batches import RandomBatchSource
 from care_jax.training.loop import Trainer, train_and_evaluate
@@ -75,10 +77,10 @@ def test_straight_run_equals_preempted_and_resumed_run(trainer, tmp_path):
     assert any(p.name.startswith("events") for p in (tmp_path / "a" / "tb").iterdir())
     # load_planner from the run dir (best) and from a periodic checkpoint dir
     for path in (tmp_path / "a", tmp_path / "a" / ckpt.PERIODIC / str(c.train.num_steps)):
-        config, model, params = ckpt.load_planner(path)
+        config, model, params = inference.load_planner(path)
         out = model.apply({"params": params}, tiny_batch(config, batch=2), train=False)
         assert out.trajectory.shape == (2, c.model.num_modes, c.features.future_steps, 4)
-    _, _, params = ckpt.load_planner(tmp_path / "a" / ckpt.PERIODIC / str(c.train.num_steps))
+    _, _, params = inference.load_planner(tmp_path / "a" / ckpt.PERIODIC / str(c.train.num_steps))
     for x, y in zip(jax.tree.leaves(params), _leaves(a["state"])):
         np.testing.assert_array_equal(np.asarray(x), y)
 
@@ -156,5 +158,5 @@ def test_smoke_preset_learns_end_to_end(tmp_path):
     val = [x for x in rows if x["split"] == "val"]
     assert val[0]["step"] == 0 and val[-1]["step"] == 400
     assert val[-1]["task"] < 0.75 * val[0]["task"], (val[0]["task"], val[-1]["task"])
-    config, model, params = ckpt.load_planner(tmp_path / "run")
+    config, model, params = inference.load_planner(tmp_path / "run")
     assert config.variant == "care"

@@ -7,9 +7,9 @@ from PIL import Image
 
 from care_jax import testing
 from care_jax import viz
-from care_jax import world as W
-from care_jax.data import synthetic as S
-from care_jax.sim.log import SimLog
+from care_jax import datatypes
+from care_jax.data import synthetic
+from care_jax.datatypes import SimLog
 
 
 def _pixels(path):
@@ -18,7 +18,7 @@ def _pixels(path):
 
 
 def test_render_world_writes_a_nonblank_png(tmp_path):
-    w = S.generate(0)
+    w = synthetic.generate(0)
     out = viz.render_world(w, tmp_path / "scene.png")
     assert out == tmp_path / "scene.png" and out.stat().st_size > 5_000
     im = _pixels(out)
@@ -57,8 +57,8 @@ def test_draw_world_on_a_given_axis_and_every_type(tmp_path):
     fig = Figure(figsize=(3, 3))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    w = S.generate(3)
-    assert viz.draw_world(ax, w, t=W.WorldSizes().now, radius=50) is ax
+    w = synthetic.generate(3)
+    assert viz.draw_world(ax, w, t=datatypes.WorldSizes().now, radius=50) is ax
     assert len(ax.patches) > 10  # lanes, crosswalks, boxes
     x0, x1 = ax.get_xlim()
     assert abs((x1 - x0) - 100) < 1e-6

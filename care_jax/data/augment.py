@@ -18,8 +18,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
-from care_jax import world as W
+from care_jax import geometry
+from care_jax import datatypes
+from care_jax.config_util import dataclass_from
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,23 +29,23 @@ class AugmentConfig:
     # noise ranges for (x, y, yaw, v, a, steer): m, m, rad, m/s, m/s^2, rad (PlanTF's training YAML)
     low: tuple = (-1.0, -0.75, -0.35, -1.0, -0.5, -0.2)
     high: tuple = (1.0, 0.75, 0.35, 1.0, 0.5, 0.2)
-    rear_to_center: float = W.PACIFICA_REAR_TO_CENTER
+    rear_to_center: float = datatypes.PACIFICA_REAR_TO_CENTER
     num_check_agents: int = 10
 
     @classmethod
     def from_config(cls, cfg: Any = None) -> "AugmentConfig":
         if cfg is not None and not isinstance(cfg, cls) and "augment" in cfg:
             cfg = cfg["augment"]
-        out = W._dataclass_from(cls, cfg)
+        out = dataclass_from(cls, cfg)
         return dataclasses.replace(out, low=tuple(float(x) for x in out.low), high=tuple(float(x) for x in out.high))
 
 
-def recenter(inputs: W.ModelInputs, pose: jax.Array) -> W.ModelInputs:
+def recenter(inputs: datatypes.ModelInputs, pose: jax.Array) -> datatypes.ModelInputs:
     """Re-express a sample in the frame at `pose` = (x, y, yaw) given in the sample's ego frame.
     Masked (invalid) entries stay zero."""
     p, yaw = pose[:2], pose[2]
-    loc = lambda xy: G.to_local(xy, p, yaw)  # noqa: E731
-    rot = lambda v: G.rotate(v, -yaw)  # noqa: E731
+    loc = lambda xy: geometry.to_local(xy, p, yaw)  # noqa: E731
+    rot = lambda v: geometry.rotate(v, -yaw)  # noqa: E731
     m = lambda x, mask: jnp.where(mask[..., None], x, 0.0)  # noqa: E731
 
     hist = inputs.agent_hist
@@ -52,10 +53,10 @@ def recenter(inputs: W.ModelInputs, pose: jax.Array) -> W.ModelInputs:
     fut = inputs.ego_future
     fut = jnp.concatenate([loc(fut[..., :2]), rot(fut[..., 2:4])], -1)
     pose_m = inputs.map_pose
-    pose_m = jnp.concatenate([loc(pose_m[..., :2]), G.wrap_angle(pose_m[..., 2:] - yaw)], -1)
+    pose_m = jnp.concatenate([loc(pose_m[..., :2]), geometry.wrap_angle(pose_m[..., 2:] - yaw)], -1)
     return inputs.replace(
         agent_xy=m(loc(inputs.agent_xy), inputs.agent_valid),
-        agent_yaw=jnp.where(inputs.agent_valid, G.wrap_angle(inputs.agent_yaw - yaw), 0.0),
+        agent_yaw=jnp.where(inputs.agent_valid, geometry.wrap_angle(inputs.agent_yaw - yaw), 0.0),
         agent_vel=m(rot(inputs.agent_vel), inputs.agent_valid),
         agent_hist=hist,  # rotation keeps the zeros of invalid pairs
         map_points=m(loc(inputs.map_points), inputs.map_point_valid),
@@ -63,12 +64,12 @@ def recenter(inputs: W.ModelInputs, pose: jax.Array) -> W.ModelInputs:
         map_pose=m(pose_m, inputs.map_valid),
         ego_future=m(fut, inputs.ego_future_valid),
         agent_future=m(rot(inputs.agent_future), inputs.agent_future_valid),
-        origin=G.to_world(p, inputs.origin, inputs.angle),
-        angle=G.wrap_angle(inputs.angle + yaw),
+        origin=geometry.to_world(p, inputs.origin, inputs.angle),
+        angle=geometry.wrap_angle(inputs.angle + yaw),
     )
 
 
-def collides(inputs: W.ModelInputs, pose: jax.Array, cfg: AugmentConfig) -> jax.Array:
+def collides(inputs: datatypes.ModelInputs, pose: jax.Array, cfg: AugmentConfig) -> jax.Array:
     """Does the ego box at `pose` (rear axle, ego frame) overlap a checked agent at the present step?"""
     k = min(cfg.num_check_agents, inputs.agent_xy.shape[0])
     heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
@@ -77,11 +78,11 @@ def collides(inputs: W.ModelInputs, pose: jax.Array, cfg: AugmentConfig) -> jax.
     a_xy = inputs.agent_xy[:k, -1]
     a_yaw = inputs.agent_yaw[:k, -1]
     a_w, a_l = inputs.agent_shape[:k, -1, 0], inputs.agent_shape[:k, -1, 1]
-    hit = G.box_overlap(centre, pose[2], length, width, a_xy, a_yaw, a_l, a_w)
+    hit = geometry.box_overlap(centre, pose[2], length, width, a_xy, a_yaw, a_l, a_w)
     return jnp.any(hit & inputs.agent_valid[:k, -1])
 
 
-def perturb(inputs: W.ModelInputs, key: jax.Array, cfg: Any = None) -> W.ModelInputs:
+def perturb(inputs: datatypes.ModelInputs, key: jax.Array, cfg: Any = None) -> datatypes.ModelInputs:
     """Randomly perturb one sample (see module docstring). jit- and vmap-able."""
     cfg = AugmentConfig.from_config(cfg)
     k_apply, k_noise = jax.random.split(key)

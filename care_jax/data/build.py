@@ -31,8 +31,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from care_jax import world as W
-from care_jax.data import dataset as D
+from care_jax import datatypes
+from care_jax.data import dataset as dataset_lib
 from care_jax.data import parallel
 
 # ---------------------------------------------------------------------------------------------
@@ -80,8 +80,8 @@ def resolve_config(cfg: Any = None) -> dict:
             cfg = {}
     get = lambda k: cfg[k] if k in cfg else None  # noqa: E731
     out = {
-        "world": dataclasses.asdict(W.WorldSizes.from_config(get("world"))),
-        "features": dataclasses.asdict(W.FeatureConfig.from_config(get("features"))),
+        "world": dataclasses.asdict(datatypes.WorldSizes.from_config(get("world"))),
+        "features": dataclasses.asdict(datatypes.FeatureConfig.from_config(get("features"))),
     }
     for section in SOURCE_SECTIONS:  # source settings change the data: keep them (and hash them)
         if get(section) is not None:
@@ -98,7 +98,7 @@ def resolve_config(cfg: Any = None) -> dict:
 @dataclasses.dataclass(frozen=True)
 class Source:
     list_tasks: Callable[[dict, dict], list]
-    load: Callable[[Any, dict, dict], Iterable[W.World]]
+    load: Callable[[Any, dict, dict], Iterable[datatypes.World]]
 
 
 SOURCES: dict[str, Source] = {}
@@ -125,10 +125,10 @@ def _files(args, pattern):
     if root.is_file():
         return [str(root)]
     if not root.is_dir():
-        raise D.DatasetError(f"input {root} does not exist")
+        raise dataset_lib.DatasetError(f"input {root} does not exist")
     files = sorted(str(p) for p in root.rglob(pattern))
     if not files:
-        raise D.DatasetError(f"input {root}: no {pattern} files")
+        raise dataset_lib.DatasetError(f"input {root}: no {pattern} files")
     limit = args.get("num")
     return files[: int(limit)] if limit else files
 
@@ -140,7 +140,7 @@ def _scenarionet_tasks(args, cfg):
 def _scenarionet_load(path, args, cfg):
     from care_jax.data import scenarionet
 
-    yield scenarionet.load(path, W.WorldSizes(**cfg["world"]))
+    yield scenarionet.load(path, datatypes.WorldSizes(**cfg["world"]))
 
 
 def _nuplan_tasks(args, cfg):
@@ -154,7 +154,7 @@ def _nuplan_load(path, args, cfg):
 
     kw = dict(args.get("filters") or {})
     if "sizes" in inspect.signature(nuplan.scenarios).parameters:  # pass our padding sizes when accepted
-        kw["sizes"] = W.WorldSizes(**cfg["world"])
+        kw["sizes"] = datatypes.WorldSizes(**cfg["world"])
     yield from nuplan.scenarios(path, map_root=args.get("map_root"), **kw)
 
 
@@ -184,8 +184,8 @@ def split_of(name: str, opts: BuildOptions) -> str:
     return "train"
 
 
-def frame_times(world: W.World, fcfg: W.FeatureConfig, opts: BuildOptions) -> np.ndarray:
-    sizes = W.world_sizes(world)
+def frame_times(world: datatypes.World, fcfg: datatypes.FeatureConfig, opts: BuildOptions) -> np.ndarray:
+    sizes = datatypes.world_sizes(world)
     nvs = int(world.num_valid_steps)
     ts = np.arange(sizes.now, sizes.num_steps, opts.stride)
     ts = ts[(ts + fcfg.future_steps < nvs) & np.asarray(world.ego.valid)[np.minimum(ts, sizes.num_steps - 1)]]
@@ -198,23 +198,23 @@ def frame_times(world: W.World, fcfg: W.FeatureConfig, opts: BuildOptions) -> np
 _BUILDERS: dict = {}
 
 
-def _featurize(world: W.World, ts: np.ndarray, cfg: dict, opts: BuildOptions) -> dict[str, np.ndarray]:
+def _featurize(world: datatypes.World, ts: np.ndarray, cfg: dict, opts: BuildOptions) -> dict[str, np.ndarray]:
     """ModelInputs for the frames ts of one world, as NumPy arrays [len(ts), ...]. The time axis is
     padded to a fixed length so the jitted builder compiles once per process."""
     import jax
 
     from care_jax.data import features
 
-    fcfg = W.FeatureConfig(**cfg["features"])
-    sizes = W.world_sizes(world)
+    fcfg = datatypes.FeatureConfig(**cfg["features"])
+    sizes = datatypes.world_sizes(world)
     pad = max(len(range(sizes.now, sizes.num_steps, opts.stride)), 1)
     key = (fcfg, pad)
     if key not in _BUILDERS:
         _BUILDERS[key] = jax.jit(jax.vmap(lambda w, t: features.build(w, t, fcfg), in_axes=(None, 0)))
     tpad = np.full((pad,), ts[0] if len(ts) else sizes.now, np.int32)
     tpad[: len(ts)] = ts
-    out = jax.device_get(_BUILDERS[key](W.to_jax(world), tpad))
-    return {k: np.asarray(getattr(out, k))[: len(ts)] for k in D.FIELDS}
+    out = jax.device_get(_BUILDERS[key](datatypes.to_jax(world), tpad))
+    return {k: np.asarray(getattr(out, k))[: len(ts)] for k in dataset_lib.FIELDS}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -233,7 +233,7 @@ def job_is_done(out: Path, job_id: int) -> bool:
         return False
     try:
         r = json.loads(rec.read_text())
-        return all((out / s["file"]).exists() and D.sha256_file(out / s["file"]) == s["sha256"] for s in r["shards"])
+        return all((out / s["file"]).exists() and dataset_lib.sha256_file(out / s["file"]) == s["sha256"] for s in r["shards"])
     except (json.JSONDecodeError, KeyError, OSError):
         return False
 
@@ -245,16 +245,16 @@ def run_job(job: dict) -> dict:
     if job["source"] not in SOURCES:  # registered by a module this (spawned) process has not imported
         importlib.import_module(job["source_module"])
     src = SOURCES[job["source"]]
-    fcfg = W.FeatureConfig(**cfg["features"])
-    sizes = W.WorldSizes(**cfg["world"])
-    buckets = {s: {"samples": [], "names": [], "scenario": [], "t": []} for s in D.SPLITS}
+    fcfg = datatypes.FeatureConfig(**cfg["features"])
+    sizes = datatypes.WorldSizes(**cfg["world"])
+    buckets = {s: {"samples": [], "names": [], "scenario": [], "t": []} for s in dataset_lib.SPLITS}
     scenarios, n_frames = {}, 0
     for task in job["tasks"]:
         for world in src.load(task, job["source_args"], cfg):
-            world = W.validate_world(W.to_numpy(world), sizes)
+            world = datatypes.validate_world(datatypes.to_numpy(world), sizes)
             name = world.scenario_name() or f"{job['source']}:{task}"
             if name in scenarios:
-                raise D.DatasetError(f"job {job_id}: scenario name {name!r} occurs twice")
+                raise dataset_lib.DatasetError(f"job {job_id}: scenario name {name!r} occurs twice")
             split = split_of(name, opts)
             scenarios[name] = split
             ts = frame_times(world, fcfg, opts)
@@ -270,14 +270,14 @@ def run_job(job: dict) -> dict:
     for split, b in buckets.items():
         if not b["samples"]:
             continue
-        arrays = {k: np.concatenate([s[k] for s in b["samples"]]) for k in D.FIELDS}
+        arrays = {k: np.concatenate([s[k] for s in b["samples"]]) for k in dataset_lib.FIELDS}
         arrays["scenario"] = np.concatenate(b["scenario"])
         arrays["t"] = np.concatenate(b["t"])
         rel = f"{split}/job-{job_id:06d}.npz"
-        sha = D.write_shard(out / rel, arrays, b["names"])
+        sha = dataset_lib.write_shard(out / rel, arrays, b["names"])
         shards.append({"file": rel, "split": split, "num_samples": int(len(arrays["t"])), "sha256": sha})
     record = {"job": job_id, "shards": shards, "scenarios": scenarios, "frames": n_frames}
-    D.atomic_write_json(_job_record_path(out, job_id), record)
+    dataset_lib.atomic_write_json(_job_record_path(out, job_id), record)
     return record
 
 
@@ -285,7 +285,7 @@ def fingerprint(source: str, source_args: dict, cfg: dict, opts: BuildOptions) -
     o = dataclasses.asdict(opts)
     o.pop("workers")
     o.pop("backend")
-    blob = json.dumps({"format": D.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o},
+    blob = json.dumps({"format": dataset_lib.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 
@@ -305,14 +305,14 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
     if stamp.exists():
         old = json.loads(stamp.read_text()).get("fingerprint")
         if old != fp:
-            raise D.DatasetError(f"dataset {out}: exists with a different source/config (fingerprint {old[:12]}, "
+            raise dataset_lib.DatasetError(f"dataset {out}: exists with a different source/config (fingerprint {old[:12]}, "
                                  f"requested {fp[:12]}); use another --out")
-        if (out / D.MANIFEST).exists():
+        if (out / dataset_lib.MANIFEST).exists():
             return out
     else:
         if out.exists() and any(out.iterdir()):
-            raise D.DatasetError(f"dataset {out}: directory is not empty and holds no build of ours")
-        D.atomic_write_json(stamp, {"fingerprint": fp, "source": source, "source_args": args})
+            raise dataset_lib.DatasetError(f"dataset {out}: directory is not empty and holds no build of ours")
+        dataset_lib.atomic_write_json(stamp, {"fingerprint": fp, "source": source, "source_args": args})
 
     n = max(int(opts.tasks_per_job), 1)
     module = SOURCES[source].load.__module__
@@ -327,19 +327,19 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
         shard_list += r["shards"]
         for name, s in r["scenarios"].items():
             if name in split_of_scenario:
-                raise D.DatasetError(f"dataset {out}: scenario {name!r} appears in two jobs")
+                raise dataset_lib.DatasetError(f"dataset {out}: scenario {name!r} appears in two jobs")
             split_of_scenario[name] = s
     counts = {}
-    for s in D.SPLITS:
+    for s in dataset_lib.SPLITS:
         sh = [x for x in shard_list if x["split"] == s]
         counts[s] = {"scenarios": sum(v == s for v in split_of_scenario.values()), "samples": sum(x["num_samples"] for x in sh),
                      "shards": len(sh)}
     manifest = {
-        "format": D.FORMAT, "fingerprint": fp, "source": source, "source_args": args, "config": rcfg,
+        "format": dataset_lib.FORMAT, "fingerprint": fp, "source": source, "source_args": args, "config": rcfg,
         "options": dataclasses.asdict(opts), "counts": counts, "shards": shard_list,
         "scenario_split": split_of_scenario, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    D.atomic_write_json(out / D.MANIFEST, manifest)
+    dataset_lib.atomic_write_json(out / dataset_lib.MANIFEST, manifest)
     return out
 
 
@@ -418,7 +418,7 @@ def main(argv=None) -> int:
     except ValueError as e:  # DatasetError, ScenarioNetError, InvalidWorldError: one clear line
         print(f"error: {e}", file=sys.stderr)
         return 1
-    m = D.load_manifest(out)
+    m = dataset_lib.load_manifest(out)
     print(json.dumps({"out": str(out), "counts": m["counts"]}, indent=1))
     return 0
 

@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
 FORMAT = "care_jax.dataset/v1"
 SPLITS = ("train", "val", "test")
-FIELDS = tuple(f.name for f in dataclasses.fields(W.ModelInputs))
+FIELDS = tuple(f.name for f in dataclasses.fields(datatypes.ModelInputs))
 MANIFEST = "manifest.json"
 
 
@@ -134,5 +134,5 @@ def shards(path, split: str) -> list[dict]:
     return [dict(s, file=str(root / s["file"])) for s in m["shards"] if s["split"] == split]
 
 
-def to_inputs(batch: dict[str, np.ndarray]) -> W.ModelInputs:
-    return W.ModelInputs(**{k: batch[k] for k in FIELDS})
+def to_inputs(batch: dict[str, np.ndarray]) -> datatypes.ModelInputs:
+    return datatypes.ModelInputs(**{k: batch[k] for k in FIELDS})

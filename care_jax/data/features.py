@@ -27,17 +27,17 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
-from care_jax import world as W
+from care_jax import geometry
+from care_jax import datatypes
 
 CROSSWALK_TYPE = 2  # map_type code after lane (0) and lane connector (1)
 
 
-def feature_config(cfg: Any = None) -> W.FeatureConfig:
+def feature_config(cfg: Any = None) -> datatypes.FeatureConfig:
     """FeatureConfig from None / FeatureConfig / a full config with a `features` section / mapping."""
-    if cfg is not None and not isinstance(cfg, W.FeatureConfig) and "features" in cfg:
+    if cfg is not None and not isinstance(cfg, datatypes.FeatureConfig) and "features" in cfg:
         cfg = cfg["features"]
-    return W.FeatureConfig.from_config(cfg)
+    return datatypes.FeatureConfig.from_config(cfg)
 
 
 def _gather_time(x: jax.Array, idx: jax.Array) -> jax.Array:
@@ -45,13 +45,13 @@ def _gather_time(x: jax.Array, idx: jax.Array) -> jax.Array:
     return jnp.take(x, idx, axis=1)
 
 
-def _ego_frame(world: W.World, t: jax.Array):
+def _ego_frame(world: datatypes.World, t: jax.Array):
     origin = world.ego.xy[t]
     angle = world.ego.yaw[t]
     return origin, angle
 
 
-def _agents(world: W.World, t, origin, angle, cfg: W.FeatureConfig, with_targets: bool):
+def _agents(world: datatypes.World, t, origin, angle, cfg: datatypes.FeatureConfig, with_targets: bool):
     ag = world.agents
     A, T = ag.valid.shape
     N, H, F = cfg.num_agents, cfg.history_steps, cfg.future_steps
@@ -72,9 +72,9 @@ def _agents(world: W.World, t, origin, angle, cfg: W.FeatureConfig, with_targets
     hist_c = jnp.clip(hist_t, 0, T - 1)
     g = lambda x: _gather_time(x[sel], hist_c)  # noqa: E731
     valid = g(ag.valid) & hist_in[None, :] & slot_ok[:, None]
-    xy = G.to_local(g(ag.xy), origin, angle)
-    yaw = G.wrap_angle(g(ag.yaw) - angle)
-    vel = G.rotate(g(ag.vel), -angle)
+    xy = geometry.to_local(g(ag.xy), origin, angle)
+    yaw = geometry.wrap_angle(g(ag.yaw) - angle)
+    vel = geometry.rotate(g(ag.vel), -angle)
     shape = jnp.stack([g(ag.width), g(ag.length)], -1)
     z2 = lambda x: jnp.where(valid[..., None], x, 0.0)  # noqa: E731
     xy, vel, shape = z2(xy), z2(vel), z2(shape)
@@ -96,7 +96,7 @@ def _agents(world: W.World, t, origin, angle, cfg: W.FeatureConfig, with_targets
         fut_c = jnp.clip(fut_t, 0, T - 1)
         fvalid = _gather_time(ag.valid[sel], fut_c) & fut_in[None] & slot_ok[:, None]
         now_xy = ag.xy[sel, t]
-        disp = G.rotate(_gather_time(ag.xy[sel], fut_c) - now_xy[:, None], -angle)
+        disp = geometry.rotate(_gather_time(ag.xy[sel], fut_c) - now_xy[:, None], -angle)
         fut = jnp.where(fvalid[..., None], disp, 0.0)
     else:
         fut = jnp.zeros((N, F, 2), jnp.float32)
@@ -139,9 +139,9 @@ def _min_area_rect_axis(poly: jax.Array, ok: jax.Array):
     return centre, axis, half
 
 
-def _crosswalk_lines(world: W.World, origin, angle, K1: int):
+def _crosswalk_lines(world: datatypes.World, origin, angle, K1: int):
     cw = world.crosswalks
-    poly = G.to_local(cw.polygon, origin, angle)  # [C, Q, 2]
+    poly = geometry.to_local(cw.polygon, origin, angle)  # [C, Q, 2]
     centre, axis, half = jax.vmap(_min_area_rect_axis)(poly, cw.point_valid)
     s = jnp.linspace(-1.0, 1.0, K1)
     pts = centre[:, None] + (s[None, :, None] * half[:, None, None]) * axis[:, None]
@@ -149,12 +149,12 @@ def _crosswalk_lines(world: W.World, origin, angle, K1: int):
     return pts, ok
 
 
-def _map(world: W.World, t, origin, angle, cfg: W.FeatureConfig):
+def _map(world: datatypes.World, t, origin, angle, cfg: datatypes.FeatureConfig):
     ln = world.lanes
     K1 = cfg.polyline_points
     M = cfg.max_polylines
-    lane_local = G.to_local(ln.centerline, origin, angle)
-    lane_pts, lane_ok = jax.vmap(lambda p, v: G.resample_polyline(p, v, K1))(lane_local, ln.point_valid)
+    lane_local = geometry.to_local(ln.centerline, origin, angle)
+    lane_pts, lane_ok = jax.vmap(lambda p, v: geometry.resample_polyline(p, v, K1))(lane_local, ln.point_valid)
     lane_ok = lane_ok & ln.valid
     cw_pts, cw_ok = _crosswalk_lines(world, origin, angle, K1)
     C = cw_pts.shape[0]
@@ -163,7 +163,7 @@ def _map(world: W.World, t, origin, angle, cfg: W.FeatureConfig):
     ok = jnp.concatenate([lane_ok, cw_ok], 0)
     mtype = jnp.concatenate([ln.lane_type, jnp.full((C,), CROSSWALK_TYPE, jnp.int32)])
     on_route = jnp.concatenate([ln.on_route, jnp.zeros((C,), bool)])
-    tl = jnp.concatenate([ln.tl_state[:, t], jnp.full((C,), W.TL_UNKNOWN, jnp.int32)])
+    tl = jnp.concatenate([ln.tl_state[:, t], jnp.full((C,), datatypes.TL_UNKNOWN, jnp.int32)])
     speed = jnp.concatenate([ln.speed_limit, jnp.zeros((C,), jnp.float32)])
     has_speed = jnp.concatenate([ln.has_speed_limit, jnp.zeros((C,), bool)])
 
@@ -200,11 +200,11 @@ def _map(world: W.World, t, origin, angle, cfg: W.FeatureConfig):
     )
 
 
-def _ego(world: W.World, t, origin, angle, cfg: W.FeatureConfig, with_targets: bool):
+def _ego(world: datatypes.World, t, origin, angle, cfg: datatypes.FeatureConfig, with_targets: bool):
     e = world.ego
     T = e.valid.shape[0]
     F = cfg.future_steps
-    v = G.rotate(e.vel[t], -angle)[0]
+    v = geometry.rotate(e.vel[t], -angle)[0]
     zero = jnp.zeros((), jnp.float32)
     state = jnp.stack([zero, zero, zero, v, e.accel[t], e.steer[t]]).astype(jnp.float32)
     shape = jnp.stack([e.width, e.length]).astype(jnp.float32)
@@ -212,7 +212,7 @@ def _ego(world: W.World, t, origin, angle, cfg: W.FeatureConfig, with_targets: b
         fut_t = t + 1 + jnp.arange(F)
         fut_c = jnp.clip(fut_t, 0, T - 1)
         fvalid = (fut_t < T) & (fut_t < world.num_valid_steps) & e.valid[fut_c]
-        xy = G.to_local(e.xy[fut_c], origin, angle)
+        xy = geometry.to_local(e.xy[fut_c], origin, angle)
         yaw = e.yaw[fut_c] - angle
         fut = jnp.concatenate([xy, jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]], -1)
         fut = jnp.where(fvalid[:, None], fut, 0.0)
@@ -222,7 +222,7 @@ def _ego(world: W.World, t, origin, angle, cfg: W.FeatureConfig, with_targets: b
     return dict(ego_state=state, ego_shape=shape, ego_future=fut, ego_future_valid=fvalid)
 
 
-def build(world: W.World, t, cfg: Any = None, with_targets: bool = True) -> W.ModelInputs:
+def build(world: datatypes.World, t, cfg: Any = None, with_targets: bool = True) -> datatypes.ModelInputs:
     """Model inputs for one (unbatched) world at time index t (int or traced int32 scalar).
 
     jit with `cfg`/`with_targets` static (or use `make_builder`); vmap over (world, t) for batches.
@@ -236,7 +236,7 @@ def build(world: W.World, t, cfg: Any = None, with_targets: bool = True) -> W.Mo
     out.update(_agents(world, t, origin, angle, cfg, with_targets))
     out.update(_map(world, t, origin, angle, cfg))
     out.update(origin=origin.astype(jnp.float32), angle=angle.astype(jnp.float32))
-    return W.ModelInputs(**out)
+    return datatypes.ModelInputs(**out)
 
 
 def make_builder(cfg: Any = None, with_targets: bool = True, batched: bool = False):

@@ -24,14 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from care_jax.data import dataset as D
-
-
+from care_jax.data import dataset as dataset_lib
 def _load_rows(shards: list[tuple[str, str]], keys: np.ndarray) -> dict[str, np.ndarray]:
     """Rows keys [n, 2] = (index into shards, row) of the given (file, sha256) shards."""
-    data = {i: D.read_shard(*shards[i]) for i in np.unique(keys[:, 0]).tolist()}
+    data = {i: dataset_lib.read_shard(*shards[i]) for i in np.unique(keys[:, 0]).tolist()}
     out = {}
-    for k in D.FIELDS:
+    for k in dataset_lib.FIELDS:
         first = data[int(keys[0, 0])][k]
         res = np.empty((len(keys),) + first.shape[1:], first.dtype)
         for i, arrays in data.items():
@@ -54,13 +52,13 @@ class Loader:
         self.workers, self.prefetch, self.group = int(workers), max(int(prefetch), 1), max(int(shards_per_group), 1)
         self.process_index, self.process_count = int(process_index), int(process_count)
         self.as_inputs = as_inputs
-        recs = D.shards(path, split)
+        recs = dataset_lib.shards(path, split)
         self._shards = [(r["file"], r["sha256"]) for r in recs]
         self._sizes = np.array([r["num_samples"] for r in recs], np.int64)
         self.num_samples = int(self._sizes.sum())
         self.steps_per_epoch = (self.num_samples // self.process_count) // self.batch_size
         if self.steps_per_epoch == 0:
-            raise D.DatasetError(f"dataset {path}: split {split!r} has {self.num_samples} samples, fewer than one "
+            raise dataset_lib.DatasetError(f"dataset {path}: split {split!r} has {self.num_samples} samples, fewer than one "
                                  f"batch of {batch_size} per host ({self.process_count} hosts)")
         self._epoch, self._step = 0, 0
         self._gen = None
@@ -125,7 +123,7 @@ class Loader:
             if not pending:
                 return
             chunk = pending.popleft().result()
-            buf = chunk if buf is None else {k: np.concatenate([buf[k], chunk[k]]) for k in D.FIELDS}
+            buf = chunk if buf is None else {k: np.concatenate([buf[k], chunk[k]]) for k in dataset_lib.FIELDS}
             while len(buf["agent_xy"]) >= self.batch_size:
                 b = self.batch_size
                 yield {k: v[:b] for k, v in buf.items()}
@@ -143,7 +141,7 @@ class Loader:
         self._step += 1
         if self._step == self.steps_per_epoch:
             self._epoch, self._step, self._gen = self._epoch + 1, 0, None
-        return D.to_inputs(batch) if self.as_inputs else batch
+        return dataset_lib.to_inputs(batch) if self.as_inputs else batch
 
     # -- checkpointing -------------------------------------------------------------------------
 

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
 MPH = 0.44704
 DEFAULT_HALF_WIDTH = 1.75
@@ -153,15 +153,15 @@ def _min_rect(poly: np.ndarray) -> np.ndarray:
 # conversion
 # ---------------------------------------------------------------------------------------------
 
-_AGENT_TYPES = {"VEHICLE": W.VEHICLE, "PEDESTRIAN": W.PEDESTRIAN, "CYCLIST": W.BICYCLE, "OTHER": W.STATIC,
-                "TRAFFIC_CONE": W.STATIC, "TRAFFIC_BARRIER": W.STATIC, "TRAFFIC_OBJECT": W.STATIC}
-_LIGHT_STR = {"LANE_STATE_STOP": W.TL_RED, "LANE_STATE_ARROW_STOP": W.TL_RED,
-              "LANE_STATE_CAUTION": W.TL_YELLOW, "LANE_STATE_ARROW_CAUTION": W.TL_YELLOW,
-              "LANE_STATE_FLASHING_CAUTION": W.TL_YELLOW, "LANE_STATE_GO": W.TL_GREEN, "LANE_STATE_ARROW_GO": W.TL_GREEN,
-              "TRAFFIC_LIGHT_RED": W.TL_RED, "TRAFFIC_LIGHT_YELLOW": W.TL_YELLOW, "TRAFFIC_LIGHT_GREEN": W.TL_GREEN}
+_AGENT_TYPES = {"VEHICLE": datatypes.VEHICLE, "PEDESTRIAN": datatypes.PEDESTRIAN, "CYCLIST": datatypes.BICYCLE, "OTHER": datatypes.STATIC,
+                "TRAFFIC_CONE": datatypes.STATIC, "TRAFFIC_BARRIER": datatypes.STATIC, "TRAFFIC_OBJECT": datatypes.STATIC}
+_LIGHT_STR = {"LANE_STATE_STOP": datatypes.TL_RED, "LANE_STATE_ARROW_STOP": datatypes.TL_RED,
+              "LANE_STATE_CAUTION": datatypes.TL_YELLOW, "LANE_STATE_ARROW_CAUTION": datatypes.TL_YELLOW,
+              "LANE_STATE_FLASHING_CAUTION": datatypes.TL_YELLOW, "LANE_STATE_GO": datatypes.TL_GREEN, "LANE_STATE_ARROW_GO": datatypes.TL_GREEN,
+              "TRAFFIC_LIGHT_RED": datatypes.TL_RED, "TRAFFIC_LIGHT_YELLOW": datatypes.TL_YELLOW, "TRAFFIC_LIGHT_GREEN": datatypes.TL_GREEN}
 # Waymo TrafficSignalLaneState enum 0..8 (old layout stores ints)
-_LIGHT_INT = [W.TL_UNKNOWN, W.TL_RED, W.TL_YELLOW, W.TL_GREEN, W.TL_RED, W.TL_YELLOW, W.TL_GREEN, W.TL_UNKNOWN,
-              W.TL_YELLOW]
+_LIGHT_INT = [datatypes.TL_UNKNOWN, datatypes.TL_RED, datatypes.TL_YELLOW, datatypes.TL_GREEN, datatypes.TL_RED, datatypes.TL_YELLOW, datatypes.TL_GREEN, datatypes.TL_UNKNOWN,
+              datatypes.TL_YELLOW]
 
 
 def _track_arrays(tr: dict, T: int, name: str, tid: str):
@@ -250,18 +250,18 @@ def load_with_origin(path, cfg: Any = None, point_spacing: float = 2.0):
         raise ScenarioNetError(f"{name}: malformed scenario ({type(e).__name__}: {e})") from e
 
 
-def load(path, cfg: Any = None, point_spacing: float = 2.0) -> W.World:
+def load(path, cfg: Any = None, point_spacing: float = 2.0) -> datatypes.World:
     """One ScenarioNet pickle -> a validated NumPy World. cfg: WorldSizes / full config / None."""
     return load_with_origin(path, cfg, point_spacing)[0]
 
 
-def _sizes(cfg) -> W.WorldSizes:
-    if cfg is not None and not isinstance(cfg, W.WorldSizes) and "world" in cfg:
+def _sizes(cfg) -> datatypes.WorldSizes:
+    if cfg is not None and not isinstance(cfg, datatypes.WorldSizes) and "world" in cfg:
         cfg = cfg["world"]
-    return W.WorldSizes.from_config(cfg)
+    return datatypes.WorldSizes.from_config(cfg)
 
 
-def _convert(raw: dict, sizes: W.WorldSizes, name: str, spacing: float):
+def _convert(raw: dict, sizes: datatypes.WorldSizes, name: str, spacing: float):
     md = raw["metadata"]
     Ts = int(raw["length"])
     Tw, now = sizes.num_steps, sizes.now
@@ -269,7 +269,7 @@ def _convert(raw: dict, sizes: W.WorldSizes, name: str, spacing: float):
     cti = md.get("current_time_index")
     now_scene = int(cti) if cti is not None and int(cti) > 0 else min(now, Ts - 1)
     offset = now - now_scene
-    w = W.empty_world(sizes)
+    w = datatypes.empty_world(sizes)
 
     # ---- ego
     sdc = str(md.get("sdc_id"))
@@ -283,8 +283,8 @@ def _convert(raw: dict, sizes: W.WorldSizes, name: str, spacing: float):
     if ew > el:  # nuScenes writes the ego box swapped
         el, ew = ew, el
     if not (el > 0 and ew > 0):
-        el, ew = W.PACIFICA_LENGTH, W.PACIFICA_WIDTH
-    r2c, wb = W.PACIFICA_REAR_TO_CENTER, W.PACIFICA_WHEEL_BASE
+        el, ew = datatypes.PACIFICA_LENGTH, datatypes.PACIFICA_WIDTH
+    r2c, wb = datatypes.PACIFICA_REAR_TO_CENTER, datatypes.PACIFICA_WHEEL_BASE
     heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
     # WOMD (and most converters) give the ego BOX CENTRE; nuScenes' ego pose is already the rear axle
     rear = pos - origin - (0.0 if dataset == "nuscenes" else r2c) * heading
@@ -336,10 +336,10 @@ def _convert(raw: dict, sizes: W.WorldSizes, name: str, spacing: float):
     w = _fill_route(w, sizes)
 
     sid = str(raw.get("id", md.get("scenario_id", Path(name).stem)))
-    src = dataset if dataset in W.SOURCES else "scenarionet"
-    w = w.replace(scenario_id=W.encode_id(sid), source=np.int32(W.SOURCES.index(src)),
+    src = dataset if dataset in datatypes.SOURCES else "scenarionet"
+    w = w.replace(scenario_id=datatypes.encode_id(sid), source=np.int32(datatypes.SOURCES.index(src)),
                   num_valid_steps=np.int32(min(Tw, offset + Ts)))
-    return W.validate_world(w, sizes, name=name), origin
+    return datatypes.validate_world(w, sizes, name=name), origin
 
 
 def _lane_features(feats: dict):
@@ -415,7 +415,7 @@ def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, off
         ln.right[i, :n] = ch["right"]
         ln.point_valid[i, :n] = True
         ln.valid[i] = True
-        ln.lane_type[i] = W.LANE_CONNECTOR if ch["connector"] else W.LANE
+        ln.lane_type[i] = datatypes.LANE_CONNECTOR if ch["connector"] else datatypes.LANE
         ln.speed_limit[i] = ch["speed"]
         ln.has_speed_limit[i] = ch["has_speed"]
         succ = [(ch["key"], ch["c"] + 1)] if not ch["last"] else [(e, 0) for e in exits.get(ch["key"], [])]
@@ -439,19 +439,19 @@ def _lights(lights: dict, Ts: int, offset: int, Tw: int, name: str) -> dict:
         obj = st.get("object_state")
         if obj is None:
             continue
-        codes = np.full(Ts, W.TL_UNKNOWN, np.int32)
+        codes = np.full(Ts, datatypes.TL_UNKNOWN, np.int32)
         if "lane" in lt:  # new layout: one controlled lane, a list of strings / None
             lane = str(lt["lane"])
             for t, v in enumerate(list(obj)[:Ts]):
-                codes[t] = _LIGHT_STR.get(v, W.TL_UNKNOWN) if isinstance(v, str) else W.TL_UNKNOWN
+                codes[t] = _LIGHT_STR.get(v, datatypes.TL_UNKNOWN) if isinstance(v, str) else datatypes.TL_UNKNOWN
         else:  # old layout: int enum per step, lane per step (0 = not reported)
             arr = np.asarray(obj).reshape(-1)[:Ts].astype(np.int64)
             lanes = np.asarray(st.get("lane", np.zeros(Ts))).reshape(-1)[:Ts].astype(np.int64)
             seen = lanes[lanes != 0]
             lane = str(int(seen[0])) if len(seen) else str(key)
             for t in range(len(arr)):
-                codes[t] = _LIGHT_INT[arr[t]] if lanes[t] != 0 and 0 <= arr[t] < len(_LIGHT_INT) else W.TL_UNKNOWN
-        out[lane] = _window(codes, offset, Tw, W.TL_UNKNOWN)
+                codes[t] = _LIGHT_INT[arr[t]] if lanes[t] != 0 and 0 <= arr[t] < len(_LIGHT_INT) else datatypes.TL_UNKNOWN
+        out[lane] = _window(codes, offset, Tw, datatypes.TL_UNKNOWN)
     return out
 
 

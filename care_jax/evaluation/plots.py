@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from care_jax import geometry as G  # noqa: E402
+from care_jax import geometry  # noqa: E402
 from care_jax.evaluation.runner import tail_risk_curves  # noqa: E402
 
 
@@ -78,17 +78,17 @@ def _draw(ax, world, log, k, radius=45.0):
             ax.plot(p[:, 0], p[:, 1], style, color="0.6", lw=0.6)
     now = 20
     for a in np.nonzero(np.asarray(log.agent_valid[:, k]))[0]:
-        c = np.asarray(G.box_corners(log.agent_xy[a, k], log.agent_yaw[a, k], world.agents.length[a, now],
+        c = np.asarray(geometry.box_corners(log.agent_xy[a, k], log.agent_yaw[a, k], world.agents.length[a, now],
                                      world.agents.width[a, now]))
         ax.fill(c[:, 0], c[:, 1], color="tab:blue", alpha=0.6)
     e = world.ego
     yaw = float(log.ego_yaw[k])
     ctr = np.asarray(log.ego_xy[k]) + float(e.rear_to_center) * np.array([np.cos(yaw), np.sin(yaw)])
-    c = np.asarray(G.box_corners(ctr, yaw, e.length, e.width))
+    c = np.asarray(geometry.box_corners(ctr, yaw, e.length, e.width))
     ax.fill(c[:, 0], c[:, 1], color="tab:red", alpha=0.8)
     lx = np.asarray(e.xy)[now:now + log.ego_xy.shape[0]]
     ax.plot(lx[:, 0], lx[:, 1], "--", color="k", lw=0.6)
-    plan = np.asarray(G.to_world(log.plans[k, :, :2], log.ego_xy[k], log.ego_yaw[k]))
+    plan = np.asarray(geometry.to_world(log.plans[k, :, :2], log.ego_xy[k], log.ego_yaw[k]))
     ax.plot(plan[:, 0], plan[:, 1], color="tab:green", lw=1.0)
     ax.set_xlim(ctr[0] - radius, ctr[0] + radius)
     ax.set_ylim(ctr[1] - radius, ctr[1] + radius)

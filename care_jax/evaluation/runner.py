@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from care_jax import geometry as G
-from care_jax import world as W
-from care_jax.sim.log import SimLog
+from care_jax import geometry
+from care_jax import datatypes
+from care_jax.datatypes import SimLog
 from care_jax.sim.planners import Planner
 from care_jax.sim.rollout import SimConfig, default_build_fn, make_rollout
 
@@ -41,14 +41,14 @@ class MetricFns:
     ols: Callable
 
 
-def nuplan_ols(world: W.World, log: SimLog) -> dict:
+def nuplan_ols(world: datatypes.World, log: SimLog) -> dict:
     """nuPlan OLS from an open-loop SimLog: frames every 10 steps (1 Hz); frames whose 8 s expert
     future is not in the world are masked (care_jax.metrics.open_loop.ols_from_plans)."""
     from care_jax.metrics import open_loop
 
     S = log.plans.shape[0]
     frames = jnp.arange(0, S, 10)
-    t = W.world_sizes(world).now + frames
+    t = datatypes.world_sizes(world).now + frames
     d = dict(open_loop.ols_from_plans(world, log.plans[frames], t, log.valid[frames]))
     d["score"] = d["ols"]
     return d
@@ -69,10 +69,10 @@ def ols_frames(num_steps: int, future_steps: int = 80) -> np.ndarray:
     return np.arange(0, num_steps - future_steps + 1, 10)
 
 
-def ols_inputs(world: W.World, log: SimLog, frames: np.ndarray):
+def ols_inputs(world: datatypes.World, log: SimLog, frames: np.ndarray):
     """Planner poses and expert (logged) poses at +1..+8 s for each frame, in that frame's ego
     frame (rear axle): ([Fr, 8, 3], [Fr, 8, 3])."""
-    now = W.world_sizes(world).now
+    now = datatypes.world_sizes(world).now
     idx = jnp.asarray(frames)
     fut = 10 * jnp.arange(1, OLS_HORIZON + 1) - 1  # plan indices of +1 .. +8 s
     plans = log.plans[idx][:, fut]  # [Fr, 8, 3]
@@ -80,18 +80,18 @@ def ols_inputs(world: W.World, log: SimLog, frames: np.ndarray):
     e = world.ego
     tt = t[:, None] + fut[None] + 1
     tt = jnp.clip(tt, 0, e.xy.shape[0] - 1)
-    exy = jax.vmap(lambda pts, o, a: G.to_local(pts, o, a))(e.xy[tt], e.xy[t], e.yaw[t])
-    eyaw = G.wrap_angle(e.yaw[tt] - e.yaw[t][:, None])
+    exy = jax.vmap(lambda pts, o, a: geometry.to_local(pts, o, a))(e.xy[tt], e.xy[t], e.yaw[t])
+    eyaw = geometry.wrap_angle(e.yaw[tt] - e.yaw[t][:, None])
     return plans, jnp.concatenate([exy, eyaw[..., None]], -1)
 
 
-def clearance(world: W.World, log: SimLog) -> jax.Array:
+def clearance(world: datatypes.World, log: SimLog) -> jax.Array:
     """Per-step clearance [S] (m): min over valid agents of centre distance minus both boxes'
     half diagonals (a conservative gap; 50 m where no agent)."""
     e = world.ego
     c = log.ego_xy + e.rear_to_center * jnp.stack([jnp.cos(log.ego_yaw), jnp.sin(log.ego_yaw)], -1)  # [S, 2]
     r_e = 0.5 * jnp.hypot(e.length, e.width)
-    now = W.world_sizes(world).now
+    now = datatypes.world_sizes(world).now
     S = log.ego_xy.shape[0]
     size_l = world.agents.length[:, now:now + S]
     size_w = world.agents.width[:, now:now + S]
@@ -101,7 +101,7 @@ def clearance(world: W.World, log: SimLog) -> jax.Array:
     return jnp.minimum(jnp.min(d, 0), 50.0)
 
 
-def _batches(worlds: Iterable[W.World], batch_size: int):
+def _batches(worlds: Iterable[datatypes.World], batch_size: int):
     buf = []
     for w in worlds:
         buf.append(jax.tree_util.tree_map(np.asarray, w))
@@ -143,7 +143,7 @@ def _score_fn(metric_fns: MetricFns, mode: str):
     return jax.jit(jax.vmap(lambda w, log: (metric_fns.cls(w, log, reactive), clearance(w, log))))
 
 
-def evaluate_planner(planner: Planner, worlds: Iterable[W.World], modes: Sequence[str] = MODES,
+def evaluate_planner(planner: Planner, worlds: Iterable[datatypes.World], modes: Sequence[str] = MODES,
                      metric_fns: MetricFns | None = None, sim_cfg: SimConfig | None = None,
                      build_fn: Callable | None = None, batch_size: int = 16, seed: int = 0,
                      progress: bool = False, total: int | None = None, keep_worlds: bool = True) -> dict:
@@ -166,10 +166,10 @@ def evaluate_planner(planner: Planner, worlds: Iterable[W.World], modes: Sequenc
     for batch in _batches(worlds, batch_size):
         n = len(batch)
         padded = batch + [batch[-1]] * (batch_size - n)
-        stacked = W.stack_worlds(padded)
+        stacked = datatypes.stack_worlds(padded)
         key, sub = jax.random.split(key)
         keys = jax.random.split(sub, batch_size)
-        rows = [{"id": W.decode_id(w.scenario_id), "type": W.SCENARIO_TYPES[int(w.scenario_type)]} for w in batch]
+        rows = [{"id": datatypes.decode_id(w.scenario_id), "type": datatypes.SCENARIO_TYPES[int(w.scenario_type)]} for w in batch]
         for m in modes:
             roll, score = fns[m]
             log = roll(stacked, keys, planner.params)
@@ -211,14 +211,14 @@ def tail_risk_curves(clear: np.ndarray, alpha: float = 0.9) -> dict:
     return {"alpha": alpha, "var": var.tolist(), "cvar": cvar.tolist()}
 
 
-def simulate_one(planner: Planner, world: W.World, mode: str, sim_cfg: SimConfig | None = None,
+def simulate_one(planner: Planner, world: datatypes.World, mode: str, sim_cfg: SimConfig | None = None,
                  build_fn: Callable | None = None, batch_size: int = 1, seed: int = 0) -> SimLog:
     """One scenario's SimLog (numpy), e.g. for an animation. With the batch size of an earlier
     `evaluate_planner` call it reuses that compiled rollout."""
     sim_cfg = sim_cfg or SimConfig()
     cfg = dataclasses.replace(sim_cfg, reactive=(mode == "r_cls"), open_loop=(mode == "ols"))
     roll = make_rollout(planner, cfg, build_fn or default_build_fn())
-    stacked = W.stack_worlds([jax.tree_util.tree_map(np.asarray, world)] * batch_size)
+    stacked = datatypes.stack_worlds([jax.tree_util.tree_map(np.asarray, world)] * batch_size)
     keys = jax.random.split(jax.random.PRNGKey(seed), batch_size)
     log = roll(stacked, keys, planner.params)
     return jax.tree_util.tree_map(lambda x: np.asarray(x[0]), log)

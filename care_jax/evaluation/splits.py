@@ -19,11 +19,11 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
 SPLIT_DIR = Path(__file__).with_name("splits")
 BUILTIN = ("test-random", "test-hard")
-CHALLENGE_TYPES = W.SCENARIO_TYPES[:-1]  # the 14 nuPlan types
+CHALLENGE_TYPES = datatypes.SCENARIO_TYPES[:-1]  # the 14 nuPlan types
 
 # Seed ranges of the synthetic generator. Training should use seeds below 1_000_000.
 RANDOM_SEED_RANGE = (1_000_000, 1_999_999)
@@ -98,7 +98,7 @@ def dump_split(spec: dict) -> str:
 
 
 def iter_split(split: str, cfg: Any = None, nuplan_root: str | None = None,
-               max_scenarios: int | None = None, per_type: int | None = None) -> Iterator[W.World]:
+               max_scenarios: int | None = None, per_type: int | None = None) -> Iterator[datatypes.World]:
     """Worlds of a split (see the module docstring), in a fixed order. `per_type` keeps the first
     N scenarios of each type of a built-in split; `max_scenarios` caps the total."""
     count = 0

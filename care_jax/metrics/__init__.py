@@ -5,12 +5,12 @@ Submodules: `open_loop`, `closed_loop`, `tail_risk`, `aggregate` (call `aggregat
 
 from care_jax.metrics import aggregate, closed_loop, open_loop, tail_risk
 from care_jax.metrics.aggregate import TABLE2_COLUMNS, table2_row
-from care_jax.metrics.closed_loop import CLSConfig, log_from_world, score_details, score_scenario
+from care_jax.metrics.closed_loop import CLSConfig, score_details, score_scenario
 from care_jax.metrics.open_loop import OLSConfig, horizon_points, ols, ols_from_plans, ols_masked, ols_rear_axle
 from care_jax.metrics.tail_risk import ecdf, executed_risk, plan_risk, tail_risk_report
 
 __all__ = [
     "CLSConfig", "OLSConfig", "TABLE2_COLUMNS", "aggregate", "closed_loop", "ecdf", "executed_risk",
-    "horizon_points", "log_from_world", "ols", "ols_from_plans", "ols_masked", "ols_rear_axle", "open_loop", "plan_risk",
+    "horizon_points", "ols", "ols_from_plans", "ols_masked", "ols_rear_axle", "open_loop", "plan_risk",
     "score_details", "score_scenario", "table2_row", "tail_risk", "tail_risk_report",
 ]

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
 SCORE_KEYS = frozenset({
     "score", "multiplier", "weighted_average",
@@ -34,7 +34,7 @@ TABLE2_COLUMNS = {
 }
 
 
-def aggregate(per_scenario: dict, scenario_types, valid=None, type_names=W.SCENARIO_TYPES, scale: bool = True) -> dict:
+def aggregate(per_scenario: dict, scenario_types, valid=None, type_names=datatypes.SCENARIO_TYPES, scale: bool = True) -> dict:
     """Aggregate per-scenario metrics over a split.
 
     per_scenario: {metric: [N] array} (e.g. the vmapped output of closed_loop.score_scenario or

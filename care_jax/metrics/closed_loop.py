@@ -19,9 +19,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
-from care_jax import world as W
-from care_jax.metrics import geom as MG
+from care_jax import geometry
+from care_jax import datatypes
+from care_jax.metrics import geom
 from care_jax.metrics.savgol import savgol
 
 # collision types (nuPlan CollisionType order); 0 = no collision
@@ -104,7 +104,7 @@ def _current_lane(center_in_lane, aligned, adj, lane_type, step_valid):
         prev_c = jnp.clip(prev, 0, L - 1)
         is_prev = (ar == prev) & (prev >= 0)
         is_succ = adj[prev_c] & (prev >= 0)
-        prio = 8.0 * al + 4.0 * is_prev + 2.0 * is_succ + 1.0 * (lane_type == W.LANE)
+        prio = 8.0 * al + 4.0 * is_prev + 2.0 * is_succ + 1.0 * (lane_type == datatypes.LANE)
         prio = jnp.where(inside, prio, -1.0)
         cur = jnp.where(jnp.any(inside) & ok, jnp.argmax(prio), -1).astype(jnp.int32)
         return cur, cur
@@ -136,7 +136,7 @@ def _common_or_connected(corner_in_lane, adj):
 # ----------------------------------------------------------------------------------------------
 
 
-def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | None = None) -> dict[str, jax.Array]:
+def score_details(world: datatypes.World, log, reactive: bool = False, cfg: CLSConfig | None = None) -> dict[str, jax.Array]:
     """Every sub-metric of one scenario plus per-step series (keys ending in `_steps`, [S] or [A])."""
     cfg = cfg or CLSConfig()
     world = jax.tree_util.tree_map(jnp.asarray, world)
@@ -158,33 +158,33 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     center = rear + world.ego.rear_to_center * heading
     e_len, e_wid = world.ego.length, world.ego.width
     speed = jnp.linalg.norm(log.ego_vel, axis=-1)
-    corners = G.box_corners(center, yaw, e_len, e_wid)  # [S, 4, 2] FL, RL, RR, FR
+    corners = geometry.box_corners(center, yaw, e_len, e_wid)  # [S, 4, 2] FL, RL, RR, FR
 
     # ---- agents (SimLog slots = world slots)
     a_xy, a_yaw = log.agent_xy, log.agent_yaw
     a_len = world.agents.length[:, t_idx]
     a_wid = world.agents.width[:, t_idx]
     a_type = world.agents.type
-    a_speed = jnp.where(a_type[:, None] == W.STATIC, 0.0, jnp.linalg.norm(log.agent_vel, axis=-1))
+    a_speed = jnp.where(a_type[:, None] == datatypes.STATIC, 0.0, jnp.linalg.norm(log.agent_vel, axis=-1))
     # R-CLS: nuPlan simulates no bicycles (`reactive` may be a Python or a traced bool)
     drop_bikes = jnp.asarray(reactive, bool) & cfg.drop_bicycles_when_reactive
-    keep_type = ~(drop_bikes & (a_type == W.BICYCLE))
+    keep_type = ~(drop_bikes & (a_type == datatypes.BICYCLE))
     a_valid = log.agent_valid & step_valid[None] & keep_type[:, None]
 
     # ---- map
     lanes = world.lanes
-    lpoly, lpv = MG.lane_polygons(lanes)
-    adj = MG.successor_matrix(lanes.successors, Ln) & lanes.valid[:, None] & lanes.valid[None, :]
+    lpoly, lpv = geom.lane_polygons(lanes)
+    adj = geom.successor_matrix(lanes.successors, Ln) & lanes.valid[:, None] & lanes.valid[None, :]
     dpoly, dpv = world.drivable.polygon, world.drivable.point_valid & world.drivable.valid[:, None]
 
     def map_queries(xs):  # pts [6, 2] = 4 corners, centre, rear axle of one step; ego yaw []
         pts, psi = xs
-        in_l = MG.in_polygons(pts, lpoly, lpv)  # [6, L]
-        in_d = MG.in_polygons(pts[:4], dpoly, dpv)  # [4, D]
-        d_l = jnp.min(MG.boundary_distance(pts[:4], lpoly, lpv), -1)
-        d_d = jnp.min(MG.boundary_distance(pts[:4], dpoly, dpv), -1) if dpoly.shape[0] else jnp.full_like(d_l, jnp.inf)
-        lane_dir = jax.vmap(lambda c, v: G.project_to_polyline(pts[4], c, v)[2])(lanes.centerline, lanes.point_valid)
-        aligned = jnp.abs(G.wrap_angle(lane_dir - psi)) < 0.5 * jnp.pi  # [L]
+        in_l = geom.in_polygons(pts, lpoly, lpv)  # [6, L]
+        in_d = geom.in_polygons(pts[:4], dpoly, dpv)  # [4, D]
+        d_l = jnp.min(geom.boundary_distance(pts[:4], lpoly, lpv), -1)
+        d_d = jnp.min(geom.boundary_distance(pts[:4], dpoly, dpv), -1) if dpoly.shape[0] else jnp.full_like(d_l, jnp.inf)
+        lane_dir = jax.vmap(lambda c, v: geometry.project_to_polyline(pts[4], c, v)[2])(lanes.centerline, lanes.point_valid)
+        aligned = jnp.abs(geometry.wrap_angle(lane_dir - psi)) < 0.5 * jnp.pi  # [L]
         return in_l, in_d, jnp.minimum(d_l, d_d), aligned
 
     # chunked over steps to bound the memory of the [points, polygons, vertices] tests
@@ -192,21 +192,21 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     in_l, corner_in_drv, d_area, center_aligned = jax.lax.map(map_queries, (pts, yaw), batch_size=cfg.map_chunk)
     corner_in_lane, center_in_lane, rear_in_lane = in_l[:, :4], in_l[:, 4], in_l[:, 5]  # [S,4,L], [S,L], [S,L]
     in_common = _common_or_connected(corner_in_lane, adj)
-    in_intersection = jnp.any(rear_in_lane & (lanes.lane_type == W.LANE_CONNECTOR), -1)  # connector ~ intersection
+    in_intersection = jnp.any(rear_in_lane & (lanes.lane_type == datatypes.LANE_CONNECTOR), -1)  # connector ~ intersection
     cur_lane = _current_lane(center_in_lane, center_aligned, adj, lanes.lane_type, step_valid)
 
     # ---- collisions
-    overlap = G.box_overlap(center[None], yaw[None], e_len, e_wid, a_xy, a_yaw, a_len, a_wid) & a_valid  # [A, S]
+    overlap = geometry.box_overlap(center[None], yaw[None], e_len, e_wid, a_xy, a_yaw, a_len, a_wid) & a_valid  # [A, S]
     hits_so_far = jnp.cumsum(overlap.astype(jnp.int32), -1)
     first_contact = overlap & (hits_so_far == 1)
     collided = hits_so_far >= 1  # this or an earlier step
     has_hit = jnp.any(overlap, -1)  # [A]
     k = jnp.argmax(overlap, -1)  # first-contact step
     ego_stopped = speed[k] <= cfg.stopped_speed
-    track_stopped = (a_type == W.STATIC) | (a_speed[jnp.arange(A), k] <= cfg.stopped_speed)
+    track_stopped = (a_type == datatypes.STATIC) | (a_speed[jnp.arange(A), k] <= cfg.stopped_speed)
     a_ctr = a_xy[jnp.arange(A), k]
-    behind_hit = MG.bearing(rear[k], yaw[k], a_ctr) > jnp.deg2rad(cfg.behind_deg)
-    front_hit = MG.segment_intersects_box(
+    behind_hit = geom.bearing(rear[k], yaw[k], a_ctr) > jnp.deg2rad(cfg.behind_deg)
+    front_hit = geom.segment_intersects_box(
         corners[k, 0], corners[k, 3], a_ctr, a_yaw[jnp.arange(A), k], a_len[jnp.arange(A), k], a_wid[jnp.arange(A), k]
     )
     ctype = jnp.select(
@@ -214,14 +214,14 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
         [NO_COLLISION, STOPPED_EGO, STOPPED_TRACK, ACTIVE_REAR, ACTIVE_FRONT], ACTIVE_LATERAL,
     ).astype(jnp.int32)
     at_fault = (ctype == STOPPED_TRACK) | (ctype == ACTIVE_FRONT) | ((ctype == ACTIVE_LATERAL) & ~in_common[k])
-    group = jnp.select([(a_type == W.PEDESTRIAN) | (a_type == W.BICYCLE), a_type == W.VEHICLE], [GROUP_VRU, GROUP_VEHICLE], GROUP_OBJECT)
+    group = jnp.select([(a_type == datatypes.PEDESTRIAN) | (a_type == datatypes.BICYCLE), a_type == datatypes.VEHICLE], [GROUP_VRU, GROUP_VEHICLE], GROUP_OBJECT)
     n_group = jnp.stack([jnp.sum(at_fault & (group == g)) for g in range(3)]).astype(f32)
     thr = jnp.asarray(cfg.max_at_fault, f32)
     nafc = jnp.where(jnp.any(at_fault), jnp.prod(jnp.maximum(0.0, 1.0 - n_group / (thr + 1.0))), 1.0)
     at_fault_step = jnp.any(first_contact & at_fault[:, None], 0)  # [S]
 
     # ---- TTC
-    ang = MG.bearing(rear[None], yaw[None], a_xy)  # [A, S]
+    ang = geom.bearing(rear[None], yaw[None], a_xy)  # [A, S]
     ahead = ang < jnp.deg2rad(cfg.ahead_deg)
     not_behind = ang <= jnp.deg2rad(cfg.behind_deg)
     widen = (~in_common | in_intersection)[None]
@@ -234,7 +234,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
 
     def hits_at(xs):  # one projection time: ego [S, 2], agents [A, S, 2] -> [S] any relevant hit
         ec, ac = xs
-        return jnp.any(G.box_overlap(ec[None], yaw[None], e_len, e_wid, ac, a_yaw, a_len, a_wid) & tracks, 0)
+        return jnp.any(geometry.box_overlap(ec[None], yaw[None], e_len, e_wid, ac, a_yaw, a_len, a_wid) & tracks, 0)
 
     any_t = jax.lax.map(hits_at, (jnp.moveaxis(e_c, 1, 0), jnp.moveaxis(a_c, 2, 0))).T  # [S, K]
     ttc_proj = jnp.where(jnp.any(any_t, -1), times[jnp.argmax(any_t, -1)], jnp.inf)
@@ -254,7 +254,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
 
     # ---- driving direction
     lane_c = jnp.clip(cur_lane, 0, Ln - 1)
-    s_on = jax.vmap(lambda p, l: G.project_to_polyline(p, lanes.centerline[l], lanes.point_valid[l])[1])(center, lane_c)
+    s_on = jax.vmap(lambda p, l: geometry.project_to_polyline(p, lanes.centerline[l], lanes.point_valid[l])[1])(center, lane_c)
     same = (cur_lane >= 0) & (cur_lane == jnp.roll(cur_lane, 1)) & (jnp.arange(S) > 0) & step_valid
     delta = jnp.where(same, s_on - jnp.roll(s_on, 1), 0.0)
     c = jnp.cumsum(delta)
@@ -276,7 +276,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     d1 = jnp.stack([jnp.cos(ex_yaw[last_ex]), jnp.sin(ex_yaw[last_ex])])
     path = jnp.concatenate([(ex_c[0] - cfg.route_extension * d0)[None], ex_c, (ex_c[last_ex] + cfg.route_extension * d1)[None]])
     pv = jnp.ones((S + 2,), bool)
-    s_of = jax.vmap(lambda p: G.project_to_polyline(p, path, pv)[1])
+    s_of = jax.vmap(lambda p: geometry.project_to_polyline(p, path, pv)[1])
     s_ego = s_of(center)
     last_ego = jnp.clip(n_steps - 1, 0, S - 1)
     ego_progress = s_ego[last_ego] - s_ego[0]
@@ -290,7 +290,7 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     mp = (ratio >= cfg.min_progress_ratio).astype(f32)
 
     # ---- speed limit
-    is_conn = lanes.lane_type[lane_c] == W.LANE_CONNECTOR
+    is_conn = lanes.lane_type[lane_c] == datatypes.LANE_CONNECTOR
     neigh = adj[lane_c] | adj[:, lane_c].T  # [S, L] outgoing + incoming lanes of the current lane
     lim_ok = lanes.has_speed_limit & (lanes.speed_limit > 0)
     conn_lim = jnp.max(jnp.where(neigh, lanes.speed_limit[None], -jnp.inf), -1)
@@ -361,39 +361,8 @@ def score_details(world: W.World, log, reactive: bool = False, cfg: CLSConfig | 
     return out
 
 
-def score_scenario(world: W.World, log, reactive: bool = False, cfg: CLSConfig | None = None) -> dict[str, jax.Array]:
+def score_scenario(world: datatypes.World, log, reactive: bool = False, cfg: CLSConfig | None = None) -> dict[str, jax.Array]:
     """nuPlan CLS of one scenario: `score`, the multipliers, the weighted metrics and raw scalars
     (all 0-d float32). jit/vmap-able; `reactive` may be a Python bool or a traced bool."""
     d = score_details(world, log, reactive, cfg)
     return {k: v for k, v in d.items() if not (k.endswith("_steps") or k.endswith("_agents"))}
-
-
-def log_from_world(world: W.World, num_steps: int = 151, now: int = 20, dt: float = 0.1, future_steps: int = 80):
-    """The log-replay rollout of a world as a SimLog: the ego and every agent follow the log from
-    world index `now` (the nuPlan "log replay" reference; also handy for tests). Plans are the
-    logged ego future (rear axle, ego frame of each step), padded with the last logged pose."""
-    from care_jax.sim.log import SimLog
-
-    world = jax.tree_util.tree_map(jnp.asarray, world)
-    T = world.ego.xy.shape[-2]
-    t = now + jnp.arange(num_steps)
-    tc = jnp.clip(t, 0, T - 1)
-    valid = (t < jnp.minimum(T, world.num_valid_steps)) & world.ego.valid[tc]
-    e = world.ego
-    yaw = e.yaw[tc]
-    heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
-    yaw_all = jnp.unwrap(e.yaw)
-    n_world = jnp.minimum(T, world.num_valid_steps)
-    d_yaw = jnp.diff(yaw_all) / dt  # forward difference; the last logged step repeats its predecessor's
-    yaw_rate_all = d_yaw[jnp.clip(jnp.arange(T), 0, jnp.maximum(n_world - 2, 0))]
-    fut = jnp.clip(tc[:, None] + jnp.arange(1, future_steps + 1)[None], 0, n_world - 1)  # [S, F]
-    f_xy = G.to_local(e.xy[fut], e.xy[tc][:, None], yaw[:, None])
-    f_yaw = G.wrap_angle(e.yaw[fut] - yaw[:, None])
-    return SimLog(
-        ego_xy=e.xy[tc], ego_yaw=yaw, ego_vel=e.vel[tc], ego_speed=jnp.sum(e.vel[tc] * heading, -1),
-        ego_accel=e.accel[tc], ego_steer=e.steer[tc], ego_yaw_rate=yaw_rate_all[tc],
-        agent_xy=world.agents.xy[:, tc], agent_yaw=world.agents.yaw[:, tc], agent_vel=world.agents.vel[:, tc],
-        agent_valid=world.agents.valid[:, tc] & valid[None],
-        valid=valid,
-        plans=jnp.concatenate([f_xy, f_yaw[..., None]], -1).astype(jnp.float32),
-    )

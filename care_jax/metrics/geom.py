@@ -6,9 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
-
-
+from care_jax import geometry as geometry_lib
 def lane_polygons(lanes) -> tuple[jax.Array, jax.Array]:
     """Polygon of each lane: left boundary (valid prefix) then the reversed right boundary.
 
@@ -33,7 +31,7 @@ def in_polygons(points: jax.Array, polys: jax.Array, pvalid: jax.Array) -> jax.A
     """points [..., 2], polys [K, Q, 2] with vertex masks [K, Q] -> [..., K] bool (even-odd rule;
     a polygon with < 3 valid vertices contains nothing)."""
     ok = jnp.sum(pvalid, -1) >= 3
-    inside = jax.vmap(lambda poly, v: G.point_in_polygon(points, poly, v), out_axes=-1)(polys, pvalid)
+    inside = jax.vmap(lambda poly, v: geometry_lib.point_in_polygon(points, poly, v), out_axes=-1)(polys, pvalid)
     return inside & ok
 
 
@@ -64,8 +62,8 @@ def boundary_distance(points: jax.Array, polys: jax.Array, pvalid: jax.Array) ->
 def segment_intersects_box(p0, p1, center, yaw, length, width) -> jax.Array:
     """Closed segment p0-p1 [..., 2] vs oriented box (touching counts), Liang-Barsky clipping in the
     box frame. Broadcasts over leading axes."""
-    q0 = G.rotate(p0 - center, -yaw)
-    q1 = G.rotate(p1 - center, -yaw)
+    q0 = geometry_lib.rotate(p0 - center, -yaw)
+    q1 = geometry_lib.rotate(p1 - center, -yaw)
     d = q1 - q0
     half = jnp.stack([jnp.asarray(length) / 2.0, jnp.asarray(width) / 2.0], -1)
     half = jnp.broadcast_to(half, d.shape)
@@ -85,7 +83,7 @@ def segment_intersects_box(p0, p1, center, yaw, length, width) -> jax.Array:
 def bearing(from_xy: jax.Array, heading: jax.Array, to_xy: jax.Array) -> jax.Array:
     """|angle| (rad, in [0, pi]) between `heading` and the vector from_xy -> to_xy."""
     v = to_xy - from_xy
-    return jnp.abs(G.wrap_angle(jnp.arctan2(v[..., 1], v[..., 0]) - heading))
+    return jnp.abs(geometry_lib.wrap_angle(jnp.arctan2(v[..., 1], v[..., 0]) - heading))
 
 
 def successor_matrix(successors: jax.Array, num_lanes: int) -> jax.Array:

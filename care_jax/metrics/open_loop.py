@@ -23,9 +23,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
-
-
+from care_jax import geometry
 @dataclasses.dataclass(frozen=True)
 class OLSConfig:
     horizons_s: tuple[int, ...] = (3, 5, 8)  # comparison_horizon, s (index = H * 1 Hz)
@@ -44,7 +42,7 @@ def horizon_errors(plans: jax.Array, expert: jax.Array, cfg: OLSConfig = OLSConf
     plans = jnp.asarray(plans, jnp.float32)
     expert = jnp.asarray(expert, jnp.float32)
     e = jnp.linalg.norm(plans[..., :2] - expert[..., :2], axis=-1)  # [..., F, P]
-    h = jnp.abs(G.wrap_angle(plans[..., 2] - expert[..., 2]))
+    h = jnp.abs(geometry.wrap_angle(plans[..., 2] - expert[..., 2]))
     out = {k: [] for k in ("ade", "fde", "ahe", "fhe", "max_de")}
     for hz in cfg.horizons_s:
         n = hz * cfg.frequency_hz
@@ -116,8 +114,8 @@ def rear_to_center_poses(poses: jax.Array, rear_to_center) -> jax.Array:
 def plan_to_world(plan: jax.Array, origin: jax.Array, yaw: jax.Array) -> jax.Array:
     """Ego-frame poses [..., 3] (frame at `origin` [2] with heading `yaw` []) -> world frame."""
     plan = jnp.asarray(plan, jnp.float32)
-    xy = G.to_world(plan[..., :2], origin, yaw)
-    return jnp.concatenate([xy, G.wrap_angle(plan[..., 2:3] + yaw)], -1)
+    xy = geometry.to_world(plan[..., :2], origin, yaw)
+    return jnp.concatenate([xy, geometry.wrap_angle(plan[..., 2:3] + yaw)], -1)
 
 
 def expert_horizon(world, t: jax.Array, dt: float = 0.1, cfg: OLSConfig = OLSConfig()):

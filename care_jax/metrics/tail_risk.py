@@ -25,18 +25,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
-from care_jax import risk as R
-
-
-def _z(ego_xy, obs_xy, obs_valid, cfg: R.RiskConfig):
-    clr = R.pairwise_clearance(ego_xy, obs_xy, cfg.r_ego + cfg.r_obs)
-    return R.frame_risk(R.soft_min_clearance(clr, obs_valid, cfg.beta_clr), cfg.margin_clr)
+from care_jax import geometry
+from care_jax import risk as risk_lib
+def _z(ego_xy, obs_xy, obs_valid, cfg: risk_lib.RiskConfig):
+    clr = risk_lib.pairwise_clearance(ego_xy, obs_xy, cfg.r_ego + cfg.r_obs)
+    return risk_lib.frame_risk(risk_lib.soft_min_clearance(clr, obs_valid, cfg.beta_clr), cfg.margin_clr)
 
 
 def _reduce(z, ok, cfg):
-    var = R.value_at_risk(z, cfg.alpha, ok)
-    me = R.mean_excess(z, cfg.alpha, ok)
+    var = risk_lib.value_at_risk(z, cfg.alpha, ok)
+    me = risk_lib.mean_excess(z, cfg.alpha, ok)
     return var, me, var + me
 
 
@@ -48,7 +46,7 @@ def _point(xy, yaw, rear_to_center, ego_point):
     raise ValueError(f"ego_point must be 'rear' or 'center', got {ego_point!r}")
 
 
-def plan_risk(log, cfg: R.RiskConfig = R.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear",
+def plan_risk(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear",
               min_frames: int = 1) -> dict[str, jax.Array]:
     """VaR / mean excess / CVaR of each step's chosen plan against the agents' actual futures.
 
@@ -59,7 +57,7 @@ def plan_risk(log, cfg: R.RiskConfig = R.RiskConfig(), rear_to_center=1.461, ego
 
     def one(k):
         plan = log.plans[k]
-        xy = G.to_world(plan[:, :2], log.ego_xy[k], log.ego_yaw[k])
+        xy = geometry.to_world(plan[:, :2], log.ego_xy[k], log.ego_yaw[k])
         p = _point(xy, plan[:, 2] + log.ego_yaw[k], rear_to_center, ego_point)
         idx = k + j
         idx_c = jnp.clip(idx, 0, S - 1)
@@ -77,7 +75,7 @@ def plan_risk(log, cfg: R.RiskConfig = R.RiskConfig(), rear_to_center=1.461, ego
     return dict(var=z0(var), mean_excess=z0(me), cvar=z0(cv), max_risk=z0(mx), valid=valid, n_frames=n)
 
 
-def executed_risk(log, cfg: R.RiskConfig = R.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear",
+def executed_risk(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear",
                   window: int = 80, min_frames: int | None = None) -> dict[str, jax.Array]:
     """VaR / mean excess / CVaR of the executed ego over the sliding window k+1 ... k+window.
     min_frames defaults to `window` (full windows only)."""
@@ -119,7 +117,7 @@ def ecdf(values: jax.Array, valid: jax.Array | None = None) -> tuple[jax.Array, 
     return sorted_values, prob
 
 
-def tail_risk_report(log, cfg: R.RiskConfig = R.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear"):
+def tail_risk_report(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear"):
     """Both series, their ECDFs (of CVaR) and per-scenario scalars (means / maxima over valid
     steps, for tables). Keys: plan_* and exec_* series [S]; plan_cvar_ecdf, exec_cvar_ecdf
     (value, prob) pairs; plan_cvar_mean, plan_cvar_max, plan_var_mean, exec_* alike."""

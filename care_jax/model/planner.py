@@ -5,7 +5,7 @@ ego encoder here; risk and ALM live in the loss).
     variables = model.init({'params': key}, inputs, train=False)
     out = model.apply(variables, inputs, train=True, rngs={'dropout': key})
 
-`inputs` is a batched `care_jax.world.ModelInputs` ([B] leading axis on every field).
+`inputs` is a batched `care_jax.datatypes.ModelInputs` ([B] leading axis on every field).
 """
 
 from __future__ import annotations
@@ -20,18 +20,9 @@ from flax import struct
 
 from care_jax.model.encoders import AgentHistoryEncoder, EgoMLP, EgoStateAttention, MapEncoder
 from care_jax.model.layers import Dense, TransformerEncoderLayer, small_normal
-from care_jax.world import AGENT_TYPES, ModelInputs
+from care_jax.datatypes import AGENT_TYPES, ModelInputs, PlannerOutput
 
 EGO_ENCODERS = ("mlp", "sde", "mdca")
-
-
-@struct.dataclass
-class PlannerOutput:
-    trajectory: jax.Array  # [B, M, F, 4] (x, y, cos, sin), ego frame
-    logits: jax.Array  # [B, M]
-    agent_pred: jax.Array  # [B, N, F, 2] relative to each agent's present centre, ego frame
-    ego_attention: jax.Array  # [B, 6] (zeros for the MLP ego encoder)
-    map_overflow: jax.Array = None  # [] int32: valid polylines dropped by map compaction (0 = none)
 
 
 class PlanTF(nn.Module):

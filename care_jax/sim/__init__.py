@@ -1,7 +1,7 @@
 """Closed-loop simulator: kinematic bicycle + LQR tracker for the ego, log-replay or IDM agents,
 one `lax.scan` per rollout, vmapped over scenarios; records a `SimLog`."""
 
-from care_jax.sim.log import SimLog
+from care_jax.datatypes import SimLog
 from care_jax.sim.dynamics import BicycleParams, EgoState, bicycle_step, ego_state_from_world
 from care_jax.sim.controller import TrackerConfig, lqr_track, plan_to_world
 from care_jax.sim.agents import IDMConfig, idm_accel, idm_init, idm_step, log_replay

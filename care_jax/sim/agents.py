@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from care_jax import geometry as G
-from care_jax import world as W
+from care_jax import geometry
+from care_jax import datatypes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +88,7 @@ class AgentFrame:
     valid: jax.Array  # [A]
 
 
-def log_replay(world: W.World, t) -> AgentFrame:
+def log_replay(world: datatypes.World, t) -> AgentFrame:
     a = world.agents
     valid = a.valid[:, t] & (t < world.num_valid_steps)
     return AgentFrame(xy=a.xy[:, t], yaw=a.yaw[:, t], vel=a.vel[:, t], valid=valid)
@@ -110,7 +110,7 @@ def _forward_fill(x, valid):
     return x[idx]
 
 
-def _lane_speed_limit(world: W.World, xy, cfg: IDMConfig):
+def _lane_speed_limit(world: datatypes.World, xy, cfg: IDMConfig):
     """Speed limit of the lane nearest to xy (cfg.target_velocity if none / unknown)."""
     ln = world.lanes
     d = jnp.linalg.norm(ln.centerline - xy, axis=-1)  # [L, P]
@@ -120,7 +120,7 @@ def _lane_speed_limit(world: W.World, xy, cfg: IDMConfig):
     return jnp.where(ok, ln.speed_limit[i], cfg.target_velocity)
 
 
-def idm_init(world: W.World, t0: int, cfg: IDMConfig = IDMConfig()):
+def idm_init(world: datatypes.World, t0: int, cfg: IDMConfig = IDMConfig()):
     """Paths and initial IDM state of the vehicles present at world index t0 (static int)."""
     a = world.agents
     T = a.xy.shape[1]
@@ -134,14 +134,14 @@ def idm_init(world: W.World, t0: int, cfg: IDMConfig = IDMConfig()):
     last = xy[:, -1] + ext[:, None] * jnp.stack([jnp.cos(yaw[:, -1]), jnp.sin(yaw[:, -1])], -1)
     xy = jnp.concatenate([xy, last[:, None]], 1)
     yaw = jnp.concatenate([yaw, yaw[:, -1:]], 1)
-    cum = G.polyline_lengths(xy, jnp.ones(xy.shape[:2], bool))
+    cum = geometry.polyline_lengths(xy, jnp.ones(xy.shape[:2], bool))
     # resample at uniform arc length so that lookups during the rollout are index arithmetic
     n = cfg.path_points
     s_u = cum[:, -1:] * jnp.linspace(0.0, 1.0, n)[None]  # [A, n]
     xy_u = jax.vmap(_interp)(cum, xy, s_u)
     yaw_u = jax.vmap(_interp)(cum, yaw, s_u)
     xy, yaw, cum = xy_u, yaw_u, s_u
-    controlled = (a.type == W.VEHICLE) & a.valid[:, t0]
+    controlled = (a.type == datatypes.VEHICLE) & a.valid[:, t0]
     target = jax.vmap(lambda p: _lane_speed_limit(world, p, cfg))(a.xy[:, t0])
     paths = AgentPaths(xy=xy, yaw=yaw, cum=cum, target_speed=target, length=a.length[:, t0], width=a.width[:, t0],
                        controlled=controlled)
@@ -174,24 +174,24 @@ def idm_pose(paths: AgentPaths, state: IDMState):
     xy = jax.vmap(_interp_uniform)(paths.cum, paths.xy, state.s)
     yaw = jax.vmap(_interp_uniform)(paths.cum, paths.yaw, state.s)
     vel = state.v[:, None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
-    return xy, G.wrap_angle(yaw), vel
+    return xy, geometry.wrap_angle(yaw), vel
 
 
-def agent_sizes(world: W.World, paths: AgentPaths, t):
+def agent_sizes(world: datatypes.World, paths: AgentPaths, t):
     """Box (length, width) [A] at step t: the start size for IDM agents, the logged one otherwise."""
     a = world.agents
     return (jnp.where(paths.controlled, paths.length, a.length[:, t]),
             jnp.where(paths.controlled, paths.width, a.width[:, t]))
 
 
-def reactive_frame(world: W.World, paths: AgentPaths, state: IDMState, t, cfg: IDMConfig = IDMConfig()) -> AgentFrame:
+def reactive_frame(world: datatypes.World, paths: AgentPaths, state: IDMState, t, cfg: IDMConfig = IDMConfig()) -> AgentFrame:
     """IDM vehicles where controlled, open-loop replay for the other (non-vehicle) types."""
     log = log_replay(world, t)
     xy, yaw, vel = idm_pose(paths, state)
     ctrl = paths.controlled
-    open_loop = world.agents.type != W.VEHICLE
+    open_loop = world.agents.type != datatypes.VEHICLE
     if not cfg.replay_bicycles:
-        open_loop = open_loop & (world.agents.type != W.BICYCLE)
+        open_loop = open_loop & (world.agents.type != datatypes.BICYCLE)
     valid = jnp.where(ctrl, state.alive & (t < world.num_valid_steps), open_loop & log.valid)
     c2 = ctrl[:, None]
     return AgentFrame(xy=jnp.where(c2, xy, log.xy), yaw=jnp.where(ctrl, yaw, log.yaw), vel=jnp.where(c2, vel, log.vel),

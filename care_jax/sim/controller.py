@@ -27,7 +27,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry as G
+from care_jax import geometry
 from care_jax.sim.dynamics import EgoState
 
 
@@ -78,7 +78,7 @@ def fit_curvature_profile(poses: jax.Array, velocity: jax.Array, dt: float, rate
                           initial_penalty: float):
     """Heading displacements = dt * v_i * kappa_i with kappa_i = k0 + dt * sum_{j<i} kdot_j.
     Returns (curvature [N], curvature rate [N-1])."""
-    dpsi = G.wrap_angle(jnp.diff(poses[:, 2]))
+    dpsi = geometry.wrap_angle(jnp.diff(poses[:, 2]))
     n = dpsi.shape[0]
     coef = jnp.concatenate([jnp.full((n, 1), dt), dt * dt * _lower_mask(n)], 1)
     A = velocity[:, None] * coef
@@ -108,7 +108,7 @@ def lqr_track(state: EgoState, ref_poses: jax.Array, wheel_base: jax.Array,
     ref0 = ref_poses[0]
     ex, ey = state.x - ref0[0], state.y - ref0[1]
     lat_err = -ex * jnp.sin(ref0[2]) + ey * jnp.cos(ref0[2])
-    head_err = G.wrap_angle(state.yaw - ref0[2])
+    head_err = geometry.wrap_angle(state.yaw - ref0[2])
     x0 = jnp.stack([lat_err, head_err, state.steer])
     v0 = state.v
 
@@ -130,7 +130,7 @@ def lqr_track(state: EgoState, ref_poses: jax.Array, wheel_base: jax.Array,
 
     (A, B, g), _ = jax.lax.scan(compose, (jnp.eye(3, dtype=jnp.float32), jnp.zeros(3), jnp.zeros(3)), (vels, kappa))
     err = A @ x0 + g
-    err = err.at[1].set(G.wrap_angle(err[1])).at[2].set(G.wrap_angle(err[2]))
+    err = err.at[1].set(geometry.wrap_angle(err[1])).at[2].set(geometry.wrap_angle(err[2]))
     Q = jnp.asarray(cfg.q_lateral, jnp.float32)
     steer_rate = -(jnp.sum(B * Q * err)) / (jnp.sum(B * Q * B) + cfg.r_lateral)
 
@@ -148,6 +148,6 @@ def plan_to_world(plan: jax.Array, state: EgoState, start: jax.Array | None = No
     if start is None:
         start = jnp.zeros((3,), plan.dtype)
     full = jnp.concatenate([start[None], plan], 0)
-    xy = G.to_world(full[:, :2], jnp.stack([state.x, state.y]), state.yaw)
-    yaw = G.wrap_angle(full[:, 2] + state.yaw)
+    xy = geometry.to_world(full[:, :2], jnp.stack([state.x, state.y]), state.yaw)
+    yaw = geometry.wrap_angle(full[:, 2] + state.yaw)
     return jnp.concatenate([xy, yaw[:, None]], 1)

@@ -21,9 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from care_jax import geometry as G
-
-
+from care_jax import geometry
 @dataclasses.dataclass(frozen=True)
 class BicycleParams:
     dt: float = 0.1
@@ -81,7 +79,7 @@ def bicycle_step(state: EgoState, accel_cmd: jax.Array, steer_rate_cmd: jax.Arra
     yaw_dot = state.v * jnp.tan(state.steer) / wheel_base
     x = state.x + dt * state.v * jnp.cos(state.yaw)
     y = state.y + dt * state.v * jnp.sin(state.yaw)
-    yaw = G.wrap_angle(state.yaw + dt * yaw_dot)
+    yaw = geometry.wrap_angle(state.yaw + dt * yaw_dot)
     v = state.v + dt * accel
     steer = jnp.clip(state.steer + dt * steer_rate, -params.max_steer, params.max_steer)
     yaw_rate = v * jnp.tan(steer) / wheel_base

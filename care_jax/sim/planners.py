@@ -21,8 +21,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from care_jax import geometry as G
-from care_jax import world as W
+from care_jax import datatypes, geometry, inference
+from care_jax import risk as risk_lib
+from care_jax.model.planner import best_plan
 
 DT = 0.1
 
@@ -32,13 +33,13 @@ class Planner:
     params: Any = None
     future_steps: int = 80
 
-    def prepare(self, world: W.World):
+    def prepare(self, world: datatypes.World):
         return ()
 
-    def plan(self, params, inputs: W.ModelInputs, world: W.World, aux, t, key) -> jax.Array:
+    def plan(self, params, inputs: datatypes.ModelInputs, world: datatypes.World, aux, t, key) -> jax.Array:
         raise NotImplementedError
 
-    def start_pose(self, inputs: W.ModelInputs, world: W.World, t) -> jax.Array:
+    def start_pose(self, inputs: datatypes.ModelInputs, world: datatypes.World, t) -> jax.Array:
         """The trajectory's pose at the current time (ego frame) given to the tracker: the
         current pose itself (zeros) for every planner but log replay."""
         return jnp.zeros((3,), jnp.float32)
@@ -76,8 +77,8 @@ class LogReplayPlanner(Planner):
 
     def start_pose(self, inputs, world, t):
         e = world.ego
-        xy = G.to_local(e.xy[t], inputs.origin, inputs.angle)
-        return jnp.concatenate([xy, G.wrap_angle(e.yaw[t] - inputs.angle)[None]]).astype(jnp.float32)
+        xy = geometry.to_local(e.xy[t], inputs.origin, inputs.angle)
+        return jnp.concatenate([xy, geometry.wrap_angle(e.yaw[t] - inputs.angle)[None]]).astype(jnp.float32)
 
     def plan(self, params, inputs, world, aux, t, key):
         f = inputs.ego_future
@@ -116,16 +117,12 @@ class LearnedPlanner(Planner):
         self.name = name
         self.select = select
         if select == "risk":
-            from care_jax.risk import RiskConfig
-
-            risk_cfg = RiskConfig.from_config(risk_cfg) if risk_cfg is not None else RiskConfig()
+            risk_cfg = risk_lib.RiskConfig.from_config(risk_cfg) if risk_cfg is not None else risk_lib.RiskConfig()
         self.risk_cfg = risk_cfg if select == "risk" else None
 
     @classmethod
     def from_checkpoint(cls, path, name: str | None = None, select: str = "logit"):
-        from care_jax.training.checkpoint import load_planner
-
-        config, model, params = load_planner(path)
+        config, model, params = inference.load_planner(path)
         obj = cls(model, params, name or str(path), select=select,
                   risk_cfg=config.get("risk") if select == "risk" else None)
         obj.config = config
@@ -143,8 +140,6 @@ class LearnedPlanner(Planner):
         return isinstance(other, LearnedPlanner) and self._key() == other._key()
 
     def plan(self, params, inputs, world, aux, t, key):
-        from care_jax.model.planner import best_plan
-
         batched = jax.tree_util.tree_map(lambda x: x[None], inputs)
         out = self.model.apply({"params": params}, batched, train=False)
         if self.select == "logit":
@@ -152,16 +147,12 @@ class LearnedPlanner(Planner):
         return risk_aware_plan(out, batched, self.risk_cfg)[0]
 
 
-def risk_aware_plan(out, inputs: W.ModelInputs, risk_cfg) -> jax.Array:
+def risk_aware_plan(out, inputs: datatypes.ModelInputs, risk_cfg) -> jax.Array:
     """[B, F, 3] plan of the mode argmin_k -log p_k + lambda_cvar r_k (eq. 13-15), r_k = tail risk
     of mode k against the predicted agents (as in training, care_jax.training.losses)."""
-    from care_jax import risk as R
-    from care_jax.model.planner import best_plan
-    from care_jax.training.losses import obstacles_from_prediction
-
-    obs_xy, obs_valid = obstacles_from_prediction(inputs, out.agent_pred)
-    r = R.tail_risk(out.trajectory[..., :2], obs_xy, obs_valid, risk_cfg)
-    k = R.risk_aware_mode(out.logits, r, risk_cfg.lambda_cvar)
+    obs_xy, obs_valid = risk_lib.obstacles_from_prediction(inputs, out.agent_pred)
+    r = risk_lib.tail_risk(out.trajectory[..., :2], obs_xy, obs_valid, risk_cfg)
+    k = risk_lib.risk_aware_mode(out.logits, r, risk_cfg.lambda_cvar)
     return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
 
 
@@ -196,7 +187,7 @@ class RouteAux:
     ok: jax.Array  # [] a route centreline exists
 
 
-def route_centerline(world: W.World, num_points: int = 120):
+def route_centerline(world: datatypes.World, num_points: int = 120):
     """Concatenated centrelines of the route lanes, resampled to num_points; per-point speed limit;
     arc length of each route lane's start."""
     ln, rt = world.lanes, world.route
@@ -208,8 +199,8 @@ def route_centerline(world: W.World, num_points: int = 120):
     order = jnp.argsort(~fv, stable=True)  # valid points first, in route order
     flat, fv = flat[order], fv[order]
     lane_of = (jnp.arange(R * P) // P)[order]
-    cum = G.polyline_lengths(flat, fv)
-    center, ok = G.resample_polyline(flat, fv, num_points)
+    cum = geometry.polyline_lengths(flat, fv)
+    center, ok = geometry.resample_polyline(flat, fv, num_points)
     # per resampled point: the speed limit of the lane it came from
     total = jnp.max(jnp.where(fv, cum, 0.0))
     s_res = jnp.linspace(0.0, 1.0, num_points) * total
@@ -254,17 +245,17 @@ class RuleBasedPlanner(Planner):
         v0 = jnp.maximum(inputs.ego_state[3], 0.0)
         C = aux.center.shape[0]
         cvalid = jnp.ones((C,), bool)
-        center = G.to_local(aux.center, origin, angle)
+        center = geometry.to_local(aux.center, origin, angle)
         straight = jnp.stack([jnp.linspace(-10.0, 200.0, C), jnp.zeros(C)], -1)
         center = jnp.where(aux.ok, center, straight)
-        cum = G.polyline_lengths(center, cvalid)
-        _, s_ego, _, _ = G.project_to_polyline(jnp.zeros(2), center, cvalid)
+        cum = geometry.polyline_lengths(center, cvalid)
+        _, s_ego, _, _ = geometry.project_to_polyline(jnp.zeros(2), center, cvalid)
         i_ego = jnp.clip(jnp.searchsorted(cum, s_ego) , 0, C - 1)
         limit = jnp.where(aux.ok & (aux.limit[i_ego] > 0), aux.limit[i_ego], c.fallback_speed)
         targets = limit * jnp.asarray(c.speed_fractions, jnp.float32)  # [V]
         offsets = jnp.asarray(c.lateral_offsets, jnp.float32)  # [O]
         ego_len, ego_wid = inputs.ego_shape[1], inputs.ego_shape[0]
-        r2c = W.PACIFICA_REAR_TO_CENTER
+        r2c = datatypes.PACIFICA_REAR_TO_CENTER
 
         # agents at "now" in the path's Frenet frame, forecast at constant velocity
         a_xy = inputs.agent_xy[:, -1]
@@ -272,7 +263,7 @@ class RuleBasedPlanner(Planner):
         a_yaw = inputs.agent_yaw[:, -1]
         a_shape = inputs.agent_shape[:, -1]
         a_ok = inputs.agent_valid[:, -1]
-        _, a_s, a_head, a_lat = jax.vmap(lambda p: G.project_to_polyline(p, center, cvalid))(a_xy)
+        _, a_s, a_head, a_lat = jax.vmap(lambda p: geometry.project_to_polyline(p, center, cvalid))(a_xy)
         tang = jnp.stack([jnp.cos(a_head), jnp.sin(a_head)], -1)
         norm = jnp.stack([-jnp.sin(a_head), jnp.cos(a_head)], -1)
         a_vs = jnp.sum(a_vel * tang, -1)
@@ -282,7 +273,7 @@ class RuleBasedPlanner(Planner):
         a_norm = 0.5 * a_shape[:, 1] * jnp.abs(jnp.sin(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.cos(rel))
         # red lights on the route: a standing obstacle at the start of the lane
         tl = world.lanes.tl_state[jnp.clip(aux.route_lanes, 0, None), t]
-        red = aux.route_valid & (tl == W.TL_RED) & aux.ok
+        red = aux.route_valid & (tl == datatypes.TL_RED) & aux.ok
         red_s = jnp.where(red, aux.lane_start_s, jnp.inf)  # arc lengths are frame-independent
 
         def lead(s, k, off):
@@ -318,7 +309,7 @@ class RuleBasedPlanner(Planner):
             return s_traj.T  # [V, F]
 
         s_all = jax.vmap(idm_path)(offsets)  # [O, V, F]
-        pts, head = G.interpolate_polyline(center, cvalid, s_all)  # [O, V, F, 2], [O, V, F]
+        pts, head = geometry.interpolate_polyline(center, cvalid, s_all)  # [O, V, F, 2], [O, V, F]
         nrm = jnp.stack([-jnp.sin(head), jnp.cos(head)], -1)
         pts = pts + offsets[:, None, None, None] * nrm
         O, V = offsets.shape[0], targets.shape[0]
@@ -329,13 +320,13 @@ class RuleBasedPlanner(Planner):
         e_c = pts[:, ks] + r2c * jnp.stack([jnp.cos(head[:, ks]), jnp.sin(head[:, ks])], -1)  # [Pp, K, 2]
         tk = (ks + 1) * DT
         f_xy = a_xy[None] + tk[:, None, None] * a_vel[None]  # [K, N, 2]
-        hit = G.box_overlap(e_c[:, :, None], head[:, ks][:, :, None], ego_len, ego_wid,
+        hit = geometry.box_overlap(e_c[:, :, None], head[:, ks][:, :, None], ego_len, ego_wid,
                             f_xy[None], a_yaw, a_shape[:, 1], a_shape[:, 0])  # [Pp, K, N]
         collide = jnp.any(hit & a_ok[None, None], axis=(1, 2))
         kd = jnp.array([c.proposal_steps // 2 - 1, c.proposal_steps - 1])
-        corners = G.box_corners(pts[:, kd] + r2c * jnp.stack([jnp.cos(head[:, kd]), jnp.sin(head[:, kd])], -1),
+        corners = geometry.box_corners(pts[:, kd] + r2c * jnp.stack([jnp.cos(head[:, kd]), jnp.sin(head[:, kd])], -1),
                                 head[:, kd], ego_len, ego_wid)  # [Pp, 2, 4, 2]
-        corners_w = G.to_world(corners, origin, angle)
+        corners_w = geometry.to_world(corners, origin, angle)
         inside = drivable_contains(world, corners_w)
         drivable = jnp.all(inside, axis=(1, 2)) | ~aux.ok
         progress = s_flat[:, c.proposal_steps - 1] - s_ego
@@ -350,12 +341,12 @@ class RuleBasedPlanner(Planner):
         tt = DT * jnp.arange(1, F + 1)
         stop_t = v0 / c.brake_decel
         d = jnp.where(tt < stop_t, v0 * tt - 0.5 * c.brake_decel * tt ** 2, 0.5 * v0 * stop_t)
-        bp, bh = G.interpolate_polyline(center, cvalid, s_ego + d)
+        bp, bh = geometry.interpolate_polyline(center, cvalid, s_ego + d)
         brake = jnp.concatenate([bp, bh[:, None]], -1)
         return jnp.where(jnp.any(ok), plan, brake)
 
 
-def drivable_contains(world: W.World, points: jax.Array) -> jax.Array:
+def drivable_contains(world: datatypes.World, points: jax.Array) -> jax.Array:
     """points [..., 2] (world frame) inside some lane polygon or drivable polygon -> [...] bool."""
     ln = world.lanes
     poly = jnp.concatenate([ln.left, ln.right[:, ::-1]], 1)  # [L, 2P, 2]
@@ -365,9 +356,9 @@ def drivable_contains(world: W.World, points: jax.Array) -> jax.Array:
     poly = jnp.take_along_axis(poly, order[..., None], 1)
     pv = jnp.take_along_axis(pv, order, 1)
     flat = points.reshape(-1, 2)
-    in_lane = jax.vmap(lambda q, m: G.point_in_polygon(flat, q, m))(poly, pv)  # [L, M]
+    in_lane = jax.vmap(lambda q, m: geometry.point_in_polygon(flat, q, m))(poly, pv)  # [L, M]
     dr = world.drivable
-    in_dr = jax.vmap(lambda q, m: G.point_in_polygon(flat, q, m))(dr.polygon, dr.point_valid & dr.valid[:, None])
+    in_dr = jax.vmap(lambda q, m: geometry.point_in_polygon(flat, q, m))(dr.polygon, dr.point_valid & dr.valid[:, None])
     inside = jnp.any(in_lane & ln.valid[:, None], 0) | jnp.any(in_dr & dr.valid[:, None], 0)
     return inside.reshape(points.shape[:-1])
 

@@ -18,11 +18,11 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from care_jax import world as W
-from care_jax.sim import agents as AG
+from care_jax import datatypes
+from care_jax.sim import agents as agents_lib
 from care_jax.sim.controller import TrackerConfig, lqr_track, plan_to_world
 from care_jax.sim.dynamics import BicycleParams, EgoState, bicycle_step, ego_state_from_world
-from care_jax.sim.log import SimLog
+from care_jax.datatypes import SimLog
 from care_jax.sim.planners import Planner
 
 
@@ -35,7 +35,7 @@ class SimConfig:
     open_loop: bool = False  # OLS: the ego replays the log (nuPlan's log_play_back controller)
     tracker: TrackerConfig = TrackerConfig()
     bicycle: BicycleParams = BicycleParams()
-    idm: AG.IDMConfig = AG.IDMConfig()
+    idm: agents_lib.IDMConfig = agents_lib.IDMConfig()
 
     @classmethod
     def from_config(cls, cfg: Any = None, **overrides) -> "SimConfig":
@@ -50,7 +50,7 @@ class SimConfig:
             cfg = dict(cfg["sim"])
         cfg.update(overrides)
         return dataclass_from(cls, cfg, nested={"tracker": TrackerConfig, "bicycle": BicycleParams,
-                                                "idm": AG.IDMConfig})
+                                                "idm": agents_lib.IDMConfig})
 
 
 def default_build_fn(feature_cfg: Any = None) -> Callable:
@@ -90,7 +90,7 @@ def _dus(x, update, t, axis):
     return jax.lax.dynamic_update_slice(x, upd, start)
 
 
-def _write(ego_arr: W.EgoTrack, ag_arr: W.AgentTracks, t, ego: EgoState, frame: AG.AgentFrame, sizes=None):
+def _write(ego_arr: datatypes.EgoTrack, ag_arr: datatypes.AgentTracks, t, ego: EgoState, frame: agents_lib.AgentFrame, sizes=None):
     e = ego_arr.replace(
         xy=_dus(ego_arr.xy, ego.xy, t, 0), yaw=_dus(ego_arr.yaw, ego.yaw, t, 0), vel=_dus(ego_arr.vel, ego.vel, t, 0),
         accel=_dus(ego_arr.accel, ego.accel, t, 0), steer=_dus(ego_arr.steer, ego.steer, t, 0),
@@ -105,11 +105,11 @@ def _write(ego_arr: W.EgoTrack, ag_arr: W.AgentTracks, t, ego: EgoState, frame: 
     return e, a
 
 
-def rollout_scenario(world: W.World, planner: Planner, params, key: jax.Array, cfg: SimConfig = SimConfig(),
+def rollout_scenario(world: datatypes.World, planner: Planner, params, key: jax.Array, cfg: SimConfig = SimConfig(),
             build_fn: Callable | None = None) -> SimLog:
     """Simulate one (unbatched) scenario. `params` = planner.params (a jit argument)."""
     world = jax.tree_util.tree_map(jnp.asarray, world)
-    sizes = W.world_sizes(world)
+    sizes = datatypes.world_sizes(world)
     t0 = sizes.now
     if t0 + cfg.num_steps > sizes.num_steps - 1:
         raise ValueError(f"rollout: {cfg.num_steps} steps from index {t0} need {t0 + cfg.num_steps + 1} world steps, "
@@ -119,7 +119,7 @@ def rollout_scenario(world: W.World, planner: Planner, params, key: jax.Array, c
     e_center = world.ego.rear_to_center
     ego0 = ego_state_from_world(world, t0)
     if cfg.reactive:
-        paths, idm0 = AG.idm_init(world, t0, cfg.idm)
+        paths, idm0 = agents_lib.idm_init(world, t0, cfg.idm)
     else:
         paths, idm0 = None, ()
     aux = planner.prepare(world)
@@ -128,10 +128,10 @@ def rollout_scenario(world: W.World, planner: Planner, params, key: jax.Array, c
         ego_arr, ag_arr, ego, idm, key = carry
         t = t0 + k
         if cfg.reactive:
-            frame = AG.reactive_frame(world, paths, idm, t, cfg.idm)
-            sz = AG.agent_sizes(world, paths, t)
+            frame = agents_lib.reactive_frame(world, paths, idm, t, cfg.idm)
+            sz = agents_lib.agent_sizes(world, paths, t)
         else:
-            frame = AG.log_replay(world, t)
+            frame = agents_lib.log_replay(world, t)
             sz = None
         ego_arr, ag_arr = _write(ego_arr, ag_arr, t, ego, frame, sz)
         inputs = build_fn(world.replace(ego=ego_arr, agents=ag_arr), t)
@@ -144,7 +144,7 @@ def rollout_scenario(world: W.World, planner: Planner, params, key: jax.Array, c
             ego_next = ego_state_from_world(world, jnp.minimum(t + 1, sizes.num_steps - 1))
         if cfg.reactive:
             c = ego.xy + e_center * jnp.stack([jnp.cos(ego.yaw), jnp.sin(ego.yaw)])
-            idm_next = AG.idm_step(paths, idm, frame, sz[0], sz[1], c, ego.yaw, ego.vel, world.ego.length,
+            idm_next = agents_lib.idm_step(paths, idm, frame, sz[0], sz[1], c, ego.yaw, ego.vel, world.ego.length,
                                    world.ego.width, cfg.idm)
         else:
             idm_next = idm
@@ -181,7 +181,7 @@ def _default_build():
     return default_build_fn()
 
 
-def simulate(worlds: W.World, planner: Planner, cfg: SimConfig = SimConfig(), seed: int = 0,
+def simulate(worlds: datatypes.World, planner: Planner, cfg: SimConfig = SimConfig(), seed: int = 0,
              build_fn: Callable | None = None) -> SimLog:
     """Convenience: batched worlds (leading axis B) -> batched SimLog."""
     B = jax.tree_util.tree_leaves(worlds)[0].shape[0]

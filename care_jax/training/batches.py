@@ -13,7 +13,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from care_jax.world import FeatureConfig, ModelInputs
+from care_jax.datatypes import FeatureConfig, ModelInputs
 
 
 class BatchSource(Protocol):

@@ -1,5 +1,5 @@
-"""Checkpoints (orbax CheckpointManager; atomic: orbax writes into a temporary folder and renames
-it when complete) and `load_planner` for evaluation.
+"""Checkpoints of a training run (orbax CheckpointManager; atomic: orbax writes into a temporary
+folder and renames it when complete). Reading a run for evaluation is care_jax.inference.
 
 Run directory layout:
     <workdir>/config.json            the resolved config (written once, checked on resume)
@@ -23,10 +23,7 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
-CONFIG_FILE = "config.json"
-COMMIT_FILE = "_CHECKPOINT_METADATA"  # orbax writes it last, before the atomic rename
-PERIODIC = "checkpoints"
-BEST = "best"
+from care_jax.inference import BEST, COMMIT_FILE, CONFIG_FILE, PERIODIC  # noqa: F401  (the run layout)
 
 
 def manager(directory: Path, keep: int) -> ocp.CheckpointManager:
@@ -144,49 +141,3 @@ def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict) -> N
                 pass
         raise OSError(e.errno, f"workdir {workdir} is not writable ({e.strerror or e}): training needs it for "
                       "config.json, checkpoints and logs") from e
-
-
-def read_config(run_dir: Path) -> ml_collections.ConfigDict:
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: not a care_jax run directory")
-    d = json.loads(path.read_text())
-    return ml_collections.ConfigDict(_lists_to_tuples(d))
-
-
-def _lists_to_tuples(d):
-    if isinstance(d, dict):
-        return {k: _lists_to_tuples(v) for k, v in d.items()}
-    if isinstance(d, list):
-        return tuple(d)
-    return d
-
-
-def resolve_checkpoint(path: str | Path) -> tuple[Path, Path, int]:
-    """A run directory (-> best, else latest periodic checkpoint) or one checkpoint directory
-    (<run>/{checkpoints,best}/<step>) -> (run_dir, manager_dir, step)."""
-    p = Path(path).absolute()
-    if (p / CONFIG_FILE).exists():
-        for sub in (BEST, PERIODIC):
-            d = p / sub
-            if d.is_dir():
-                steps = sorted(int(x.name) for x in d.iterdir() if x.name.isdigit() and (x / COMMIT_FILE).is_file())
-                if steps:
-                    return p, d, steps[-1]
-        raise FileNotFoundError(f"run directory {p} holds no checkpoint (looked in {BEST}/ and {PERIODIC}/)")
-    if p.name.isdigit() and (p.parent.parent / CONFIG_FILE).exists():
-        return p.parent.parent, p.parent, int(p.name)
-    raise FileNotFoundError(f"{p} is neither a run directory (with {CONFIG_FILE}) nor a checkpoint directory <run>/checkpoints/<step>")
-
-
-def load_planner(path: str | Path):
-    """-> (config, model, params) from a run directory (best, else latest checkpoint) or a checkpoint
-    directory. Use as `model.apply({'params': params}, inputs, train=False)`."""
-    from care_jax.model import build_model
-
-    run_dir, mdir, step = resolve_checkpoint(path)
-    config = read_config(run_dir)
-    mgr = ocp.CheckpointManager(mdir, options=ocp.CheckpointManagerOptions(read_only=True))
-    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
-    params = jax.tree.map(jax.numpy.asarray, out["state"]["params"])
-    return config, build_model(config, map_groups=1), params

@@ -22,8 +22,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from care_jax import risk as risk_lib
 from care_jax.training import alm as alm_lib
-from care_jax.world import ModelInputs
+from care_jax.datatypes import ModelInputs
 
 MODE_SCORES = ("nll", "l2")
 
@@ -42,18 +43,8 @@ def summed_l2(traj_xy: jax.Array, target_xy: jax.Array, valid: jax.Array) -> jax
     return jnp.sum(dist * valid[:, None].astype(dist.dtype), axis=-1)
 
 
-def obstacles_from_prediction(inputs: ModelInputs, agent_pred: jax.Array):
-    """Predicted agent positions (absolute, ego frame) [B, N, T, 2] and validity [B, N, T]."""
-    present = inputs.agent_xy[:, :, -1]
-    obs_xy = present[:, :, None, :] + agent_pred
-    valid = inputs.agent_valid[:, :, -1]
-    return obs_xy, jnp.broadcast_to(valid[:, :, None], obs_xy.shape[:-1])
-
-
 def risk_config(cfg: Any):
     """care_jax.risk.RiskConfig from a ConfigDict / dict (a RiskConfig passes through)."""
-    from care_jax import risk as risk_lib
-
     return risk_lib.RiskConfig.from_config(cfg)
 
 
@@ -67,10 +58,8 @@ def compute_loss(output, inputs: ModelInputs, loss_cfg: Any, risk_cfg: Any = Non
     l2 = summed_l2(sg(traj[..., :2]), target[..., :2], tvalid)
     metrics = {}
     if loss_cfg.risk:
-        from care_jax import risk as risk_lib
-
         rcfg = risk_config(risk_cfg)
-        obs_xy, obs_valid = obstacles_from_prediction(inputs, sg(output.agent_pred))
+        obs_xy, obs_valid = risk_lib.obstacles_from_prediction(inputs, sg(output.agent_pred))
         r = sg(risk_lib.tail_risk(sg(traj[..., :2]), obs_xy, obs_valid, rcfg))
         if loss_cfg.mode_score == "nll":
             best = risk_lib.risk_aware_mode(sg(logits), r, rcfg.lambda_cvar)

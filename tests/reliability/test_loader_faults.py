@@ -6,8 +6,8 @@ import shutil
 
 import pytest
 
-from care_jax.data import dataset as D
-from care_jax.data import loader as LD
+from care_jax.data import dataset as dataset_lib
+from care_jax.data import loader as loader_lib
 from test_dataset import _build
 
 
@@ -23,14 +23,14 @@ def _copy(built, tmp_path):
 
 
 def _loader(out, workers):
-    return LD.Loader(out, "train", batch_size=2, seed=0, workers=workers, shards_per_group=1, process_index=0,
+    return loader_lib.Loader(out, "train", batch_size=2, seed=0, workers=workers, shards_per_group=1, process_index=0,
                      process_count=1, num_epochs=1)
 
 
 @pytest.mark.parametrize("damage,workers", [("truncate", 0), ("missing", 0), ("empty", 0), ("truncate", 1)])
 def test_damaged_shard_is_named(built, tmp_path, damage, workers):
     out = _copy(built, tmp_path)
-    shard = D.shards(out, "train")[-1]["file"]  # the last one: earlier batches are fine
+    shard = dataset_lib.shards(out, "train")[-1]["file"]  # the last one: earlier batches are fine
     if damage == "truncate":
         data = open(shard, "rb").read()
         open(shard, "wb").write(data[: len(data) // 3])
@@ -40,7 +40,7 @@ def test_damaged_shard_is_named(built, tmp_path, damage, workers):
         os.unlink(shard)
     else:
         open(shard, "wb").close()
-    with _loader(out, workers) as ld, pytest.raises(D.DatasetError, match=rf"shard {shard}"):
+    with _loader(out, workers) as ld, pytest.raises(dataset_lib.DatasetError, match=rf"shard {shard}"):
         for _ in ld:
             pass
 
@@ -48,6 +48,6 @@ def test_damaged_shard_is_named(built, tmp_path, damage, workers):
 @pytest.mark.parametrize("text,match", [("{broken", "not valid JSON"), ('{"format": "other/v9"}', "format")])
 def test_broken_manifest_is_named(built, tmp_path, text, match):
     out = _copy(built, tmp_path)
-    (out / D.MANIFEST).write_text(text)
-    with pytest.raises(D.DatasetError, match=rf"dataset {out}.*{match}"):
+    (out / dataset_lib.MANIFEST).write_text(text)
+    with pytest.raises(dataset_lib.DatasetError, match=rf"dataset {out}.*{match}"):
         _loader(out, 0)

@@ -1,5 +1,5 @@
 """A scene with NaN / inf in any float field is rejected at dataset build time, with the scene id
-and the field, and no manifest is written (the build path calls care_jax.world.validate_world)."""
+and the field, and no manifest is written (the build path calls care_jax.datatypes.validate_world)."""
 
 import jax
 import numpy as np
@@ -7,9 +7,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from care_jax import world as W
-from care_jax.data import build as B
-from care_jax.data import dataset as D
+from care_jax import datatypes
+from care_jax.data import build as build_lib
+from care_jax.data import dataset as dataset_lib
 from test_dataset import CFG, OPTS, stub_world
 
 
@@ -19,7 +19,7 @@ def _float_leaves(world):
 
 
 def _poisoned_load(seed, args, cfg):
-    w = W.to_numpy(stub_world(seed))
+    w = datatypes.to_numpy(stub_world(seed))
     if seed == args["bad_seed"]:
         leaves, treedef = jax.tree_util.tree_flatten(w)
         floats = [i for i, x in enumerate(leaves) if np.issubdtype(np.asarray(x).dtype, np.floating) and np.size(x)]
@@ -31,33 +31,33 @@ def _poisoned_load(seed, args, cfg):
     yield w
 
 
-B.register_source("poisoned_stub", lambda args, cfg: list(range(int(args["num"]))), _poisoned_load)
+build_lib.register_source("poisoned_stub", lambda args, cfg: list(range(int(args["num"]))), _poisoned_load)
 
 
 def _build(out, **args):
-    opts = B.BuildOptions(**{**OPTS.__dict__, "tasks_per_job": 2, "workers": 1})
-    return B.build_dataset("poisoned_stub", out, CFG, opts, args, progress=False)
+    opts = build_lib.BuildOptions(**{**OPTS.__dict__, "tasks_per_job": 2, "workers": 1})
+    return build_lib.build_dataset("poisoned_stub", out, CFG, opts, args, progress=False)
 
 
-N_FLOAT_LEAVES = len(_float_leaves(W.to_numpy(stub_world(0))))
+N_FLOAT_LEAVES = len(_float_leaves(datatypes.to_numpy(stub_world(0))))
 
 
 @given(st.integers(0, N_FLOAT_LEAVES - 1), st.integers(0, 10**6), st.sampled_from(["nan", "inf", "-inf"]))
 @settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_nonfinite_in_any_float_field_is_rejected_with_the_scene_id(tmp_path_factory, leaf, pos, value):
     out = tmp_path_factory.mktemp("ds")
-    field = _float_leaves(W.to_numpy(stub_world(0)))[leaf][0]
-    with pytest.raises(W.InvalidWorldError, match=rf"'stub-0'.*{field.replace('.', '[.]')}.*non-finite"):
+    field = _float_leaves(datatypes.to_numpy(stub_world(0)))[leaf][0]
+    with pytest.raises(datatypes.InvalidWorldError, match=rf"'stub-0'.*{field.replace('.', '[.]')}.*non-finite"):
         _build(out / "ds", num=4, bad_seed=0, leaf=leaf, pos=pos, value=value)
-    assert not (out / "ds" / D.MANIFEST).exists()
+    assert not (out / "ds" / dataset_lib.MANIFEST).exists()
     assert not list((out / "ds").rglob("*.npz")), "a shard of the failed job was written"
 
 
 def test_bad_scene_in_a_later_job_leaves_no_manifest_and_no_partial_job(tmp_path):
     out = tmp_path / "ds"
-    with pytest.raises(W.InvalidWorldError, match="'stub-3'"):
+    with pytest.raises(datatypes.InvalidWorldError, match="'stub-3'"):
         _build(out, num=6, bad_seed=3, leaf=0, pos=0, value="nan")  # job 0 = scenes 0, 1 (done); job 1 fails
-    assert not (out / D.MANIFEST).exists()
+    assert not (out / dataset_lib.MANIFEST).exists()
     assert (out / "jobs" / "job-000000.json").exists()
     assert not (out / "jobs" / "job-000001.json").exists()
     assert not [p for p in out.rglob("*.npz") if "job-000001" in p.name]

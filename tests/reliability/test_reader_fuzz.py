@@ -14,9 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from care_jax import world as W
-from care_jax.data import scenarionet as S
-
+from care_jax import datatypes
+from care_jax.data import scenarionet
 def FUZZ(n):  # noqa: N802
     return settings(max_examples=n, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -25,11 +24,11 @@ def FUZZ(n):  # noqa: N802
 def _load_ok_or_scenarionet_error(path):
     """The only two allowed outcomes: a valid World, or ScenarioNetError naming the file."""
     try:
-        w = S.load(path)
-    except S.ScenarioNetError as e:
+        w = scenarionet.load(path)
+    except scenarionet.ScenarioNetError as e:
         assert str(path) in str(e), f"error does not name the file: {e}"
         return None
-    W.validate_world(w)  # whatever loads is a valid (finite, well-shaped) world
+    datatypes.validate_world(w)  # whatever loads is a valid (finite, well-shaped) world
     return w
 
 
@@ -60,8 +59,8 @@ def test_pickled_code_is_never_run(tmp_path, module, name, proto):
     for i, data in enumerate((payload, nested)):
         p = tmp_path / f"evil{i}.pkl"
         p.write_bytes(data)
-        with pytest.raises(S.ScenarioNetError, match=rf"evil{i}\.pkl.*refused to load global"):
-            S.load(p)
+        with pytest.raises(scenarionet.ScenarioNetError, match=rf"evil{i}\.pkl.*refused to load global"):
+            scenarionet.load(p)
         assert not marker.exists(), f"{module}.{name} was executed"
 
 
@@ -71,8 +70,8 @@ def test_defaultdict_factory_cannot_smuggle_a_callable(tmp_path):
     evil = collections.defaultdict(os.getcwd)  # the factory is a global: must be refused
     p = tmp_path / "dd.pkl"
     p.write_bytes(pickle.dumps({"tracks": evil, "map_features": {}, "metadata": {}, "length": 1}))
-    with pytest.raises(S.ScenarioNetError, match="refused to load global"):
-        S.load(p)
+    with pytest.raises(scenarionet.ScenarioNetError, match="refused to load global"):
+        scenarionet.load(p)
 
 
 def test_huge_length_claims_fail_cleanly(tmp_path):
@@ -84,16 +83,16 @@ def test_huge_length_claims_fail_cleanly(tmp_path):
     for k, data in cases.items():
         p = tmp_path / f"{k}.pkl"
         p.write_bytes(data)
-        with pytest.raises(S.ScenarioNetError, match=f"{k}.pkl"):
-            S.load(p)
+        with pytest.raises(scenarionet.ScenarioNetError, match=f"{k}.pkl"):
+            scenarionet.load(p)
     # a numpy array header claiming 10**12 elements backed by 8 bytes
     good = pickle.dumps({"tracks": np.zeros(1, np.float64)}, protocol=2)
     assert good.count(b"K\x01\x85") == 1  # BININT1 1, TUPLE1: the shape (1,)
     bad = good.replace(b"K\x01\x85", b"\x8a\x05" + (10**12).to_bytes(5, "little") + b"\x85")
     p = tmp_path / "huge_array.pkl"
     p.write_bytes(bad)
-    with pytest.raises(S.ScenarioNetError, match="huge_array.pkl"):
-        S.load(p)
+    with pytest.raises(scenarionet.ScenarioNetError, match="huge_array.pkl"):
+        scenarionet.load(p)
 
 
 @given(st.binary(max_size=2048))
@@ -101,8 +100,8 @@ def test_huge_length_claims_fail_cleanly(tmp_path):
 def test_random_bytes_raise_only_scenarionet_error(tmp_path_factory, data):
     p = tmp_path_factory.mktemp("rb") / "random.pkl"
     p.write_bytes(data)
-    with pytest.raises(S.ScenarioNetError, match="random.pkl"):
-        S.load(p)
+    with pytest.raises(scenarionet.ScenarioNetError, match="random.pkl"):
+        scenarionet.load(p)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -118,7 +117,7 @@ def small_real(tmp_path_factory):
     files = sorted((d / "nuscenes_scenarionet").glob("*.pkl")) if d else []
     if not files:
         pytest.skip("no ScenarioNet files in the shared data folder")
-    raw = S.read_raw(files[-1])
+    raw = scenarionet.read_raw(files[-1])
     sdc = raw["metadata"]["sdc_id"]
     keep = [sdc] + [k for k in raw["tracks"] if k != sdc][:6]
     raw["tracks"] = {k: raw["tracks"][k] for k in keep}
@@ -128,7 +127,7 @@ def small_real(tmp_path_factory):
     raw["dynamic_map_states"] = dict(list(raw.get("dynamic_map_states", {}).items())[:3])
     p = tmp_path_factory.mktemp("real") / "small.pkl"
     p.write_bytes(pickle.dumps(raw, protocol=4))
-    W.validate_world(S.load(p))  # the trimmed file itself is fine
+    datatypes.validate_world(scenarionet.load(p))  # the trimmed file itself is fine
     return raw, p.read_bytes()
 
 
@@ -174,8 +173,8 @@ def test_truncated_real_file(small_real, tmp_path_factory, frac):
     _, data = small_real
     p = tmp_path_factory.mktemp("cut") / "cut.pkl"
     p.write_bytes(data[: int(frac * len(data))])
-    with pytest.raises(S.ScenarioNetError, match="cut.pkl"):
-        S.load(p)
+    with pytest.raises(scenarionet.ScenarioNetError, match="cut.pkl"):
+        scenarionet.load(p)
 
 
 @given(st.lists(st.tuples(st.integers(0, 10**9), st.integers(1, 255)), min_size=1, max_size=6))
@@ -207,8 +206,8 @@ def test_flipped_bytes_in_real_file(small_real, tmp_path_factory, edits):
 def test_nuplan_wrong_types_raise_nuplan_error(tmp_path, sql):
     import sqlite3
 
-    from care_jax.data import nuplan as N
-    from care_jax.data.nuplan_db import NuPlanError
+    from care_jax.data import nuplan
+    from care_jax.data.nuplan.db import NuPlanError
     from test_nuplan_map import write_log  # the synthetic nuPlan log writer of the nuPlan tests
 
     p = tmp_path / "typed.db"
@@ -218,7 +217,7 @@ def test_nuplan_wrong_types_raise_nuplan_error(tmp_path, sql):
     con.commit()
     con.close()
     try:
-        for w in N.scenarios(p):
-            W.validate_world(w)
+        for w in nuplan.scenarios(p):
+            datatypes.validate_world(w)
     except NuPlanError as e:
         assert str(p) in str(e) or p.name in str(e), e

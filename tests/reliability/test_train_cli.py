@@ -111,6 +111,7 @@ def test_full_disk_fails_before_step_1(tmp_path):
 
 
 def test_workdir_holding_another_config_is_refused(tmp_path):
+    from care_jax import inference
     from care_jax.training import checkpoint as ckpt
     from helpers import tiny_config
 
@@ -133,9 +134,10 @@ LONG = TINY + ["--config.train.num_steps=16", "--config.train.eval_every=100", "
 
 
 def _final_params(workdir, step):
+    from care_jax import inference
     from care_jax.training import checkpoint as ckpt
 
-    _, _, params = ckpt.load_planner(Path(workdir) / ckpt.PERIODIC / str(step))
+    _, _, params = inference.load_planner(Path(workdir) / ckpt.PERIODIC / str(step))
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(params)]

@@ -19,6 +19,8 @@ import jax
 import numpy as np
 import pytest
 
+from care_jax import inference
+
 from care_jax.training import checkpoint as ckpt
 from care_jax.training.batches import RandomBatchSource
 from care_jax.training.loop import Trainer, train_and_evaluate
@@ -94,7 +96,7 @@ def test_half_written_checkpoints_are_ignored_and_resume_is_exact(trainer, strai
             f.write_bytes(f.read_bytes()[:100])  # half written
     mgr = ckpt.manager(periodic, c.train.keep)
     assert ckpt.latest_complete_step(mgr) == 3, "an incomplete step directory was taken as complete"
-    assert ckpt.resolve_checkpoint(wd)[2] == 3, "load_planner would pick the incomplete step"
+    assert inference.resolve_checkpoint(wd)[2] == 3, "load_planner would pick the incomplete step"
     out = _run(c, wd, trainer)
     assert out["status"] == "done" and out["step"] == c.train.num_steps
     for x, y in zip(_leaves(straight["state"]), _leaves(out["state"])):

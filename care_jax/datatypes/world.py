@@ -1,9 +1,9 @@
-"""The one scene format (`World`) and the model-input format (`ModelInputs`).
+"""The one scene format (`World`).
 
 Every data source (synthetic generator, nuPlan, ScenarioNet) is converted once into a `World`;
 everything downstream (feature builder, simulator, metrics) reads only `World`.
 
-Conventions (see DESIGN.md):
+Conventions:
   * world frame, SI units (metres, seconds, m/s, radians, counter-clockwise from +x), 10 Hz.
   * axes: entity first, then time, then features: agents are `[A, T, ...]`.
   * every padded axis has a boolean mask; padded values are finite zeros, never NaN.
@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from care_jax.config_util import dataclass_from
 
 # ----------------------------------------------------------------------------------------------
 # Vocabularies (index = stored integer code).
@@ -91,34 +93,11 @@ class WorldSizes:
     @classmethod
     def from_config(cls, cfg: Any) -> "WorldSizes":
         """Build from a ConfigDict / mapping / dataclass with (a subset of) these fields."""
-        return _dataclass_from(cls, cfg)
+        return dataclass_from(cls, cfg)
 
     @property
     def now(self) -> int:
         return self.history_steps - 1
-
-
-@dataclasses.dataclass(frozen=True)
-class FeatureConfig:
-    """Static sizes of the model inputs (`ModelInputs`). Comes from `config.features`."""
-
-    num_agents: int = 32  # N nearest agents
-    history_steps: int = 21  # H: 2 s + now
-    future_steps: int = 80  # F: 8 s
-    max_polylines: int = 150  # M
-    polyline_points: int = 21  # resampled points per polyline (K = 20 segments)
-    map_radius: float = 100.0  # m, square half-width around the ego, as PlanTF
-    dt: float = 0.1  # s
-
-    @classmethod
-    def from_config(cls, cfg: Any) -> "FeatureConfig":
-        return _dataclass_from(cls, cfg)
-
-
-def _dataclass_from(cls, cfg):
-    from care_jax.config_util import dataclass_from
-
-    return dataclass_from(cls, cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -344,50 +323,3 @@ def stack_worlds(worlds) -> World:
 
 def index_world(worlds: World, i: int) -> World:
     return jax.tree_util.tree_map(lambda x: x[i], worlds)
-
-
-# ----------------------------------------------------------------------------------------------
-# Model inputs (the output of care_jax.data.features.build)
-# ----------------------------------------------------------------------------------------------
-
-
-@struct.dataclass
-class ModelInputs:
-    """PlanTF-style model inputs for ONE sample in the ego frame (rear axle at the origin, heading
-    along +x). Batched inputs add a leading [B] axis to every field.
-
-    N = features.num_agents (32), H = features.history_steps (21), F = features.future_steps (80),
-    M = features.max_polylines, K = features.polyline_points - 1 (20 segments of 21 points).
-    """
-
-    # ego state: (x, y, yaw, v, a, steer); x = y = yaw = 0 unless perturbed by augmentation
-    ego_state: jax.Array  # [6] float32: m, m, rad, m/s, m/s^2, rad
-    ego_shape: jax.Array  # [2] float32: (width, length), m
-    # agents: the N nearest (to the ego box centre) present at "now", nearest first
-    agent_xy: jax.Array  # [N, H, 2] float32, box centre, m
-    agent_yaw: jax.Array  # [N, H] float32, rad
-    agent_vel: jax.Array  # [N, H, 2] float32, m/s
-    agent_shape: jax.Array  # [N, H, 2] float32, (width, length), m
-    agent_valid: jax.Array  # [N, H] bool
-    agent_type: jax.Array  # [N] int32, AGENT_TYPES index
-    agent_hist: jax.Array  # [N, H-1, 9] float32 PlanTF channels: dpos(2), dvel(2), cos/sin dyaw(2),
-    #                        shape (width, length)(2), pair validity(1); zero where invalid
-    # map polylines within the radius (lane centrelines, connectors, crosswalks)
-    map_points: jax.Array  # [M, K, 2] float32, segment start points, m
-    map_vectors: jax.Array  # [M, K, 2] float32, segment vectors, m
-    map_point_valid: jax.Array  # [M, K] bool
-    map_pose: jax.Array  # [M, 3] float32, (x, y, heading) of the middle centreline point
-    map_type: jax.Array  # [M] int32: 0 lane, 1 lane connector, 2 crosswalk
-    map_on_route: jax.Array  # [M] bool
-    map_tl: jax.Array  # [M] int32, TL_STATES index
-    map_speed_limit: jax.Array  # [M] float32, m/s (0 if unknown)
-    map_has_speed_limit: jax.Array  # [M] bool
-    map_valid: jax.Array  # [M] bool
-    # targets (zeros with valid False where the world has no future, e.g. inside the simulator)
-    ego_future: jax.Array  # [F, 4] float32: (x, y, cos yaw, sin yaw) relative to the ego pose
-    ego_future_valid: jax.Array  # [F] bool
-    agent_future: jax.Array  # [N, F, 2] float32: future centre minus the agent's own present centre
-    agent_future_valid: jax.Array  # [N, F] bool
-    # frame: world pose of the ego-frame origin, to map outputs back
-    origin: jax.Array  # [2] float32, m
-    angle: jax.Array  # [] float32, rad

@@ -32,8 +32,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
-from care_jax import world as W
-from care_jax.data.nuplan_db import NuPlanError, check_schema, connect
+from care_jax import datatypes
+from care_jax.data.nuplan.db import NuPlanError, check_schema, connect
 
 # Layer -> the columns the reader needs (geometry column comes from gpkg_geometry_columns).
 MAP_LAYERS: dict[str, tuple[str, ...]] = {
@@ -411,7 +411,7 @@ def _build_graph(path, epsg, stored, layers) -> NuPlanMap:
             c = _coords(g)
         except ValueError as e:
             raise NuPlanError(f"{path}: baseline of lane {fid}: {e}") from None
-        ids.append(fid); types.append(W.LANE); rb.append(_int_or(lanes.col("lane_group_fid")[i]))
+        ids.append(fid); types.append(datatypes.LANE); rb.append(_int_or(lanes.col("lane_group_fid")[i]))
         lidx.append(_int_or(lanes.col("lane_index")[i], 0)); speed.append(_float_or_nan(lanes.col("speed_limit_mps")[i]))
         center.append(c)
         left.append(boundary(_int_or(lanes.col("left_boundary_fid")[i]), c, "left", f"lane {fid}"))
@@ -426,7 +426,7 @@ def _build_graph(path, epsg, stored, layers) -> NuPlanMap:
         except ValueError as e:
             raise NuPlanError(f"{path}: baseline of lane connector {fid}: {e}") from None
         lb, rbf = cpoly_of.get(fid, (-1, -1))
-        ids.append(fid); types.append(W.LANE_CONNECTOR); rb.append(_int_or(conns.col("lane_group_connector_fid")[i]))
+        ids.append(fid); types.append(datatypes.LANE_CONNECTOR); rb.append(_int_or(conns.col("lane_group_connector_fid")[i]))
         lidx.append(0); speed.append(_float_or_nan(conns.col("speed_limit_mps")[i]))
         center.append(c)
         left.append(boundary(lb, c, "left", f"lane connector {fid}"))
@@ -436,9 +436,9 @@ def _build_graph(path, epsg, stored, layers) -> NuPlanMap:
     lookup = {(t, i): k for k, (t, i) in enumerate(zip(types, ids))}
     succ, pred = [[] for _ in range(K)], [[] for _ in range(K)]
     for i in range(len(conns)):
-        k = lookup[(W.LANE_CONNECTOR, _int_or(conns.col("fid")[i]))]
-        exit_lane = lookup.get((W.LANE, _int_or(conns.col("exit_lane_fid")[i])))
-        entry_lane = lookup.get((W.LANE, _int_or(conns.col("entry_lane_fid")[i])))
+        k = lookup[(datatypes.LANE_CONNECTOR, _int_or(conns.col("fid")[i]))]
+        exit_lane = lookup.get((datatypes.LANE, _int_or(conns.col("exit_lane_fid")[i])))
+        entry_lane = lookup.get((datatypes.LANE, _int_or(conns.col("entry_lane_fid")[i])))
         if exit_lane is not None:  # exit lane -> connector
             succ[exit_lane].append(k)
             pred[k].append(exit_lane)
@@ -466,7 +466,7 @@ def _build_graph(path, epsg, stored, layers) -> NuPlanMap:
             rb_out[c].append(rb_); rb_in[rb_].append(c)
     rb_lanes = {n: [] for n in rb_polygon}
     for k, (ty, r) in enumerate(zip(types, rb)):
-        node = ("rb" if ty == W.LANE else "rbc", int(r))
+        node = ("rb" if ty == datatypes.LANE else "rbc", int(r))
         if node in rb_lanes:
             rb_lanes[node].append(k)
     rb_nodes = list(rb_polygon)
@@ -702,8 +702,8 @@ def crop_lanes(m: NuPlanMap, path_xy: np.ndarray, radius: float, max_lanes: int)
     return np.asarray(idx)[order][:max_lanes]
 
 
-def fill_map(world: W.World, m: NuPlanMap, path_xy: np.ndarray, origin: np.ndarray, route_roadblocks,
-             sizes: W.WorldSizes, radius: float = 100.0) -> tuple[W.World, dict]:
+def fill_map(world: datatypes.World, m: NuPlanMap, path_xy: np.ndarray, origin: np.ndarray, route_roadblocks,
+             sizes: datatypes.WorldSizes, radius: float = 100.0) -> tuple[datatypes.World, dict]:
     """Write the cropped lanes, crosswalks, drivable polygons and the route into a NumPy world.
 
     Coordinates are written relative to `origin` (float64 map CRS metres); `route_roadblocks` is the

@@ -65,9 +65,10 @@ from typing import Any, Iterator
 import jax
 import numpy as np
 
-from care_jax import world as W
-from care_jax.data import nuplan_map as NM
-from care_jax.data.nuplan_db import LogTables, NuPlanError, read_tables
+from care_jax import datatypes
+from care_jax.config_util import dataclass_from
+from care_jax.data.nuplan import city_map
+from care_jax.data.nuplan.db import LogTables, NuPlanError, read_tables
 
 __all__ = [
     "NuPlanError", "ScenarioFilter", "ScenarioRecord", "NuPlanLog", "scenarios", "iter_records", "read_log",
@@ -79,7 +80,7 @@ SUBSAMPLE = 2  # -> 10 Hz
 WINDOW_OFFSET_US = -3_000_000  # window starts 3 s before the tagged token
 WINDOW_DURATION_US = 15_000_000
 
-CHALLENGE_TYPES = W.SCENARIO_TYPES[:-1]  # the 14 nuPlan challenge types
+CHALLENGE_TYPES = datatypes.SCENARIO_TYPES[:-1]  # the 14 nuPlan challenge types
 SPLIT_DIR = Path(__file__).with_name("splits")
 
 
@@ -112,7 +113,7 @@ class ScenarioFilter:
 
     @classmethod
     def from_config(cls, cfg: Any) -> "ScenarioFilter":
-        return W._dataclass_from(cls, cfg)
+        return dataclass_from(cls, cfg)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,7 +127,7 @@ class Candidate:
 
 @dataclasses.dataclass
 class ScenarioRecord:
-    world: W.World
+    world: datatypes.World
     info: dict
 
 
@@ -236,7 +237,7 @@ def select_scenarios(tables: list[LogTables], f: ScenarioFilter) -> list[Candida
     return apply_filters(cands, f)
 
 
-def window_rows(t: LogTables, anchor_ts: int, sizes: W.WorldSizes) -> tuple[np.ndarray, int]:
+def window_rows(t: LogTables, anchor_ts: int, sizes: datatypes.WorldSizes) -> tuple[np.ndarray, int]:
     """[T] lidar_pc row per World step (-1 = no data) and the number of window iterations."""
     start = anchor_ts + WINDOW_OFFSET_US
     end = start + WINDOW_DURATION_US
@@ -256,17 +257,17 @@ def window_rows(t: LogTables, anchor_ts: int, sizes: W.WorldSizes) -> tuple[np.n
 
 
 def _scenario_type_code(name: str) -> int:
-    return W.SCENARIO_TYPES.index(name) if name in W.SCENARIO_TYPES else W.SCENARIO_UNKNOWN
+    return datatypes.SCENARIO_TYPES.index(name) if name in datatypes.SCENARIO_TYPES else datatypes.SCENARIO_UNKNOWN
 
 
-def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuPlanMap | None = None,
+def build_world(t: LogTables, cand: Candidate, sizes: datatypes.WorldSizes, nmap: city_map.NuPlanMap | None = None,
                 map_radius: float = 100.0, route_correction: bool = True) -> ScenarioRecord:
     rows, n_iter = window_rows(t, cand.timestamp, sizes)
     T, H = sizes.num_steps, sizes.now
     valid = rows >= 0
     if not valid[H]:
         raise NuPlanError(f"{t.path}: scenario {cand.token}: the window start has no lidar_pc row")
-    w = W.empty_world(sizes)
+    w = datatypes.empty_world(sizes)
     rr = np.where(valid, rows, 0)
     origin = np.round(t.ego_xy[rows[H]])
     e = w.ego
@@ -328,27 +329,27 @@ def build_world(t: LogTables, cand: Candidate, sizes: W.WorldSizes, nmap: NM.NuP
     route_used = list(route_rb)
     if nmap is not None:
         if route_correction and route_rb:
-            route_used = NM.correct_route(nmap, route_rb, t.ego_xy[rows[H]], t.ego_yaw[rows[H]])
-        w, obj_index = NM.fill_map(w, nmap, t.ego_xy[rows[valid]], origin, route_used, sizes, radius=map_radius)
+            route_used = city_map.correct_route(nmap, route_rb, t.ego_xy[rows[H]], t.ego_yaw[rows[H]])
+        w, obj_index = city_map.fill_map(w, nmap, t.ego_xy[rows[valid]], origin, route_used, sizes, radius=map_radius)
         lane_index = {(int(nmap.obj_type[k]), int(nmap.obj_id[k])): j for k, j in obj_index.items()}
         # traffic lights: status rows name lane connectors
         if len(t.tl_row):
             tl_sel = step_of_row[t.tl_row] >= 0
             for r, cid, status in zip(t.tl_row[tl_sel], t.tl_connector[tl_sel], t.tl_status[tl_sel]):
-                j = lane_index.get((W.LANE_CONNECTOR, int(cid)))
+                j = lane_index.get((datatypes.LANE_CONNECTOR, int(cid)))
                 if j is not None:
                     w.lanes.tl_state[j, step_of_row[r]] = status
 
-    name = f"{t.log_name[-(W.ID_BYTES - 17):]}/{cand.token}"  # the token always fits in ID_BYTES
+    name = f"{t.log_name[-(datatypes.ID_BYTES - 17):]}/{cand.token}"  # the token always fits in ID_BYTES
     w = w.replace(
-        scenario_id=W.encode_id(name),
+        scenario_id=datatypes.encode_id(name),
         scenario_type=np.int32(_scenario_type_code(cand.scenario_type)),
-        source=np.int32(W.SOURCES.index("nuplan")),
+        source=np.int32(datatypes.SOURCES.index("nuplan")),
         num_valid_steps=np.int32(min(T, H + n_iter)),
     )
     try:
-        W.validate_world(w, sizes, name)  # shapes, dtypes, finiteness
-    except W.InvalidWorldError as e:  # e.g. an inf / overflowing REAL in ego_pose: name the database
+        datatypes.validate_world(w, sizes, name)  # shapes, dtypes, finiteness
+    except datatypes.InvalidWorldError as e:  # e.g. an inf / overflowing REAL in ego_pose: name the database
         raise NuPlanError(f"{t.path}: {e}") from e
     info = {
         "log_name": t.log_name, "token": cand.token, "scenario_type": cand.scenario_type,
@@ -372,15 +373,15 @@ def _filter_of(filters: dict | ScenarioFilter | None) -> ScenarioFilter:
     return ScenarioFilter(**(filters or {}))
 
 
-def _open_map(t: LogTables, map_root) -> NM.NuPlanMap | None:
+def _open_map(t: LogTables, map_root) -> city_map.NuPlanMap | None:
     if map_root is None:
         return None
-    nmap = NM.load_map(NM.find_map(map_root, t.map_name))
-    NM.check_log_crs(nmap, t.ego_xy, t.ego_epsg, t.path)
+    nmap = city_map.load_map(city_map.find_map(map_root, t.map_name))
+    city_map.check_log_crs(nmap, t.ego_xy, t.ego_epsg, t.path)
     return nmap
 
 
-def iter_records(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_radius: float = 100.0,
+def iter_records(db_path, map_root=None, sizes: datatypes.WorldSizes | Any = None, map_radius: float = 100.0,
                  filter: ScenarioFilter | None = None, route_correction: bool = True,
                  **filters) -> Iterator[ScenarioRecord]:
     """ScenarioRecords (World + info) of one log; filters are ScenarioFilter fields.
@@ -388,7 +389,7 @@ def iter_records(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_r
     route_correction: repair the scene's roadblock list from the ego's start (PlanTF's
     route_roadblock_correction) before marking on-route lanes; needs a map.
     """
-    sizes = W.WorldSizes.from_config(sizes)
+    sizes = datatypes.WorldSizes.from_config(sizes)
     f = filter if filter is not None else _filter_of(filters)
     t = read_tables(db_path)
     nmap = _open_map(t, map_root)
@@ -396,8 +397,8 @@ def iter_records(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_r
         yield build_world(t, c, sizes, nmap, map_radius, route_correction)
 
 
-def scenarios(db_path, map_root=None, sizes: W.WorldSizes | Any = None, map_radius: float = 100.0,
-              route_correction: bool = True, **filters) -> Iterator[W.World]:
+def scenarios(db_path, map_root=None, sizes: datatypes.WorldSizes | Any = None, map_radius: float = 100.0,
+              route_correction: bool = True, **filters) -> Iterator[datatypes.World]:
     """One World per scenario window of the log `db_path` (see the module docstring)."""
     for rec in iter_records(db_path, map_root, sizes, map_radius, route_correction=route_correction, **filters):
         yield rec.world
@@ -508,7 +509,7 @@ def _maps_root(nuplan_root: Path) -> Path | None:
     return None
 
 
-def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[W.World]:
+def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[datatypes.World]:
     """Worlds of a named split from a nuPlan installation laid out as the devkit documents.
 
     `nuplan_root` holds `nuplan-v1.1/splits/{trainval,val,test}/*.db` and `maps/` (or
@@ -518,7 +519,7 @@ def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[W
     `map_radius` and `maps_root`; a split needs maps.
     """
     cfg = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg or {}))
-    sizes = W.WorldSizes.from_config(cfg.get("world"))
+    sizes = datatypes.WorldSizes.from_config(cfg.get("world"))
     f, folders = _split_filter(split_name)
     root = Path(nuplan_root)
     maps = cfg.get("maps_root") or _maps_root(root)
@@ -541,7 +542,7 @@ def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[W
 
 
 def _has_any_token(path, tokens) -> bool:
-    from care_jax.data.nuplan_db import _query, check_schema, connect
+    from care_jax.data.nuplan.db import _query, check_schema, connect
 
     con = connect(path)
     try:
@@ -562,13 +563,13 @@ def _has_any_token(path, tokens) -> bool:
 # ----------------------------------------------------------------------------------------------
 
 
-def load_worlds(path) -> tuple[W.World, list[dict]]:
+def load_worlds(path) -> tuple[datatypes.World, list[dict]]:
     """Read a convert_log output back: (stacked World [n, ...], per-scenario info dicts)."""
     import json
 
     with np.load(path, allow_pickle=False) as z:
         infos = json.loads(bytes(z["__info__"]).decode())
-        ref = W.empty_world(W.WorldSizes(**infos["sizes"]))
+        ref = datatypes.empty_world(datatypes.WorldSizes(**infos["sizes"]))
         paths = jax.tree_util.tree_flatten_with_path(ref)
         leaves = [z[jax.tree_util.keystr(p)] for p, _ in paths[0]]
     return jax.tree_util.tree_unflatten(paths[1], leaves), infos["scenarios"]
@@ -588,12 +589,12 @@ def convert_log(db_path, map_root, out_dir, cfg: Any = None) -> dict:
 
     t0 = time.perf_counter()
     cfg = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg or {}))
-    sizes = W.WorldSizes.from_config(cfg.get("world"))
+    sizes = datatypes.WorldSizes.from_config(cfg.get("world"))
     f = ScenarioFilter.from_config(cfg.get("filter"))
     t = read_tables(db_path)
     nmap = _open_map(t, map_root)
     chosen = apply_filters(candidates(t, f), f)
-    ref_paths, treedef = jax.tree_util.tree_flatten_with_path(W.empty_world(sizes))
+    ref_paths, treedef = jax.tree_util.tree_flatten_with_path(datatypes.empty_world(sizes))
     keys = [jax.tree_util.keystr(p) for p, _ in ref_paths]
     arrays = {k: np.zeros((len(chosen),) + np.shape(v), np.asarray(v).dtype) for k, (_, v) in zip(keys, ref_paths)}
     infos, frames = [], 0

@@ -20,12 +20,13 @@ import math
 
 import numpy as np
 
-from care_jax import world as W
-from care_jax.data import synth_map as sm
-from care_jax.data.synth_scenarios import make_scene
-from care_jax.data.synth_sim import DT, simulate
+from care_jax import datatypes
+from care_jax.config_util import dataclass_from
+from care_jax.data.synthetic import road_map
+from care_jax.data.synthetic.scenarios import make_scene
+from care_jax.data.synthetic.simulation import DT, simulate
 
-SYNTHETIC_TYPES = tuple(W.SCENARIO_TYPES[:14])
+SYNTHETIC_TYPES = tuple(datatypes.SCENARIO_TYPES[:14])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +41,7 @@ class SyntheticConfig:
 
     @classmethod
     def from_config(cls, cfg) -> "SyntheticConfig":
-        return W._dataclass_from(cls, cfg)
+        return dataclass_from(cls, cfg)
 
 
 @dataclasses.dataclass
@@ -55,15 +56,15 @@ class GenerationInfo:
 
 def _resolve(cfg):
     if cfg is None:
-        return W.WorldSizes(), SyntheticConfig()
+        return datatypes.WorldSizes(), SyntheticConfig()
     if isinstance(cfg, SyntheticConfig):
-        return W.WorldSizes(), cfg
-    sizes = W.WorldSizes.from_config(cfg.world) if "world" in cfg else W.WorldSizes()
+        return datatypes.WorldSizes(), cfg
+    sizes = datatypes.WorldSizes.from_config(cfg.world) if "world" in cfg else datatypes.WorldSizes()
     syn = cfg.get("synthetic") if hasattr(cfg, "get") else None
     return sizes, SyntheticConfig.from_config(syn) if syn is not None else SyntheticConfig()
 
 
-def generate(seed: int, cfg=None, scenario_type: str | None = None) -> W.World:
+def generate(seed: int, cfg=None, scenario_type: str | None = None) -> datatypes.World:
     return generate_with_info(seed, cfg, scenario_type)[0]
 
 
@@ -93,7 +94,7 @@ def generate_with_info(seed: int, cfg=None, scenario_type: str | None = None):
         step_outs=int(sum(res.ped_started[p] for p, pd in enumerate(scene.peds) if pd.mode == "stepout")),
         stop_events=int(res.event_started[1:].sum()),
     )
-    return W.validate_world(world, sizes), info
+    return datatypes.validate_world(world, sizes), info
 
 
 # ---------------------------------------------------------------------------------------------
@@ -120,7 +121,7 @@ def boxes_overlap(c1, y1, l1, w1, c2, y2, l2, w2):
     return ~sep
 
 
-def ego_center(xy, yaw, r2c=W.PACIFICA_REAR_TO_CENTER):
+def ego_center(xy, yaw, r2c=datatypes.PACIFICA_REAR_TO_CENTER):
     return xy + r2c * np.stack([np.cos(yaw), np.sin(yaw)], -1)
 
 
@@ -147,7 +148,7 @@ def _agent_tracks(scene, res, T):
         valid.append(res.ped_valid)
         length.append(np.array([p.length for p in scene.peds]))
         width.append(np.array([p.width for p in scene.peds]))
-        typ.append(np.full(len(scene.peds), W.PEDESTRIAN))
+        typ.append(np.full(len(scene.peds), datatypes.PEDESTRIAN))
     return dict(xy=np.concatenate(xy).astype(float), yaw=np.concatenate(yaw).astype(float),
                 valid=np.concatenate(valid), length=np.concatenate(length), width=np.concatenate(width),
                 type=np.concatenate(typ))
@@ -158,7 +159,7 @@ def _ego_collisions(res, tr):
     if len(tr["type"]) == 0:
         return np.zeros(0, bool)
     c = ego_center(res.xy[0], res.yaw[0])
-    ov = boxes_overlap(c[None], res.yaw[0][None], W.PACIFICA_LENGTH, W.PACIFICA_WIDTH,
+    ov = boxes_overlap(c[None], res.yaw[0][None], datatypes.PACIFICA_LENGTH, datatypes.PACIFICA_WIDTH,
                        tr["xy"], tr["yaw"], tr["length"][:, None], tr["width"][:, None])
     return np.any(ov & tr["valid"], axis=1)
 
@@ -230,7 +231,7 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     tf = lambda p: np.asarray(p) @ R.T + off  # noqa: E731
     wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
-    w = W.empty_world(sizes)
+    w = datatypes.empty_world(sizes)
     m = scene.map
 
     # ego
@@ -243,7 +244,7 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     e.accel[:] = res.accel[0]
     yaw_rate = np.gradient(np.unwrap(eyaw), DT)
     speed = res.speed[0]
-    e.steer[:] = np.where(speed > 0.2, np.arctan(W.PACIFICA_WHEEL_BASE * yaw_rate / np.maximum(speed, 0.2)), 0.0)
+    e.steer[:] = np.where(speed > 0.2, np.arctan(datatypes.PACIFICA_WHEEL_BASE * yaw_rate / np.maximum(speed, 0.2)), 0.0)
     e.valid[:] = True
     ec = ego_center(exy, eyaw)
 
@@ -280,13 +281,13 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     for k, old in enumerate(chosen):
         lane = m.lanes[old]
         c = _resample(lane.pts, P)
-        nrm = sm.left_normals(c)
+        nrm = road_map.left_normals(c)
         ln_w.centerline[k] = tf(c)
         ln_w.left[k] = tf(c + lane.width / 2 * nrm)
         ln_w.right[k] = tf(c - lane.width / 2 * nrm)
         ln_w.point_valid[k] = True
         ln_w.valid[k] = True
-        ln_w.lane_type[k] = W.LANE_CONNECTOR if lane.connector else W.LANE
+        ln_w.lane_type[k] = datatypes.LANE_CONNECTOR if lane.connector else datatypes.LANE
         ln_w.speed_limit[k] = lane.speed_limit
         ln_w.has_speed_limit[k] = True
         succ = [new_idx[s] for s in lane.succ if s in new_idx][: sizes.max_successors]
@@ -322,9 +323,9 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     goal = np.array([exy[-1, 0], exy[-1, 1], eyaw[-1]], np.float32)
     w = w.replace(
         route=r.replace(goal=goal, has_goal=np.bool_(True)),
-        scenario_id=W.encode_id(f"synthetic-{seed:08d}"),
-        scenario_type=np.int32(W.SCENARIO_TYPES.index(stype)),
-        source=np.int32(W.SOURCES.index("synthetic")),
+        scenario_id=datatypes.encode_id(f"synthetic-{seed:08d}"),
+        scenario_type=np.int32(datatypes.SCENARIO_TYPES.index(stype)),
+        source=np.int32(datatypes.SOURCES.index("synthetic")),
         num_valid_steps=np.int32(T),
     )
     return _cast(w)
@@ -334,5 +335,5 @@ def _cast(w):
     """Cast every leaf to the dtype of the empty world (float32 / int32 / bool)."""
     import jax
 
-    ref = W.empty_world(W.world_sizes(w))
+    ref = datatypes.empty_world(datatypes.world_sizes(w))
     return jax.tree_util.tree_map(lambda x, r: np.asarray(x).astype(np.asarray(r).dtype), w, ref)

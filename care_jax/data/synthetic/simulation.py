@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from care_jax.data.synth_map import RoadMap
+from care_jax.data.synthetic.road_map import RoadMap
 
 DT = 0.1
 DS_PATH = 0.5

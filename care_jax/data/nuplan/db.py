@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from care_jax import world as W
+from care_jax import datatypes
 
 
 class NuPlanError(ValueError):
@@ -46,15 +46,15 @@ REQUIRED_COLUMNS: dict[str, tuple[str, ...]] = {
 
 # Category name -> World agent type (devkit: vehicle/pedestrian/bicycle are agents, the rest static).
 CATEGORY_TO_TYPE = {
-    "vehicle": W.VEHICLE,
-    "pedestrian": W.PEDESTRIAN,
-    "bicycle": W.BICYCLE,
-    "traffic_cone": W.STATIC,
-    "barrier": W.STATIC,
-    "czone_sign": W.STATIC,
-    "generic_object": W.STATIC,
+    "vehicle": datatypes.VEHICLE,
+    "pedestrian": datatypes.PEDESTRIAN,
+    "bicycle": datatypes.BICYCLE,
+    "traffic_cone": datatypes.STATIC,
+    "barrier": datatypes.STATIC,
+    "czone_sign": datatypes.STATIC,
+    "generic_object": datatypes.STATIC,
 }
-_TL_CODES = {"green": W.TL_GREEN, "yellow": W.TL_YELLOW, "red": W.TL_RED}
+_TL_CODES = {"green": datatypes.TL_GREEN, "yellow": datatypes.TL_YELLOW, "red": datatypes.TL_RED}
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -262,7 +262,7 @@ def _read_tables(path: str, light: bool) -> LogTables:
         tags = _query(con, path, "SELECT lidar_pc_token, type FROM scenario_tag")
         tag_pairs = sorted((row_of[bytes(r[0])], str(r[1])) for r in tags if r[1] is not None and bytes(r[0]) in row_of)
         tls = [] if light else _query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
-        tl = [(row_of[bytes(r[0])], int(r[1]), _TL_CODES.get(str(r[2]).lower(), W.TL_UNKNOWN))
+        tl = [(row_of[bytes(r[0])], int(r[1]), _TL_CODES.get(str(r[2]).lower(), datatypes.TL_UNKNOWN))
               for r in tls if r[1] is not None and bytes(r[0]) in row_of]
 
         boxes = [] if light else _query(
@@ -296,7 +296,7 @@ def _read_tables(path: str, light: bool) -> LogTables:
         bad = ~(np.all(np.isfinite(bx), -1) & np.isfinite(byaw) & np.isfinite(blen) & np.isfinite(bwid))
         if np.any(bad):
             raise NuPlanError(f"{path}: {int(bad.sum())} lidar_box row(s) with non-finite x, y, yaw, length or width")
-        static = track_type[b_track] == W.STATIC if len(b_track) else np.zeros((0,), bool)
+        static = track_type[b_track] == datatypes.STATIC if len(b_track) else np.zeros((0,), bool)
         bvel = np.where(static[:, None] | ~np.isfinite(bvel), 0.0, bvel)
     finally:
         con.close()

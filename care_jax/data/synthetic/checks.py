@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import savgol_filter
 
-from care_jax import world as W
-from care_jax.data.synthetic import boxes_overlap, ego_center
+from care_jax import datatypes
+from care_jax.data.synthetic.generator import boxes_overlap, ego_center
 
 DT = 0.1
 
@@ -121,13 +121,13 @@ def red_light_crossings(w) -> int:
     front = np.asarray(e.xy, float) + (float(e.rear_to_center) + float(e.length) / 2) * np.stack([np.cos(yaw), np.sin(yaw)], -1)
     ln = w.lanes
     count = 0
-    for k in np.nonzero(np.asarray(ln.valid) & (np.asarray(ln.lane_type) == W.LANE_CONNECTOR))[0]:
+    for k in np.nonzero(np.asarray(ln.valid) & (np.asarray(ln.lane_type) == datatypes.LANE_CONNECTOR))[0]:
         c = np.asarray(ln.centerline[k], float)
         start, h = c[0], c[1] - c[0]
         h = h / max(np.linalg.norm(h), 1e-9)
         lon = (front - start) @ h
         lat = (front - start) @ np.array([-h[1], h[0]])
         cross = (lon[:-1] < 0) & (lon[1:] >= 0) & (np.abs(lat[1:]) < 1.5)
-        red = np.asarray(ln.tl_state[k, 1:]) == W.TL_RED
+        red = np.asarray(ln.tl_state[k, 1:]) == datatypes.TL_RED
         count += int(np.sum(cross & red))
     return count

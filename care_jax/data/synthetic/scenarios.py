@@ -14,14 +14,14 @@ import math
 
 import numpy as np
 
-from care_jax import world as W
-from care_jax.data import synth_map as sm
-from care_jax.data.synth_sim import PedSpec, VehicleSpec
+from care_jax import datatypes
+from care_jax.data.synthetic import road_map
+from care_jax.data.synthetic.simulation import PedSpec, VehicleSpec
 
 
 @dataclasses.dataclass
 class Scene:
-    map: sm.RoadMap
+    map: road_map.RoadMap
     vehicles: list  # VehicleSpec, ego first
     peds: list  # PedSpec
     statics: list  # (x, y, yaw, length, width)
@@ -50,9 +50,9 @@ def truck_dims(rng):
 def ego_spec(rng, lanes, s, v, limit, **kw):
     hi = kw.pop("v_factor", (0.86, 0.98))
     base = dict(
-        lanes=lanes, s=s, v=v, length=W.PACIFICA_LENGTH, width=W.PACIFICA_WIDTH, v_des=limit * rng.uniform(*hi),
+        lanes=lanes, s=s, v=v, length=datatypes.PACIFICA_LENGTH, width=datatypes.PACIFICA_WIDTH, v_des=limit * rng.uniform(*hi),
         headway=rng.uniform(1.3, 1.9), gap0=rng.uniform(2.5, 3.5), a_max=rng.uniform(1.0, 1.6),
-        b_comf=rng.uniform(1.6, 2.4), alat=rng.uniform(1.8, 2.6), b_max=4.0, c_off=W.PACIFICA_REAR_TO_CENTER,
+        b_comf=rng.uniform(1.6, 2.4), alat=rng.uniform(1.8, 2.6), b_max=4.0, c_off=datatypes.PACIFICA_REAR_TO_CENTER,
     )
     base.update(kw)
     return VehicleSpec(**base)
@@ -140,7 +140,7 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
     cands = [a for a in arms if (a + target) % 4 in arms]
     ego_arm = int(rng.choice(cands))
     # the exit arm is long enough for 15 s at the speed limit
-    m = sm.build_intersection(rng, n_arms, n_in, n_out, width, arm_len, limit, long_arm=(ego_arm + target) % 4,
+    m = road_map.build_intersection(rng, n_arms, n_in, n_out, width, arm_len, limit, long_arm=(ego_arm + target) % 4,
                               long_len=max(arm_len, 15.0 * limit + 40.0))
     k = 0 if turn == "L" else (n_in - 1 if turn == "R" else int(rng.integers(min(n_in, n_out))))
     in_chain = m.info["arm_ids"][ego_arm]["bwd"][k]
@@ -154,26 +154,26 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
     # light schedule and ego start
     if mode == "start_red":
         t_sw = rng.uniform(2.5, 6.0)
-        tl = sm.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw)
+        tl = road_map.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw)
         queue_pos = 0 if rng.random() < 0.6 else 1
         ego_front = line - rng.uniform(1.0, 2.5) - queue_pos * rng.uniform(7.0, 9.0)
         ego_v = 0.0
     elif mode == "queue":
         t_sw = rng.uniform(9.0, 14.0)
-        tl = sm.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw)
+        tl = road_map.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw)
         queue_pos = int(rng.integers(1, 4))
         ego_front = line - 1.5 - queue_pos * rng.uniform(7.0, 8.5)
         ego_v = 0.0
     elif mode == "stop_lead":
         t_y = rng.uniform(1.0, 3.5)
         g = rng.uniform(10, 16)
-        tl = sm.traffic_light_schedule(rng, T, 0.1, g_ego, t_y - g, green=(g, g))
+        tl = road_map.traffic_light_schedule(rng, T, 0.1, g_ego, t_y - g, green=(g, g))
         queue_pos = 0
         ego_v = limit * rng.uniform(0.5, 0.7)
         ego_front = line - rng.uniform(45, 65)
     else:  # approach on green
         t_sw = -rng.uniform(0.0, 3.0)
-        tl = sm.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw, green=(14.0, 18.0))
+        tl = road_map.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw, green=(14.0, 18.0))
         queue_pos = 0
         ego_v = limit * rng.uniform(0.3, 0.6)
         ego_front = line - rng.uniform(25, 45)
@@ -188,7 +188,7 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
             ego_front = s_q + 2.5 - rng.uniform(0.0, 0.5)
         else:
             ego_front = min(ego_front, s_q - 10.0)
-    ego_s = ego_front - W.PACIFICA_LENGTH / 2 - W.PACIFICA_REAR_TO_CENTER
+    ego_s = ego_front - datatypes.PACIFICA_LENGTH / 2 - datatypes.PACIFICA_REAR_TO_CENTER
     ego = ego_spec(rng, ego_lanes, ego_s, ego_v, limit, **ego_kw)
     vehicles = [ego]
     dens = opts.traffic_gap * (0.6 if stype == "near_multiple_vehicles" else 1.0)
@@ -198,7 +198,7 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
         ln_line = chain_len(m, chain)
         taken = []
         if a == ego_arm and kk == k:
-            taken.append((ego_front - W.PACIFICA_LENGTH / 2, W.PACIFICA_LENGTH / 2))
+            taken.append((ego_front - datatypes.PACIFICA_LENGTH / 2, datatypes.PACIFICA_LENGTH / 2))
         specs = []
         if queue_first:  # vehicles waiting ahead of the ego at the line
             for s_c, dims in queue:
@@ -307,9 +307,9 @@ def intersection_statics(rng, m):
         off = -(m.info["n_out"] * m.info["width"] + rng.uniform(1.5, 3.0))
         p = (m.info["r_stop"] + rng.uniform(10, 80)) * u + off * n
         if rng.random() < 0.5:  # parked car at the kerb
-            out.append((p[0], p[1], ang, rng.uniform(4.3, 5.0), rng.uniform(1.8, 2.0), W.VEHICLE))
+            out.append((p[0], p[1], ang, rng.uniform(4.3, 5.0), rng.uniform(1.8, 2.0), datatypes.VEHICLE))
         else:  # cone / barrier
-            out.append((p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(0.4, 1.5), rng.uniform(0.4, 0.6), W.STATIC))
+            out.append((p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(0.4, 1.5), rng.uniform(0.4, 0.6), datatypes.STATIC))
     return out
 
 
@@ -346,7 +346,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     if stype == "traversing_pickup_dropoff":
         b0 = ego_start + rng.uniform(30, 60)
         bay = (b0, b0 + rng.uniform(50, 80))
-    m = sm.build_road(rng, length, curve, n_fwd, n_bwd, width, limit, crosswalk_at=cross_at, bay=bay)
+    m = road_map.build_road(rng, length, curve, n_fwd, n_bwd, width, limit, crosswalk_at=cross_at, bay=bay)
     ids = m.info["ids"]
     k = int(rng.integers(n_fwd))
     if stype == "traversing_pickup_dropoff":
@@ -361,7 +361,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                       lc_rear_gap=rng.uniform(7.0, 10.0), lc_front_gap=rng.uniform(8.0, 12.0), lc_rear_time=1.5)
     ego = ego_spec(rng, ego_lanes, ego_start, ego_v, limit, **ego_kw)
     vehicles.append(ego)
-    ego_c = ego_start + W.PACIFICA_REAR_TO_CENTER
+    ego_c = ego_start + datatypes.PACIFICA_REAR_TO_CENTER
     dens = opts.traffic_gap * (0.45 if stype == "near_multiple_vehicles" else 1.0)
     total = chain_len(m, ego_lanes)
     slow = stype in ("near_multiple_vehicles", "stationary_in_traffic")
@@ -371,7 +371,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                           "stationary_in_traffic", "low_magnitude_speed") or rng.random() < 0.5
     if stype == "changing_lane":
         want_lead = rng.random() < 0.7
-    taken_ego = [(ego_c, W.PACIFICA_LENGTH / 2)]
+    taken_ego = [(ego_c, datatypes.PACIFICA_LENGTH / 2)]
     if want_lead:
         dims = truck_dims(rng) if stype == "behind_long_vehicle" else car_dims(rng)
         if stype == "stationary_in_traffic":
@@ -382,7 +382,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
         else:
             lv = ego_v * rng.uniform(0.8, 1.1)
             gap = ego.gap0 + ego.headway * ego_v * rng.uniform(0.9, 2.0) + rng.uniform(0, 10)
-        s_l = ego_c + W.PACIFICA_LENGTH / 2 + gap + dims[0] / 2
+        s_l = ego_c + datatypes.PACIFICA_LENGTH / 2 + gap + dims[0] / 2
         lead = agent_spec(rng, ego_lanes, s_l, lv, limit, dims)
         lead.v_des = max(2.0, min(lead.v_des, ego.v_des * rng.uniform(0.6, 0.95)))
         if low:
@@ -448,7 +448,7 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                     continue  # never right in front of / under the ego
                 if all(abs(s_b - o) > 15.0 for o in occupied):
                     bike = agent_spec(rng, chain, s_b, rng.uniform(3.0, 5.5), limit, (rng.uniform(1.6, 1.9), rng.uniform(0.6, 0.8)),
-                                      agent_type=W.BICYCLE, lat0=-(width / 2 - 0.7))
+                                      agent_type=datatypes.BICYCLE, lat0=-(width / 2 - 0.7))
                     bike.v_des = rng.uniform(4.0, 6.5)
                     vehicles.append(bike)
                     break
@@ -482,12 +482,12 @@ def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
     peds, statics = [], []
 
     def at(sig, off):
-        i = int(np.clip(sig / sm.DS, 0, len(ref) - 1))
+        i = int(np.clip(sig / road_map.DS, 0, len(ref) - 1))
         return ref[i] + off * nrm[i]
 
     # crosswalk users
     if "crosswalk_idx" in m.info:
-        ci = m.info["crosswalk_idx"] * sm.DS
+        ci = m.info["crosswalk_idx"] * road_map.DS
         for j in range(int(rng.integers(1, 5))):
             mode = ["walk", "polite", "stepout"][int(rng.integers(3))] if j else "walk"
             a, b = at(ci + rng.uniform(-1, 1), right_edge - 2.5), at(ci + rng.uniform(-1, 1), left_edge + 2.5)
@@ -503,14 +503,14 @@ def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
     # pickup bay: stopped cars and people around them
     if "bay" in m.info:
         b0, b1 = m.info["bay"]
-        sig = b0 * sm.DS + 10.0
-        while sig < b1 * sm.DS - 10.0:
+        sig = b0 * road_map.DS + 10.0
+        while sig < b1 * road_map.DS - 10.0:
             dims = car_dims(rng)
             if rng.random() < 0.7:
                 p = at(sig, right_edge - 1.6)
                 p2 = at(sig + 1.0, right_edge - 1.6)
                 yaw = math.atan2(p2[1] - p[1], p2[0] - p[0])
-                statics.append((p[0], p[1], yaw, dims[0], dims[1], W.VEHICLE))
+                statics.append((p[0], p[1], yaw, dims[0], dims[1], datatypes.VEHICLE))
                 if rng.random() < 0.4:
                     pa = at(sig + dims[0] / 2 + 0.8, right_edge - 4.5)
                     pb = at(sig + dims[0] / 2 + 0.8, right_edge - 2.9)
@@ -520,7 +520,7 @@ def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
         if rng.random() < 0.7:
             chain = m.info["ids"]["fwd"][n_fwd - 1]
             dims = car_dims(rng)
-            s_p = b1 * sm.DS - 6.0
+            s_p = b1 * road_map.DS - 6.0
             limit = m.lanes[chain[0]].speed_limit
             pull = agent_spec(rng, chain, s_p, 0.0, limit, dims, lat0=-(w / 2 + 1.6), lc_to=0.0, lc_slot=0)
             pull.lc_tmin, pull.lc_dur = rng.uniform(0.5, 6.0), rng.uniform(3.0, 4.5)
@@ -546,9 +546,9 @@ def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
         if rng.random() < 0.5:
             p2 = at(sig + 1, off)
             yaw = math.atan2(p2[1] - p[1], p2[0] - p[0])
-            statics.append((p[0], p[1], yaw, rng.uniform(4.3, 5.0), rng.uniform(1.8, 2.0), W.VEHICLE))
+            statics.append((p[0], p[1], yaw, rng.uniform(4.3, 5.0), rng.uniform(1.8, 2.0), datatypes.VEHICLE))
         else:
-            statics.append((p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(0.4, 1.2), rng.uniform(0.4, 0.6), W.STATIC))
+            statics.append((p[0], p[1], rng.uniform(-np.pi, np.pi), rng.uniform(0.4, 1.2), rng.uniform(0.4, 0.6), datatypes.STATIC))
     return peds, statics
 
 

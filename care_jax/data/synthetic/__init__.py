@@ -1,0 +1,16 @@
+"""The built-in synthetic worlds: 14 nuPlan scenario types on procedurally built roads and
+intersections, IDM-like traffic, pedestrians and traffic lights (docs/synthetic.md).
+
+  road_map    roads, lanes, intersections and traffic-light schedules
+  scenarios   the scene of each scenario type (ego, vehicles, pedestrians, statics)
+  simulation  the expert and the other agents driven along their paths
+  generator   a scene -> one World (`generate`, `generate_with_info`)
+  checks      what a clean expert must satisfy (collisions, comfort, drivable area, red lights)
+"""
+
+from care_jax.data.synthetic.generator import (
+    SYNTHETIC_TYPES, GenerationInfo, SyntheticConfig, boxes_overlap, ego_center, generate, generate_with_info,
+)
+
+__all__ = ["SYNTHETIC_TYPES", "GenerationInfo", "SyntheticConfig", "boxes_overlap", "ego_center", "generate",
+           "generate_with_info"]
