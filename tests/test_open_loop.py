@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from care_jax import testing
+from care_jax import geometry, testing
 from care_jax.metrics import open_loop
 _ols = jax.jit(open_loop.ols)
 
@@ -90,7 +90,7 @@ def test_ols_rigid_motion_invariant(tx, ty, rot, seed):
     plans = (expert + rng.normal(size=expert.shape) * [3, 3, 0.3]).astype(np.float32)
 
     def move(p):
-        xy = np.asarray(open_loop.G.rotate(jnp.asarray(p[..., :2]), rot)) + [tx, ty]
+        xy = np.asarray(geometry.rotate(jnp.asarray(p[..., :2]), rot)) + [tx, ty]
         return np.concatenate([xy, p[..., 2:] + rot], -1).astype(np.float32)
 
     a, b = _ols(plans, expert), _ols(move(plans), move(expert))
