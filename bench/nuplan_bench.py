@@ -31,7 +31,7 @@ sys.path.insert(0, str(REPO / "tests"))
 
 from care_jax import datatypes  # noqa: E402
 from care_jax.data import nuplan  # noqa: E402
-from care_jax.data.nuplan import city_map  # noqa: E402
+from care_jax.data.nuplan import graph  # noqa: E402
 from care_jax.data.nuplan.db import read_tables  # noqa: E402
 
 DEVKIT_SAMPLES_PER_S_PER_CORE = 1e6 / (20 * 3600 * 48)
@@ -172,20 +172,20 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         feats, t_gen = timed(lambda: grid_features(args.grid), 1)
         n_obj = len(feats["lanes_polygons"]) + len(feats["lane_connectors"])
-        gpkg = Path(d) / "maps" / "us-pa-pittsburgh-hazelwood" / "9.17.1937" / "map.gpkg"
-        gpkg.parent.mkdir(parents=True)
-        _, t_write = timed(lambda: write_map(str(gpkg), geographic=True, features=feats), 1)
-        city_map._load_map_cached.cache_clear()
-        m, t_load = timed(lambda: city_map._load_map(str(gpkg)))  # uncached load
-        city_map.load_map(gpkg)  # and fill the cache used below
+        gpkg_path = Path(d) / "maps" / "us-pa-pittsburgh-hazelwood" / "9.17.1937" / "map.gpkg"
+        gpkg_path.parent.mkdir(parents=True)
+        _, t_write = timed(lambda: write_map(str(gpkg_path), geographic=True, features=feats), 1)
+        graph.clear_map_cache()
+        m, t_load = timed(lambda: graph.load_map_uncached(str(gpkg_path)))  # uncached load
+        graph.load_map(gpkg_path)  # and fill the cache used below
         print(f"  synthetic map: {n_obj} lanes+connectors, {sum(len(v) for v in feats.values())} features, "
-              f"{gpkg.stat().st_size / 1e6:.1f} MB; load (WKB + UTM + graph) {t_load:.2f} s")
+              f"{gpkg_path.stat().st_size / 1e6:.1f} MB; load (WKB + UTM + graph) {t_load:.2f} s")
         db = Path(d) / "synthetic_log.db"
         write_log(str(db), duration_s=60.0, x0=-10.0, epsg=EPSG,
                   tags={r: ["stopping_with_lead"] for r in range(100, 1100, 20)})
         for label, mr in (("synthetic log, no map", None), ("synthetic log + city map", Path(d) / "maps")):
             def run():
-                city_map.load_map(gpkg)._resampled.clear()  # cold lane cache on every run (reuse only within it)
+                graph.load_map(gpkg_path).clear_resample_cache()  # cold lane cache on every run (reuse only within it)
                 return list(nuplan.iter_records(db, mr, scenario_types=nuplan.CHALLENGE_TYPES, all_scenes=True))
 
             recs, t = timed(run, key=label)

@@ -38,6 +38,12 @@ def to_world(xy: jax.Array, origin: jax.Array, yaw: jax.Array) -> jax.Array:
     return rotate(xy, yaw) + origin
 
 
+def box_center(xy: jax.Array, yaw: jax.Array, rear_to_center) -> jax.Array:
+    """Box centres [..., 2] of vehicles whose reference point (rear axle) is at xy [..., 2] with
+    heading yaw [...]: `rear_to_center` metres ahead along the heading."""
+    return xy + rear_to_center * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+
+
 def box_corners(center: jax.Array, yaw: jax.Array, length: jax.Array, width: jax.Array) -> jax.Array:
     """Corners [..., 4, 2] of oriented boxes, counter-clockwise from front-left."""
     center, yaw, length, width = (jnp.asarray(x, jnp.float32) for x in (center, yaw, length, width))

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from care_jax import datatypes
 from care_jax.data import nuplan as nuplan_lib
+from care_jax.data.nuplan import db as nuplan_db
 from care_jax.data.nuplan.db import NuPlanError, read_tables
 from test_nuplan_map import BASE, EPSG, write_log, write_map
 
@@ -441,7 +442,7 @@ def test_split_scenarios_from_installation(nuplan_root):
     with pytest.raises(ValueError, match="unknown nuPlan split"):
         list(nuplan_lib.split_scenarios("val15", root))
     db = root / "nuplan-v1.1" / "splits" / "test" / "synthetic_log.db"
-    assert nuplan_lib._has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not nuplan_lib._has_any_token(db, ["00" * 8])
+    assert nuplan_db.has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not nuplan_db.has_any_token(db, ["00" * 8])
     light = read_tables(db, light=True)
     assert len(light.box_row) == 0 and len(light.tl_row) == 0 and light.num_rows == len(meta["tokens"])
 

@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon, box
 
-from care_jax.data.nuplan import city_map
+from care_jax.data.nuplan import crop, gpkg, graph
 EPSG = 32617
 BASE = np.array([589000.0, 4474000.0])  # UTM 17N, Pittsburgh
 
@@ -121,7 +121,7 @@ def _to_stored(geom, geographic: bool):
     def fn(xy):
         xy = xy + BASE
         if geographic:
-            lon, lat = city_map.utm_to_lonlat(xy[:, 0], xy[:, 1], EPSG)
+            lon, lat = gpkg.utm_to_lonlat(xy[:, 0], xy[:, 1], EPSG)
             return np.stack([lon, lat], -1)
         return xy
     return shapely.transform(geom, fn)
@@ -167,7 +167,7 @@ def write_map(path, geographic: bool = True, features=None, drop_layers=(), drop
                     (layer, layer, srs_id))
         con.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (layer, gtype, srs_id))
         for fields, geom in features.get(layer, []):
-            vals = [fields.get(c) for c in cols] + [city_map.to_gpkg_blob(_to_stored(geom, geographic), srs_id)]
+            vals = [fields.get(c) for c in cols] + [gpkg.to_gpkg_blob(_to_stored(geom, geographic), srs_id)]
             ph = ", ".join("?" * len(vals))
             con.execute(f'INSERT INTO "{layer}" ({", ".join(chr(34) + c + chr(34) for c in cols)}, geom) VALUES ({ph})', vals)
     con.commit()
@@ -314,7 +314,7 @@ def test_utm_matches_independent_formula_and_meridian_arc():
     rng = np.random.default_rng(0)
     lon = -81 + rng.uniform(-2.5, 2.5, 200)
     lat = rng.uniform(38, 43, 200)
-    e, n = city_map.lonlat_to_utm(lon, lat, 32617)
+    e, n = gpkg.lonlat_to_utm(lon, lat, 32617)
     e_ref, n_ref = _snyder_utm(lon, lat, 17)
     assert np.max(np.hypot(e - e_ref, n - n_ref)) < 0.05  # Snyder's series is good to cm within 2.5 deg
     # on the central meridian northing = k0 * meridian arc, integrated numerically (Simpson)
@@ -323,21 +323,21 @@ def test_utm_matches_independent_formula_and_meridian_arc():
     p = np.linspace(0.0, math.radians(40.0), 20001)
     g = a * (1 - e2) / (1 - e2 * np.sin(p) ** 2) ** 1.5
     arc = (p[1] - p[0]) / 3 * (g[0] + g[-1] + 4 * g[1:-1:2].sum() + 2 * g[2:-1:2].sum())
-    e40, n40 = city_map.lonlat_to_utm(np.array([-81.0]), np.array([40.0]), 32617)
+    e40, n40 = gpkg.lonlat_to_utm(np.array([-81.0]), np.array([40.0]), 32617)
     assert abs(n40[0] - 0.9996 * arc) < 1e-3 and abs(e40[0] - 500000) < 1e-6
     # inverse
-    lon2, lat2 = city_map.utm_to_lonlat(e, n, 32617)
+    lon2, lat2 = gpkg.utm_to_lonlat(e, n, 32617)
     assert np.max(np.abs(lon2 - lon)) < 1e-9 and np.max(np.abs(lat2 - lat)) < 1e-9
     with pytest.raises(ValueError):
-        city_map.utm_zone_of_epsg(4326)
+        gpkg.utm_zone_of_epsg(4326)
 
 
 def test_parse_epsg():
-    assert city_map.parse_epsg("epsg:32617") == 32617
-    assert city_map.parse_epsg("EPSG: 32648") == 32648
-    assert city_map.parse_epsg("+proj=utm +zone=11 +datum=WGS84") == 32611
-    assert city_map.parse_epsg("+proj=utm +zone=11 +south") == 32711
-    assert city_map.parse_epsg("web mercator") is None
+    assert gpkg.parse_epsg("epsg:32617") == 32617
+    assert gpkg.parse_epsg("EPSG: 32648") == 32648
+    assert gpkg.parse_epsg("+proj=utm +zone=11 +datum=WGS84") == 32611
+    assert gpkg.parse_epsg("+proj=utm +zone=11 +south") == 32711
+    assert gpkg.parse_epsg("web mercator") is None
 
 
 @given(st.sampled_from([0, 1, 2, 3, 4]), st.booleans())
@@ -346,22 +346,22 @@ def test_gpkg_header_strip(env_kind, big_endian):
     geom = LineString([(1.0, 2.0), (3.5, -4.0)])
     wkb = shapely.to_wkb(geom, byte_order=0 if big_endian else 1)
     flags = (env_kind << 1) | (0 if big_endian else 1)
-    blob = b"GP" + bytes([0, flags]) + struct.pack(">i" if big_endian else "<i", 4326) + bytes(city_map._ENVELOPE_BYTES[env_kind]) + wkb
-    assert shapely.from_wkb(city_map.strip_gpkg_header(blob)).equals(geom)
+    blob = b"GP" + bytes([0, flags]) + struct.pack(">i" if big_endian else "<i", 4326) + bytes(gpkg.ENVELOPE_BYTES[env_kind]) + wkb
+    assert shapely.from_wkb(gpkg.strip_gpkg_header(blob)).equals(geom)
 
 
 def test_gpkg_header_errors():
     with pytest.raises(ValueError, match="magic"):
-        city_map.strip_gpkg_header(b"XX\x00\x01abcdefgh")
+        gpkg.strip_gpkg_header(b"XX\x00\x01abcdefgh")
     with pytest.raises(ValueError, match="envelope"):
-        city_map.strip_gpkg_header(b"GP\x00" + bytes([7 << 1]) + b"\x00" * 20)
-    blob = city_map.to_gpkg_blob(LineString([(0, 0), (1, 1)]), 4326)
-    assert blob[:2] == b"GP" and shapely.from_wkb(city_map.strip_gpkg_header(blob)).equals(LineString([(0, 0), (1, 1)]))
+        gpkg.strip_gpkg_header(b"GP\x00" + bytes([7 << 1]) + b"\x00" * 20)
+    blob = gpkg.to_gpkg_blob(LineString([(0, 0), (1, 1)]), 4326)
+    assert blob[:2] == b"GP" and shapely.from_wkb(gpkg.strip_gpkg_header(blob)).equals(LineString([(0, 0), (1, 1)]))
 
 
 @pytest.fixture(params=[True, False], ids=["lonlat", "utm"])
 def fixture_map(request, tmp_path):
-    return city_map.load_map(write_map(str(tmp_path / "map.gpkg"), geographic=request.param)), request.param
+    return graph.load_map(write_map(str(tmp_path / "map.gpkg"), geographic=request.param)), request.param
 
 
 def test_map_reads_lanes_connectors_graph(fixture_map):
@@ -395,7 +395,7 @@ def test_fill_map_crops_into_world(fixture_map):
     w = datatypes.empty_world(sizes)
     path = BASE + np.stack([np.linspace(-10, 80, 50), np.zeros(50)], -1)
     origin = BASE + np.array([5.0, 0.0])
-    w, idx = city_map.fill_map(w, m, path, origin, ["100", "300", "200"], sizes, radius=50.0)
+    w, idx = crop.fill_map(w, m, path, origin, ["100", "300", "200"], sizes, radius=50.0)
     ln = w.lanes
     ids = {int(ln.lane_id[j]): j for j in range(5) if ln.valid[j]}
     # within 50 m of the path: 10, 11 (on it / 3.5 m), 40 (20 m), connectors 30/31 (20 m), lane 20 (40 m):
@@ -431,13 +431,13 @@ def test_find_map_layout(tmp_path):
     d = tmp_path / "maps" / loc / "9.17.1937"
     d.mkdir(parents=True)
     write_map(str(d / "map.gpkg"))
-    assert city_map.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
+    assert gpkg.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
     (tmp_path / "maps" / "nuplan-maps-v1.0.json").write_text('{"%s": {"version": "9.17.1937"}}' % loc)
-    assert city_map.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
+    assert gpkg.find_map(tmp_path / "maps", loc) == d / "map.gpkg"
     with pytest.raises(NuPlanError, match="us-ma-boston"):
-        city_map.find_map(tmp_path / "maps", "us-ma-boston")
+        gpkg.find_map(tmp_path / "maps", "us-ma-boston")
     with pytest.raises(NuPlanError, match="map root not found"):
-        city_map.find_map(tmp_path / "nowhere", loc)
+        gpkg.find_map(tmp_path / "nowhere", loc)
 
 
 @pytest.mark.parametrize("kind,match", [
@@ -470,29 +470,29 @@ def test_map_errors_name_file_and_expectation(tmp_path, kind, match):
     elif kind == "not_sqlite":
         p.write_bytes(b"PK\x03\x04 this is a zip, not a map" * 10)
     with pytest.raises(NuPlanError, match=match) as ei:
-        city_map.load_map(p)
+        graph.load_map(p)
     assert str(p) in str(ei.value)
 
 
 def test_ego_crs_checked(tmp_path):
-    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
+    m = graph.load_map(write_map(str(tmp_path / "map.gpkg")))
     xy = BASE + np.array([[10.0, 0.0], [50.0, 1.0]])
-    city_map.check_log_crs(m, xy, np.array([EPSG, EPSG]), "log.db")
+    graph.check_log_crs(m, xy, np.array([EPSG, EPSG]), "log.db")
     with pytest.raises(NuPlanError, match="EPSG:32617"):
-        city_map.check_log_crs(m, xy, np.array([32618, 32618]), "log.db")
+        graph.check_log_crs(m, xy, np.array([32618, 32618]), "log.db")
     with pytest.raises(NuPlanError, match="outside map"):
-        city_map.check_log_crs(m, xy + 5000.0, np.array([EPSG, EPSG]), "log.db")
+        graph.check_log_crs(m, xy + 5000.0, np.array([EPSG, EPSG]), "log.db")
 
 
 def test_polygon_points_caps_vertices():
     circle = shapely.Point(0, 0).buffer(10.0, quad_segs=64)
-    pts = city_map.polygon_points(circle, 16)
+    pts = crop.polygon_points(circle, 16)
     assert 3 <= len(pts) <= 16
     assert shapely.Polygon(pts).area == pytest.approx(circle.area, rel=0.05)
 
 
 def test_roadblock_graph_direction(tmp_path):
-    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
+    m = graph.load_map(write_map(str(tmp_path / "map.gpkg")))
     assert m.rb_out[("rb", 100)] == [("rbc", 300)] and m.rb_out[("rbc", 300)] == [("rb", 200)]
     assert m.rb_in[("rb", 200)] == [("rbc", 300)] and m.rb_out[("rb", 200)] == []
     lanes_of = {n: sorted(int(m.obj_id[k]) for k in ks) for n, ks in m.rb_lanes.items()}
@@ -509,19 +509,19 @@ def test_roadblock_graph_direction(tmp_path):
     (["9999", "200"], (50.0, 0.0), 0.0, ["100", "300", "200"]),  # unknown ids are dropped
 ])
 def test_route_correction(tmp_path, route, ego, yaw, expected):
-    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
-    assert city_map.correct_route(m, route, BASE + np.array(ego), yaw) == expected
+    m = graph.load_map(write_map(str(tmp_path / "map.gpkg")))
+    assert graph.correct_route(m, route, BASE + np.array(ego), yaw) == expected
 
 
 def test_route_correction_in_world(tmp_path):
-    m = city_map.load_map(write_map(str(tmp_path / "map.gpkg")))
+    m = graph.load_map(write_map(str(tmp_path / "map.gpkg")))
     sizes = datatypes.WorldSizes()
     path = BASE + np.stack([np.linspace(10, 200, 40), np.zeros(40)], -1)
-    route = city_map.correct_route(m, ["200"], path[0], 0.0)
-    w, _ = city_map.fill_map(datatypes.empty_world(sizes), m, path, BASE, route, sizes)
+    route = graph.correct_route(m, ["200"], path[0], 0.0)
+    w, _ = crop.fill_map(datatypes.empty_world(sizes), m, path, BASE, route, sizes)
     on = {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)}
     assert on == {10, 11, 30, 31, 20}
-    w, _ = city_map.fill_map(datatypes.empty_world(sizes), m, path, BASE, ["200"], sizes)
+    w, _ = crop.fill_map(datatypes.empty_world(sizes), m, path, BASE, ["200"], sizes)
     assert {int(w.lanes.lane_id[j]) for j in np.flatnonzero(w.lanes.on_route)} == {20}
 
 
@@ -544,7 +544,7 @@ def test_fuzz_corrupted_map_only_nuplan_error(tmp_path_factory, small_map_bytes,
     p = tmp_path_factory.getbasetemp() / f"corrupt_map_{next(_FUZZ)}.gpkg"
     p.write_bytes(bytes(data))
     try:
-        m = city_map.load_map(p)
+        m = graph.load_map(p)
     except NuPlanError:
         return
     assert m.epsg == EPSG
@@ -556,4 +556,4 @@ def test_fuzz_random_bytes_map(tmp_path_factory, data):
     p = tmp_path_factory.getbasetemp() / f"random_map_{next(_FUZZ)}.gpkg"
     p.write_bytes(data)
     with pytest.raises(NuPlanError):
-        city_map.load_map(p)
+        graph.load_map(p)

@@ -171,11 +171,29 @@ def check_schema(con: sqlite3.Connection, path, required=REQUIRED_COLUMNS, what=
         raise NuPlanError(f"{path}: not a {what}: missing {', '.join(missing)}")
 
 
-def _query(con, path, sql, args=()):
+def query(con, path, sql, args=()):
+    """Rows of one SQL query; a sqlite3 error becomes a NuPlanError naming the file and the query."""
     try:
         return con.execute(sql, args).fetchall()
     except sqlite3.Error as e:
         raise NuPlanError(f"{path}: malformed or truncated database ({e}) while running: {' '.join(sql.split())[:120]}") from None
+
+
+def has_any_token(path: str | os.PathLike, tokens) -> bool:
+    """Whether the log holds a lidar_pc row with one of the 16-hex-char `tokens` (a cheap pre-scan)."""
+    path = str(path)
+    con = connect(path)
+    try:
+        check_schema(con, path, {"lidar_pc": ("token",)})
+        blobs = [bytes.fromhex(t) for t in tokens]
+        for i in range(0, len(blobs), 900):  # SQLite's limit on bound parameters
+            chunk = blobs[i:i + 900]
+            hit = query(con, path, f"SELECT 1 FROM lidar_pc WHERE token IN ({','.join('?' * len(chunk))}) LIMIT 1", chunk)
+            if hit:
+                return True
+        return False
+    finally:
+        con.close()
 
 
 def _hex(b) -> str:
@@ -206,12 +224,12 @@ def _read_tables(path: str, light: bool) -> LogTables:
     con = connect(path)
     try:
         check_schema(con, path)
-        logs = _query(con, path, "SELECT logfile, map_version, location FROM log")
+        logs = query(con, path, "SELECT logfile, map_version, location FROM log")
         if len(logs) != 1:
             raise NuPlanError(f"{path}: expected exactly one row in table 'log', found {len(logs)}")
         log_name, map_name, location = (str(v) if v is not None else "" for v in logs[0])
 
-        scenes = _query(
+        scenes = query(
             con, path,
             """SELECT s.token, s.name, s.roadblock_ids, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz
                FROM scene AS s LEFT OUTER JOIN ego_pose AS ep ON s.goal_ego_pose_token = ep.token
@@ -227,7 +245,7 @@ def _read_tables(path: str, light: bool) -> LogTables:
 
         has_epsg = "epsg" in {r[1] for r in con.execute('PRAGMA table_info("ego_pose")')}
         epsg_col = "ep.epsg" if has_epsg else "NULL"
-        rows = _query(
+        rows = query(
             con, path,
             f"""SELECT lp.token, lp.timestamp, lp.scene_token, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz,
                        ep.vx, ep.vy, ep.acceleration_x, {epsg_col}
@@ -259,13 +277,13 @@ def _read_tables(path: str, light: bool) -> LogTables:
             raise NuPlanError(f"{path}: non-finite ego pose values (expected finite x, y and a quaternion)")
         row_of = {bytes(r[0]): i for i, r in enumerate(rows)}
 
-        tags = _query(con, path, "SELECT lidar_pc_token, type FROM scenario_tag")
+        tags = query(con, path, "SELECT lidar_pc_token, type FROM scenario_tag")
         tag_pairs = sorted((row_of[bytes(r[0])], str(r[1])) for r in tags if r[1] is not None and bytes(r[0]) in row_of)
-        tls = [] if light else _query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
+        tls = [] if light else query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
         tl = [(row_of[bytes(r[0])], int(r[1]), _TL_CODES.get(str(r[2]).lower(), datatypes.TL_UNKNOWN))
               for r in tls if r[1] is not None and bytes(r[0]) in row_of]
 
-        boxes = [] if light else _query(
+        boxes = [] if light else query(
             con, path,
             """SELECT lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, lb.vx, lb.vy,
                       lb.length, lb.width
