@@ -1,55 +1,19 @@
-"""Closed-loop rollout tests. They use `care_jax.data.features.build` when it is importable and a
-small stand-in builder (ego, log future and the first N agents; no map) otherwise."""
+"""Closed-loop rollout tests (features from `care_jax.data.features.build`)."""
 
 import numpy as np
 import jax
-import jax.numpy as jnp
 import pytest
 
-from care_jax import geometry
-from care_jax import testing
-from care_jax import datatypes
+from care_jax import datatypes, geometry, testing
+from care_jax.data import features, scenarionet
 from care_jax.sim import planners
 from care_jax.sim import rollout as rollout_lib
+
 NOW = 20
 
 
-def standin_build(world, t, N=8, H=21, F=80, M=4, K=20):
-    e, a = world.ego, world.agents
-    T = e.xy.shape[0]
-    origin, angle = e.xy[t], e.yaw[t]
-    v = geometry.rotate(e.vel[t], -angle)[0]
-    fi = t + 1 + jnp.arange(F)
-    fok = (fi < world.num_valid_steps) & e.valid[jnp.clip(fi, 0, T - 1)]
-    fc = jnp.clip(fi, 0, T - 1)
-    fxy = jnp.where(fok[:, None], geometry.to_local(e.xy[fc], origin, angle), 0.0)
-    fyaw = e.yaw[fc] - angle
-    fut = jnp.where(fok[:, None], jnp.concatenate([fxy, jnp.cos(fyaw)[:, None], jnp.sin(fyaw)[:, None]], -1), 0.0)
-    hi = jnp.clip(t - H + 1 + jnp.arange(H), 0, T - 1)
-    hok = a.valid[:N][:, hi] & ((t - H + 1 + jnp.arange(H)) >= 0)[None]
-    axy = jnp.where(hok[..., None], geometry.to_local(a.xy[:N][:, hi], origin, angle), 0.0)
-    avel = jnp.where(hok[..., None], geometry.rotate(a.vel[:N][:, hi], -angle), 0.0)
-    ayaw = jnp.where(hok, geometry.wrap_angle(a.yaw[:N][:, hi] - angle), 0.0)
-    ashape = jnp.where(hok[..., None], jnp.stack([a.width[:N][:, hi], a.length[:N][:, hi]], -1), 0.0)
-    z = jnp.zeros
-    return datatypes.ModelInputs(
-        ego_state=jnp.stack([0.0, 0.0, 0.0, v, e.accel[t], e.steer[t]]).astype(jnp.float32),
-        ego_shape=jnp.stack([e.width, e.length]), agent_xy=axy, agent_yaw=ayaw, agent_vel=avel,
-        agent_shape=ashape, agent_valid=hok, agent_type=a.type[:N], agent_hist=z((N, H - 1, 9)),
-        map_points=z((M, K, 2)), map_vectors=z((M, K, 2)), map_point_valid=z((M, K), bool), map_pose=z((M, 3)),
-        map_type=z((M,), jnp.int32), map_on_route=z((M,), bool), map_tl=z((M,), jnp.int32),
-        map_speed_limit=z((M,)), map_has_speed_limit=z((M,), bool), map_valid=z((M,), bool),
-        ego_future=fut, ego_future_valid=fok, agent_future=z((N, F, 2)), agent_future_valid=z((N, F), bool),
-        origin=origin, angle=angle,
-    )
-
-
-try:  # the shared feature builder, once it is in the checkout
-    from care_jax.data.features import build as _real_build
-
-    BUILD = lambda w, t: _real_build(w, t, None, with_targets=True)  # noqa: E731
-except ImportError:
-    BUILD = standin_build
+# the shared feature builder (the one the simulator uses by default), with the ego-future targets
+BUILD = lambda w, t: features.build(w, t, None, with_targets=True)  # noqa: E731
 
 
 def curved_world(v=8.0, kappa=0.01, acc=0.3, sizes=datatypes.WorldSizes()):
@@ -151,9 +115,7 @@ def test_sim_config_from_mapping_rejects_unknown_fields():
 @pytest.mark.slow
 @pytest.mark.realdata
 def test_log_replay_on_real_scenarionet_scenes(shared_data):
-    """Real recorded scenes: log replay follows the log closely. Skips until the ScenarioNet reader
-    is in the checkout."""
-    scenarionet = pytest.importorskip("care_jax.data.scenarionet")
+    """Real recorded scenes: log replay follows the log closely."""
     files = sorted(p for p in shared_data.rglob("*.pkl") if not p.name.startswith("dataset_"))[:2]
     if not files:
         pytest.skip("no ScenarioNet pickles in the shared data")

@@ -24,6 +24,7 @@ from flax import struct
 from care_jax import datatypes, geometry, inference
 from care_jax import risk as risk_lib
 from care_jax.model.planner import best_plan
+from care_jax.sim import agents
 
 DT = 0.1
 
@@ -176,6 +177,12 @@ class RuleBasedConfig:
     centerline_points: int = 120
     brake_decel: float = 3.0
 
+    @property
+    def idm(self) -> agents.IDMConfig:
+        """The proposals' IDM parameters (PDM's, not the reactive agents' defaults)."""
+        return agents.IDMConfig(min_gap=self.min_gap, headway=self.headway, accel_max=self.accel_max,
+                                decel_max=self.decel_max, exponent=self.exponent, dt=DT)
+
 
 @struct.dataclass
 class RouteAux:
@@ -214,20 +221,168 @@ def route_centerline(world: datatypes.World, num_points: int = 120):
                     route_valid=rt.valid, ok=ok & jnp.any(rt.valid))
 
 
+@struct.dataclass
+class PathFrame:
+    """The route centreline in the ego frame of the current inputs, and the ego on it."""
+
+    center: jax.Array  # [C, 2] (a straight line ahead where the world has no route)
+    valid: jax.Array  # [C] all True
+    s_ego: jax.Array  # [] arc length of the ego's projection
+    v0: jax.Array  # [] current speed (>= 0)
+    targets: jax.Array  # [V] IDM target speeds: fractions of the current lane's speed limit
+
+
+@struct.dataclass
+class PathObstacles:
+    """Agents at "now" in the path's Frenet frame (forecast at constant velocity) and red lights."""
+
+    xy: jax.Array  # [N, 2] ego frame
+    vel: jax.Array  # [N, 2]
+    yaw: jax.Array  # [N]
+    shape: jax.Array  # [N, 2] (width, length)
+    ok: jax.Array  # [N]
+    s: jax.Array  # [N] arc length
+    lat: jax.Array  # [N] lateral offset
+    vs: jax.Array  # [N] speed along the path
+    vl: jax.Array  # [N] speed across the path
+    along: jax.Array  # [N] half extent along the path
+    across: jax.Array  # [N] half extent across the path
+    red: jax.Array  # [R] route lane has a red light now
+    red_s: jax.Array  # [R] arc length of that lane's start (inf where not red)
+
+
+def path_frame(cfg: RuleBasedConfig, inputs: datatypes.ModelInputs, aux: RouteAux) -> PathFrame:
+    C = aux.center.shape[0]
+    cvalid = jnp.ones((C,), bool)
+    center = geometry.to_local(aux.center, inputs.origin, inputs.angle)
+    straight = jnp.stack([jnp.linspace(-10.0, 200.0, C), jnp.zeros(C)], -1)
+    center = jnp.where(aux.ok, center, straight)
+    cum = geometry.polyline_lengths(center, cvalid)
+    _, s_ego, _, _ = geometry.project_to_polyline(jnp.zeros(2), center, cvalid)
+    i_ego = jnp.clip(jnp.searchsorted(cum, s_ego), 0, C - 1)
+    limit = jnp.where(aux.ok & (aux.limit[i_ego] > 0), aux.limit[i_ego], cfg.fallback_speed)
+    targets = limit * jnp.asarray(cfg.speed_fractions, jnp.float32)
+    return PathFrame(center=center, valid=cvalid, s_ego=s_ego, v0=jnp.maximum(inputs.ego_state[3], 0.0),
+                     targets=targets)
+
+
+def path_obstacles(inputs: datatypes.ModelInputs, world: datatypes.World, aux: RouteAux, path: PathFrame,
+                   t) -> PathObstacles:
+    a_xy = inputs.agent_xy[:, -1]
+    a_vel = inputs.agent_vel[:, -1]
+    a_yaw = inputs.agent_yaw[:, -1]
+    a_shape = inputs.agent_shape[:, -1]
+    _, a_s, a_head, a_lat = jax.vmap(lambda p: geometry.project_to_polyline(p, path.center, path.valid))(a_xy)
+    tang = jnp.stack([jnp.cos(a_head), jnp.sin(a_head)], -1)
+    norm = jnp.stack([-jnp.sin(a_head), jnp.cos(a_head)], -1)
+    rel = a_yaw - a_head
+    along = 0.5 * a_shape[:, 1] * jnp.abs(jnp.cos(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.sin(rel))
+    across = 0.5 * a_shape[:, 1] * jnp.abs(jnp.sin(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.cos(rel))
+    # red lights on the route: a standing obstacle at the start of the lane
+    tl = world.lanes.tl_state[jnp.clip(aux.route_lanes, 0, None), t]
+    red = aux.route_valid & (tl == datatypes.TL_RED) & aux.ok
+    red_s = jnp.where(red, aux.lane_start_s, jnp.inf)  # arc lengths are frame-independent
+    return PathObstacles(xy=a_xy, vel=a_vel, yaw=a_yaw, shape=a_shape, ok=inputs.agent_valid[:, -1], s=a_s,
+                         lat=a_lat, vs=jnp.sum(a_vel * tang, -1), vl=jnp.sum(a_vel * norm, -1), along=along,
+                         across=across, red=red, red_s=red_s)
+
+
+def lead_gap(obs: PathObstacles, s, k, off, ego_len, ego_wid, r2c):
+    """(gap, lead speed) [V] for an ego rear axle at progress s [V] on the path offset `off`, k
+    steps ahead: the nearest agent whose forecast box reaches into the ego's corridor ahead, or a
+    red-light lane start (gap 1e4 and speed 0 where none)."""
+    tk = k * DT
+    sj = obs.s + obs.vs * tk
+    lj = obs.lat + obs.vl * tk
+    front = s + r2c + 0.5 * ego_len
+    on = (obs.ok & (jnp.abs(lj - off) < 0.5 * ego_wid + obs.across))[None] & (sj[None] > (s + r2c)[:, None])
+    gap_a = jnp.where(on, sj[None] - obs.along[None] - front[:, None], jnp.inf)  # [V, N]
+    gap_r = jnp.where(obs.red[None] & (obs.red_s[None] > front[:, None] - 0.5), obs.red_s[None] - front[:, None],
+                      jnp.inf)
+    gaps = jnp.concatenate([gap_a, gap_r], 1)
+    vls = jnp.concatenate([jnp.broadcast_to(obs.vs, gap_a.shape), jnp.zeros(gap_r.shape)], 1)
+    j = jnp.argmin(gaps, 1)
+    g = jnp.take_along_axis(gaps, j[:, None], 1)[:, 0]
+    vl = jnp.take_along_axis(vls, j[:, None], 1)[:, 0]
+    return jnp.where(jnp.isfinite(g), g, 1e4), jnp.where(jnp.isfinite(g), vl, 0.0)
+
+
+def proposals(cfg: RuleBasedConfig, path: PathFrame, obs: PathObstacles, ego_len, ego_wid, r2c, F: int):
+    """The O x V proposals: IDM along each lateral offset of the path at each target speed.
+    Returns (rear-axle points [O*V, F, 2], headings [O*V, F], progress [O*V, F])."""
+    idm = cfg.idm
+
+    def idm_path(off):
+        def step(carry, k):
+            s, v = carry
+            gap, vl = lead_gap(obs, s, k, off, ego_len, ego_wid, r2c)
+            acc = agents.idm_accel(v, path.targets, gap, vl, idm)
+            s_new = s + v * DT
+            v_new = jnp.maximum(v + acc * DT, 0.0)
+            return (s_new, v_new), s_new
+
+        V = path.targets.shape[0]
+        _, s_traj = jax.lax.scan(step, (jnp.full((V,), path.s_ego), jnp.full((V,), path.v0)), jnp.arange(F))
+        return s_traj.T  # [V, F]
+
+    offsets = jnp.asarray(cfg.lateral_offsets, jnp.float32)  # [O]
+    s_all = jax.vmap(idm_path)(offsets)  # [O, V, F]
+    pts, head = geometry.interpolate_polyline(path.center, path.valid, s_all)  # [O, V, F, 2], [O, V, F]
+    nrm = jnp.stack([-jnp.sin(head), jnp.cos(head)], -1)
+    pts = pts + offsets[:, None, None, None] * nrm
+    O, V = offsets.shape[0], path.targets.shape[0]
+    return pts.reshape(O * V, F, 2), head.reshape(O * V, F), s_all.reshape(O * V, F)
+
+
+def score_proposals(cfg: RuleBasedConfig, pts, head, prog, path: PathFrame, obs: PathObstacles,
+                    inputs: datatypes.ModelInputs, world: datatypes.World, aux: RouteAux, ego_len, ego_wid, r2c):
+    """(score [P], ok [P]): no collision with the constant-velocity agents every `score_every` steps
+    x drivable at the middle and end of the horizon x progress relative to the best safe proposal."""
+    ks = jnp.arange(cfg.score_every - 1, cfg.proposal_steps, cfg.score_every)  # 0.4 s .. 4 s
+    e_c = geometry.box_center(pts[:, ks], head[:, ks], r2c)  # [P, K, 2]
+    tk = (ks + 1) * DT
+    f_xy = obs.xy[None] + tk[:, None, None] * obs.vel[None]  # [K, N, 2]
+    hit = geometry.box_overlap(e_c[:, :, None], head[:, ks][:, :, None], ego_len, ego_wid,
+                               f_xy[None], obs.yaw, obs.shape[:, 1], obs.shape[:, 0])  # [P, K, N]
+    collide = jnp.any(hit & obs.ok[None, None], axis=(1, 2))
+    kd = jnp.array([cfg.proposal_steps // 2 - 1, cfg.proposal_steps - 1])
+    corners = geometry.box_corners(geometry.box_center(pts[:, kd], head[:, kd], r2c), head[:, kd], ego_len,
+                                   ego_wid)  # [P, 2, 4, 2]
+    corners_w = geometry.to_world(corners, inputs.origin, inputs.angle)
+    inside = drivable_contains(world, corners_w)
+    drivable = jnp.all(inside, axis=(1, 2)) | ~aux.ok
+    progress = prog[:, cfg.proposal_steps - 1] - path.s_ego
+    ok = ~collide & drivable
+    best_prog = jnp.max(jnp.where(ok, progress, 0.0))
+    ep = jnp.where(best_prog > 0.1, progress / jnp.maximum(best_prog, 0.1), 1.0)
+    return jnp.where(ok, ep, 0.0), ok
+
+
+def brake_plan(cfg: RuleBasedConfig, path: PathFrame, F: int) -> jax.Array:
+    """The fallback [F, 3]: brake to a stop at `brake_decel` along the centreline."""
+    tt = DT * jnp.arange(1, F + 1)
+    v0 = path.v0
+    stop_t = v0 / cfg.brake_decel
+    d = jnp.where(tt < stop_t, v0 * tt - 0.5 * cfg.brake_decel * tt ** 2, 0.5 * v0 * stop_t)
+    bp, bh = geometry.interpolate_polyline(path.center, path.valid, path.s_ego + d)
+    return jnp.concatenate([bp, bh[:, None]], -1)
+
+
 class RuleBasedPlanner(Planner):
-    """PDM-Closed-style planner (research/closed_loop_details.md §1), simplified:
+    """PDM-Closed-style planner (docs/eval.md), simplified:
 
     * path: the route centreline (concatenated route lanes), shifted by 0 / +-1 m;
     * 15 proposals = 3 paths x IDM at 5 fractions of the current lane's speed limit (PDM's IDM:
-      s0 1 m, T 1.5 s, a 1.5, b 3, exponent 10); leads = agents forecast at constant velocity
-      (in the path's Frenet frame) whose box reaches into the ego's corridor, and the start of any
-      red-light route lane;
+      s0 1 m, T 1.5 s, a 1.5, b 3, exponent 10; `care_jax.sim.agents.idm_accel`); leads = agents
+      forecast at constant velocity (in the path's Frenet frame) whose box reaches into the ego's
+      corridor, and the start of any red-light route lane;
     * scoring over 4 s: no collision (ego box vs constant-velocity agent boxes, every 0.4 s) x
       drivable (box corners inside some lane or drivable polygon at 2 s and 4 s) x progress
       relative to the best proposal; ties go to the first (centreline, slowest);
     * if every proposal collides: brake to a stop at `brake_decel` along the centreline.
-    Not modelled: LQR-simulation of the proposals (scored on the IDM poses directly), TTC and
-    comfort terms, PDM's route correction (the route comes from the world).
+    The ego box is the inputs' (width, length), its centre `world.ego.rear_to_center` ahead of the
+    rear axle. Not modelled: LQR-simulation of the proposals (scored on the IDM poses directly),
+    TTC and comfort terms, PDM's route correction (the route comes from the world).
     """
 
     name = "rule_based"
@@ -239,111 +394,16 @@ class RuleBasedPlanner(Planner):
         return route_centerline(world, self.cfg.centerline_points)
 
     def plan(self, params, inputs, world, aux: RouteAux, t, key):
-        c = self.cfg
-        F = self.future_steps
-        origin, angle = inputs.origin, inputs.angle
-        v0 = jnp.maximum(inputs.ego_state[3], 0.0)
-        C = aux.center.shape[0]
-        cvalid = jnp.ones((C,), bool)
-        center = geometry.to_local(aux.center, origin, angle)
-        straight = jnp.stack([jnp.linspace(-10.0, 200.0, C), jnp.zeros(C)], -1)
-        center = jnp.where(aux.ok, center, straight)
-        cum = geometry.polyline_lengths(center, cvalid)
-        _, s_ego, _, _ = geometry.project_to_polyline(jnp.zeros(2), center, cvalid)
-        i_ego = jnp.clip(jnp.searchsorted(cum, s_ego) , 0, C - 1)
-        limit = jnp.where(aux.ok & (aux.limit[i_ego] > 0), aux.limit[i_ego], c.fallback_speed)
-        targets = limit * jnp.asarray(c.speed_fractions, jnp.float32)  # [V]
-        offsets = jnp.asarray(c.lateral_offsets, jnp.float32)  # [O]
+        c, F = self.cfg, self.future_steps
         ego_len, ego_wid = inputs.ego_shape[1], inputs.ego_shape[0]
-        r2c = datatypes.PACIFICA_REAR_TO_CENTER
-
-        # agents at "now" in the path's Frenet frame, forecast at constant velocity
-        a_xy = inputs.agent_xy[:, -1]
-        a_vel = inputs.agent_vel[:, -1]
-        a_yaw = inputs.agent_yaw[:, -1]
-        a_shape = inputs.agent_shape[:, -1]
-        a_ok = inputs.agent_valid[:, -1]
-        _, a_s, a_head, a_lat = jax.vmap(lambda p: geometry.project_to_polyline(p, center, cvalid))(a_xy)
-        tang = jnp.stack([jnp.cos(a_head), jnp.sin(a_head)], -1)
-        norm = jnp.stack([-jnp.sin(a_head), jnp.cos(a_head)], -1)
-        a_vs = jnp.sum(a_vel * tang, -1)
-        a_vl = jnp.sum(a_vel * norm, -1)
-        rel = a_yaw - a_head
-        a_along = 0.5 * a_shape[:, 1] * jnp.abs(jnp.cos(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.sin(rel))
-        a_norm = 0.5 * a_shape[:, 1] * jnp.abs(jnp.sin(rel)) + 0.5 * a_shape[:, 0] * jnp.abs(jnp.cos(rel))
-        # red lights on the route: a standing obstacle at the start of the lane
-        tl = world.lanes.tl_state[jnp.clip(aux.route_lanes, 0, None), t]
-        red = aux.route_valid & (tl == datatypes.TL_RED) & aux.ok
-        red_s = jnp.where(red, aux.lane_start_s, jnp.inf)  # arc lengths are frame-independent
-
-        def lead(s, k, off):
-            """gap and lead speed for an ego rear axle at progress s [V] on path offset `off`."""
-            tk = k * DT
-            sj = a_s + a_vs * tk
-            lj = a_lat + a_vl * tk
-            front = s + r2c + 0.5 * ego_len
-            on = (a_ok & (jnp.abs(lj - off) < 0.5 * ego_wid + a_norm))[None] & (sj[None] > (s + r2c)[:, None])
-            gap_a = jnp.where(on, sj[None] - a_along[None] - front[:, None], jnp.inf)  # [V, N]
-            gap_r = jnp.where(red[None] & (red_s[None] > front[:, None] - 0.5), red_s[None] - front[:, None], jnp.inf)
-            gaps = jnp.concatenate([gap_a, gap_r], 1)
-            vls = jnp.concatenate([jnp.broadcast_to(a_vs, gap_a.shape), jnp.zeros(gap_r.shape)], 1)
-            j = jnp.argmin(gaps, 1)
-            g = jnp.take_along_axis(gaps, j[:, None], 1)[:, 0]
-            vl = jnp.take_along_axis(vls, j[:, None], 1)[:, 0]
-            return jnp.where(jnp.isfinite(g), g, 1e4), jnp.where(jnp.isfinite(g), vl, 0.0)
-
-        def idm_path(off):
-            def step(carry, k):
-                s, v = carry
-                gap, vl = lead(s, k, off)
-                s_star = c.min_gap + v * c.headway + v * (v - vl) / (2.0 * jnp.sqrt(c.accel_max * c.decel_max))
-                acc = c.accel_max * (1 - (v / jnp.maximum(targets, 1e-3)) ** c.exponent
-                                     - (s_star / jnp.maximum(gap, c.min_gap)) ** 2)
-                acc = jnp.clip(acc, -c.decel_max, c.accel_max)
-                s_new = s + v * DT
-                v_new = jnp.maximum(v + acc * DT, 0.0)
-                return (s_new, v_new), s_new
-
-            V = targets.shape[0]
-            _, s_traj = jax.lax.scan(step, (jnp.full((V,), s_ego), jnp.full((V,), v0)), jnp.arange(F))
-            return s_traj.T  # [V, F]
-
-        s_all = jax.vmap(idm_path)(offsets)  # [O, V, F]
-        pts, head = geometry.interpolate_polyline(center, cvalid, s_all)  # [O, V, F, 2], [O, V, F]
-        nrm = jnp.stack([-jnp.sin(head), jnp.cos(head)], -1)
-        pts = pts + offsets[:, None, None, None] * nrm
-        O, V = offsets.shape[0], targets.shape[0]
-        pts, head, s_flat = pts.reshape(O * V, F, 2), head.reshape(O * V, F), s_all.reshape(O * V, F)
-
-        # --- scoring ---------------------------------------------------------------------------
-        ks = jnp.arange(c.score_every - 1, c.proposal_steps, c.score_every)  # 0.4 s .. 4 s
-        e_c = pts[:, ks] + r2c * jnp.stack([jnp.cos(head[:, ks]), jnp.sin(head[:, ks])], -1)  # [Pp, K, 2]
-        tk = (ks + 1) * DT
-        f_xy = a_xy[None] + tk[:, None, None] * a_vel[None]  # [K, N, 2]
-        hit = geometry.box_overlap(e_c[:, :, None], head[:, ks][:, :, None], ego_len, ego_wid,
-                            f_xy[None], a_yaw, a_shape[:, 1], a_shape[:, 0])  # [Pp, K, N]
-        collide = jnp.any(hit & a_ok[None, None], axis=(1, 2))
-        kd = jnp.array([c.proposal_steps // 2 - 1, c.proposal_steps - 1])
-        corners = geometry.box_corners(pts[:, kd] + r2c * jnp.stack([jnp.cos(head[:, kd]), jnp.sin(head[:, kd])], -1),
-                                head[:, kd], ego_len, ego_wid)  # [Pp, 2, 4, 2]
-        corners_w = geometry.to_world(corners, origin, angle)
-        inside = drivable_contains(world, corners_w)
-        drivable = jnp.all(inside, axis=(1, 2)) | ~aux.ok
-        progress = s_flat[:, c.proposal_steps - 1] - s_ego
-        ok = ~collide & drivable
-        best_prog = jnp.max(jnp.where(ok, progress, 0.0))
-        ep = jnp.where(best_prog > 0.1, progress / jnp.maximum(best_prog, 0.1), 1.0)
-        score = jnp.where(ok, ep, 0.0)
+        r2c = world.ego.rear_to_center
+        path = path_frame(c, inputs, aux)
+        obs = path_obstacles(inputs, world, aux, path, t)
+        pts, head, prog = proposals(c, path, obs, ego_len, ego_wid, r2c, F)
+        score, ok = score_proposals(c, pts, head, prog, path, obs, inputs, world, aux, ego_len, ego_wid, r2c)
         b = jnp.argmax(score)
         plan = jnp.concatenate([pts[b], head[b][:, None]], -1)
-
-        # emergency brake along the centreline
-        tt = DT * jnp.arange(1, F + 1)
-        stop_t = v0 / c.brake_decel
-        d = jnp.where(tt < stop_t, v0 * tt - 0.5 * c.brake_decel * tt ** 2, 0.5 * v0 * stop_t)
-        bp, bh = geometry.interpolate_polyline(center, cvalid, s_ego + d)
-        brake = jnp.concatenate([bp, bh[:, None]], -1)
-        return jnp.where(jnp.any(ok), plan, brake)
+        return jnp.where(jnp.any(ok), plan, brake_plan(c, path, F))
 
 
 def drivable_contains(world: datatypes.World, points: jax.Array) -> jax.Array:
