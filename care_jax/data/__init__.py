@@ -1,26 +1,24 @@
-"""Data: sources -> World (synthetic, nuplan, scenarionet), World@t -> ModelInputs (features),
-augmentation, dataset build (build, dataset, parallel) and the batch loader (loader).
+"""Data: sources -> World, World@t -> ModelInputs, and the dataset pipeline.
 
-Submodules are imported lazily so that `import care_jax.data` stays cheap.
+Sources (each yields `datatypes.World`s):
+  synthetic/   the scenario generator (road map, scenarios, simulation, checks; `generate()`)
+  nuplan/      nuPlan log databases + GeoPackage city maps, without the devkit
+  scenarionet  ScenarioNet pickles (Waymo, nuScenes)
+Features:
+  features     World at time t -> ModelInputs (the one builder of training and simulation)
+  augment      state perturbation of ModelInputs (training)
+Pipeline:
+  build        sources -> dataset (registry of sources, `build_dataset`, `default_dataset`)
+  dataset      the on-disk format (shards, manifest, atomic writes)
+  parallel     local process pool for build tasks; ray_backend the optional Ray one
+  loader       batches of ModelInputs from a built dataset
 """
 
-from __future__ import annotations
+from care_jax.data.augment import perturb
+from care_jax.data.build import build_dataset, default_dataset, register_source
+from care_jax.data.dataset import DatasetError
+from care_jax.data.features import build as build_features
+from care_jax.data.loader import Loader
 
-import importlib
-
-_LAZY = {
-    "default_dataset": ("care_jax.data.build", "default_dataset"),
-    "build_dataset": ("care_jax.data.build", "build_dataset"),
-    "register_source": ("care_jax.data.build", "register_source"),
-    "Loader": ("care_jax.data.loader", "Loader"),
-    "DatasetError": ("care_jax.data.dataset", "DatasetError"),
-    "build_features": ("care_jax.data.features", "build"),
-    "perturb": ("care_jax.data.augment", "perturb"),
-}
-
-
-def __getattr__(name):
-    if name in _LAZY:
-        mod, attr = _LAZY[name]
-        return getattr(importlib.import_module(mod), attr)
-    raise AttributeError(f"module 'care_jax.data' has no attribute {name!r}")
+__all__ = ["DatasetError", "Loader", "build_dataset", "build_features", "default_dataset", "perturb",
+           "register_source"]

@@ -55,7 +55,7 @@ def _agents(world: datatypes.World, t, origin, angle, cfg: datatypes.FeatureConf
     ag = world.agents
     A, T = ag.valid.shape
     N, H, F = cfg.num_agents, cfg.history_steps, cfg.future_steps
-    ego_centre = origin + world.ego.rear_to_center * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+    ego_centre = geometry.box_center(origin, angle, world.ego.rear_to_center)
     present = ag.valid[:, t]
     dist = jnp.linalg.norm(ag.xy[:, t] - ego_centre, axis=-1)
     dist = jnp.where(present, dist, jnp.inf)
