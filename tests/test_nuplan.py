@@ -86,6 +86,32 @@ def test_real_logs_every_window_reads(shared_data):
 
 
 @pytest.mark.realdata
+def test_real_logs_ego_steer_from_yaw_rate(shared_data):
+    """The ego's steering angle is derived as PlanTF derives it (the simulator's bicycle starts from
+    it): atan(yaw_rate * wheel_base / |v|) on the 10 Hz steps, 0 at or below 0.2 m/s."""
+    L = datatypes.PACIFICA_WHEEL_BASE
+    n_turning = 0
+    for db in _real_dbs(shared_data):
+        for rec in nuplan_lib.iter_records(db, all_scenes=True, timestamp_threshold_s=10.0):
+            w = rec.world
+            valid = np.asarray(w.ego.valid)
+            yaw = np.unwrap(np.asarray(w.ego.yaw, np.float64)[valid])
+            vel = np.asarray(w.ego.vel, np.float64)[valid]
+            v = vel[:, 0] * np.cos(yaw) + vel[:, 1] * np.sin(yaw)
+            rate = np.empty_like(yaw)  # central differences, one-sided at the ends
+            rate[1:-1] = (yaw[2:] - yaw[:-2]) / 0.2
+            rate[0], rate[-1] = (yaw[1] - yaw[0]) / 0.1, (yaw[-1] - yaw[-2]) / 0.1
+            ref = np.zeros_like(yaw)
+            fast = np.abs(v) > 0.2
+            ref[fast] = np.arctan(rate[fast] * L / np.abs(v[fast]))
+            steer = np.asarray(w.ego.steer)
+            np.testing.assert_allclose(steer[valid], ref, atol=1e-6)
+            assert np.all(steer[~valid] == 0.0)
+            n_turning += int(np.any(np.abs(ref) > 0.02))
+    assert n_turning > 0  # the logs do turn: a zero steering channel fails above
+
+
+@pytest.mark.realdata
 def test_real_logs_agents_keep_track_ids(shared_data):
     for db in _real_dbs(shared_data):
         t = read_tables(db)

@@ -23,8 +23,10 @@ index 20 + k is iteration k. With the default 171 steps the World holds history 
 Frames: world coordinates are the map CRS (UTM metres) MINUS a per-scenario origin (the ego rear
 axle at index 20, rounded to 1 m) so that float32 keeps centimetre precision; the origin is in
 `ScenarioRecord.info["origin"]`. Headings are unchanged (UTM grid). Ego = rear axle (nuPlan's
-ego_pose), ego velocity rotated to the world frame, accel = acceleration_x, steer = 0 (the devkit
-builds logged states with zero steering). Agents = box centres; static objects have zero
+ego_pose), ego velocity rotated to the world frame, accel = acceleration_x, steer derived as PlanTF
+does: atan(yaw_rate * wheel_base / |v|) with the yaw rate from the 10 Hz headings and v the
+longitudinal speed, 0 at or below 0.2 m/s (the devkit's logged states have zero steering, but the
+simulator's bicycle starts from this channel and the model reads it). Agents = box centres; static objects have zero
 velocity. Track ids are the index of the track token in the log's sorted track list (stable across
 windows of one log; `info["track_tokens"]` maps them back).
 
@@ -50,13 +52,16 @@ from typing import Any, Iterator
 import jax
 import numpy as np
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 from care_jax.data import dataset
 from care_jax.data.nuplan import crop, gpkg, graph
 from care_jax.data.nuplan.db import LogTables, NuPlanError, has_any_token, read_tables
 from care_jax.data.nuplan.selection import (
-    Candidate, ScenarioFilter, apply_filters, candidates, filter_of, select_scenarios, split_filter, window_rows,
+    ROW_INTERVAL_US, SUBSAMPLE, Candidate, ScenarioFilter, apply_filters, candidates, filter_of, select_scenarios,
+    split_filter, window_rows,
 )
+
+STEP_S = ROW_INTERVAL_US * SUBSAMPLE / 1e6  # 0.1 s between World steps
 
 
 @dataclasses.dataclass
@@ -75,7 +80,8 @@ def _scenario_type_code(name: str) -> int:
 
 
 def _fill_ego(w: datatypes.World, t: LogTables, rows: np.ndarray, origin: np.ndarray) -> None:
-    """Ego rear-axle track on the window's rows (in place)."""
+    """Ego rear-axle track on the window's rows (in place); the steering angle derived from the
+    heading as PlanTF does (the valid steps are one contiguous block)."""
     valid = rows >= 0
     rr = np.where(valid, rows, 0)
     e = w.ego
@@ -84,6 +90,11 @@ def _fill_ego(w: datatypes.World, t: LogTables, rows: np.ndarray, origin: np.nda
     e.vel[:] = np.where(valid[:, None], t.ego_vel[rr], 0.0)
     e.accel[:] = np.where(valid, t.ego_accel[rr], 0.0)
     e.valid[:] = valid
+    yaw, vel = t.ego_yaw[rows[valid]], t.ego_vel[rows[valid]]
+    speed = vel[:, 0] * np.cos(yaw) + vel[:, 1] * np.sin(yaw)  # longitudinal
+    rate = np_geometry.yaw_rate(yaw, STEP_S)
+    e.steer[:] = 0.0
+    e.steer[valid] = np_geometry.steer_angle(rate, speed, datatypes.PACIFICA_WHEEL_BASE)
 
 
 def _fill_agents(w: datatypes.World, t: LogTables, rows: np.ndarray, step_of_row: np.ndarray, origin: np.ndarray,
