@@ -479,7 +479,7 @@ def test_shipped_token_lists():
     assert len(hard) == len(set(hard)) == 272 and len(val) == len(set(val)) == 1118
     for tok in hard + val:
         assert len(tok) == 16 and int(tok, 16) >= 0
-    # tokens quoted in research/nuplan.md (reactive-agent bug reports) are in Test14-hard
+    # tokens named in nuplan-devkit bug reports about reactive agents are in Test14-hard
     assert "4fde9018255c5f96" in hard and "6f2ce5e5530b5e3c" in hard
 
 

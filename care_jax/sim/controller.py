@@ -2,7 +2,7 @@
 
 Given the ego state and a planned trajectory (poses every dt, starting at the planning time), it
 returns (acceleration, steering-rate) commands for the kinematic bicycle (care_jax.sim.dynamics).
-Follows nuPlan's `LQRTracker` (research/nuplan.md §4.2):
+Follows nuplan-devkit's `LQRTracker` (nuplan/planning/simulation/controller/tracker/lqr.py):
 
 * reference profiles: velocity/acceleration from a regularised least-squares fit to the pose
   displacements (jerk penalty), curvature/curvature-rate from a second fit to the heading

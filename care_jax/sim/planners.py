@@ -369,7 +369,8 @@ def brake_plan(cfg: RuleBasedConfig, path: PathFrame, F: int) -> jax.Array:
 
 
 class RuleBasedPlanner(Planner):
-    """PDM-Closed-style planner (docs/eval.md), simplified:
+    """PDM-Closed-style planner (Dauner et al., "Parting with Misconceptions about Learning-based
+    Vehicle Motion Planning", 2023), simplified:
 
     * path: the route centreline (concatenated route lanes), shifted by 0 / +-1 m;
     * 15 proposals = 3 paths x IDM at 5 fractions of the current lane's speed limit (PDM's IDM:
