@@ -1,6 +1,7 @@
 """Kinematic bicycle model of the ego (rear-axle reference) with first-order actuation lags.
 
-Follows nuplan-devkit's `KinematicBicycleModel` (nuplan/planning/simulation/controller/motion_model/kinematic_bicycle.py):
+Follows nuplan-devkit's `KinematicBicycleModel`
+(nuplan/planning/simulation/controller/motion_model/kinematic_bicycle.py):
 
   a      <- a + dt/(dt + tau_a) * (a_cmd - a)                       (acceleration lag, tau_a = 0.2 s)
   d_ideal = delta + dt * delta_dot_cmd
