@@ -228,107 +228,119 @@ def _read_tables(path: str, light: bool) -> LogTables:
         if len(logs) != 1:
             raise NuPlanError(f"{path}: expected exactly one row in table 'log', found {len(logs)}")
         log_name, map_name, location = (str(v) if v is not None else "" for v in logs[0])
-
-        scenes = query(
-            con, path,
-            """SELECT s.token, s.name, s.roadblock_ids, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz
-               FROM scene AS s LEFT OUTER JOIN ego_pose AS ep ON s.goal_ego_pose_token = ep.token
-               ORDER BY s.name ASC""",
-        )
-        scene_token = [_hex(r[0]) for r in scenes]
-        scene_index = {bytes(r[0]): i for i, r in enumerate(scenes)}
-        goal = np.full((len(scenes), 3), np.nan)
-        for i, r in enumerate(scenes):
-            if r[3] is not None:
-                goal[i] = (r[3], r[4], quaternion_yaw(r[5], r[6], r[7], r[8]))
-        roadblocks = [str(r[2]).split() if r[2] else [] for r in scenes]
-
-        has_epsg = "epsg" in {r[1] for r in con.execute('PRAGMA table_info("ego_pose")')}
-        epsg_col = "ep.epsg" if has_epsg else "NULL"
-        rows = query(
-            con, path,
-            f"""SELECT lp.token, lp.timestamp, lp.scene_token, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz,
-                       ep.vx, ep.vy, ep.acceleration_x, {epsg_col}
-                FROM lidar_pc AS lp LEFT OUTER JOIN ego_pose AS ep ON lp.ego_pose_token = ep.token
-                ORDER BY lp.timestamp ASC""",
-        )
-        if not rows:
-            raise NuPlanError(f"{path}: table 'lidar_pc' is empty (expected the 20 Hz lidar rows of a log)")
-        missing_pose = [i for i, r in enumerate(rows) if r[3] is None]
-        if missing_pose:
-            raise NuPlanError(
-                f"{path}: {len(missing_pose)} lidar_pc row(s) have no ego_pose (first: token {_hex(rows[missing_pose[0]][0])}); "
-                "expected every lidar_pc.ego_pose_token to name an ego_pose row"
-            )
-        ts = np.array([r[1] for r in rows], np.int64)
-        if np.any(np.diff(ts) <= 0):
-            raise NuPlanError(f"{path}: lidar_pc timestamps are not strictly increasing (duplicate timestamps)")
-        token = [_hex(r[0]) for r in rows]
-        scene = np.array([scene_index.get(bytes(r[2]) if r[2] is not None else b"", -1) for r in rows], np.int32)
-        x, y = _f(rows, 3), _f(rows, 4)
-        yaw = quaternion_yaw(_f(rows, 5), _f(rows, 6), _f(rows, 7), _f(rows, 8))
-        vx, vy = np.nan_to_num(_f(rows, 9)), np.nan_to_num(_f(rows, 10))
-        c, s = np.cos(yaw), np.sin(yaw)
-        vel = np.stack([c * vx - s * vy, s * vx + c * vy], -1)
-        accel = np.nan_to_num(_f(rows, 11))
-        epsg = np.array([-1 if r[12] is None else int(r[12]) for r in rows], np.int64)
-        xy = np.stack([x, y], -1)
-        if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(yaw))):
-            raise NuPlanError(f"{path}: non-finite ego pose values (expected finite x, y and a quaternion)")
-        row_of = {bytes(r[0]): i for i, r in enumerate(rows)}
-
-        tags = query(con, path, "SELECT lidar_pc_token, type FROM scenario_tag")
-        tag_pairs = sorted((row_of[bytes(r[0])], str(r[1])) for r in tags if r[1] is not None and bytes(r[0]) in row_of)
-        tls = [] if light else query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
-        tl = [(row_of[bytes(r[0])], int(r[1]), _TL_CODES.get(str(r[2]).lower(), datatypes.TL_UNKNOWN))
-              for r in tls if r[1] is not None and bytes(r[0]) in row_of]
-
-        boxes = [] if light else query(
-            con, path,
-            """SELECT lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, lb.vx, lb.vy,
-                      lb.length, lb.width
-               FROM lidar_box AS lb
-               INNER JOIN track AS t ON t.token = lb.track_token
-               INNER JOIN category AS c ON c.token = t.category_token""",
-        )
-        boxes = [b for b in boxes if bytes(b[0]) in row_of]
-        tracks = sorted({bytes(b[1]) for b in boxes})
-        track_of = {t: i for i, t in enumerate(tracks)}
-        cat_of = {}
-        for b in boxes:
-            cat_of[bytes(b[1])] = str(b[2])
-        unknown = sorted({c for c in cat_of.values() if c not in CATEGORY_TO_TYPE})
-        if unknown:
-            raise NuPlanError(f"{path}: unknown object categor{'ies' if len(unknown) > 1 else 'y'} {unknown}; "
-                              f"expected one of {sorted(CATEGORY_TO_TYPE)}")
-        track_cat = [cat_of[t] for t in tracks]
-        track_type = np.array([CATEGORY_TO_TYPE[c] for c in track_cat], np.int32)
-        b_row = np.array([row_of[bytes(b[0])] for b in boxes], np.int64)
-        b_track = np.array([track_of[bytes(b[1])] for b in boxes], np.int64)
-        order = np.lexsort((b_track, b_row))
-        b_row, b_track = b_row[order], b_track[order]
-        bx = np.stack([_f(boxes, 3), _f(boxes, 4)], -1)[order] if boxes else np.zeros((0, 2))
-        byaw = _f(boxes, 5)[order]
-        bvel = np.stack([_f(boxes, 6), _f(boxes, 7)], -1)[order] if boxes else np.zeros((0, 2))
-        blen, bwid = _f(boxes, 8)[order], _f(boxes, 9)[order]
-        bad = ~(np.all(np.isfinite(bx), -1) & np.isfinite(byaw) & np.isfinite(blen) & np.isfinite(bwid))
-        if np.any(bad):
-            raise NuPlanError(f"{path}: {int(bad.sum())} lidar_box row(s) with non-finite x, y, yaw, length or width")
-        static = track_type[b_track] == datatypes.STATIC if len(b_track) else np.zeros((0,), bool)
-        bvel = np.where(static[:, None] | ~np.isfinite(bvel), 0.0, bvel)
+        scenes, scene_index = _read_scenes(con, path)
+        ego, row_of = _read_ego_rows(con, path, scene_index)
+        tags_lights = _read_tags_and_lights(con, path, row_of, light)
+        boxes = _read_boxes(con, path, row_of, light)
     finally:
         con.close()
+    return LogTables(path=path, log_name=log_name, map_name=map_name, location=location, **ego, **scenes,
+                     **tags_lights, **boxes)
 
-    return LogTables(
-        path=path, log_name=log_name, map_name=map_name, location=location,
-        timestamp=ts, token=token, scene=scene,
-        ego_xy=xy, ego_yaw=yaw, ego_vel=vel, ego_accel=accel, ego_epsg=epsg,
-        scene_token=scene_token, scene_name=[str(r[1]) for r in scenes], scene_goal=goal,
-        scene_roadblocks=roadblocks,
-        tag_row=np.array([t[0] for t in tag_pairs], np.int64), tag_type=[t[1] for t in tag_pairs],
-        tl_row=np.array([t[0] for t in tl], np.int64), tl_connector=np.array([t[1] for t in tl], np.int64),
-        tl_status=np.array([t[2] for t in tl], np.int32),
-        track_token=[t.hex() for t in tracks], track_type=track_type, track_category=track_cat,
-        box_row=b_row, box_track=b_track, box_xy=bx, box_yaw=byaw, box_vel=bvel,
-        box_length=blen, box_width=bwid,
+
+def _read_scenes(con, path) -> tuple[dict, dict]:
+    """(LogTables' scene_* fields in name order, scene token -> index)."""
+    scenes = query(
+        con, path,
+        """SELECT s.token, s.name, s.roadblock_ids, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz
+           FROM scene AS s LEFT OUTER JOIN ego_pose AS ep ON s.goal_ego_pose_token = ep.token
+           ORDER BY s.name ASC""",
     )
+    scene_index = {bytes(r[0]): i for i, r in enumerate(scenes)}
+    goal = np.full((len(scenes), 3), np.nan)
+    for i, r in enumerate(scenes):
+        if r[3] is not None:
+            goal[i] = (r[3], r[4], quaternion_yaw(r[5], r[6], r[7], r[8]))
+    return dict(scene_token=[_hex(r[0]) for r in scenes], scene_name=[str(r[1]) for r in scenes], scene_goal=goal,
+                scene_roadblocks=[str(r[2]).split() if r[2] else [] for r in scenes]), scene_index
+
+
+def _read_ego_rows(con, path, scene_index: dict) -> tuple[dict, dict]:
+    """(LogTables' lidar_pc row and ego fields, lidar_pc token -> row index)."""
+    has_epsg = "epsg" in {r[1] for r in con.execute('PRAGMA table_info("ego_pose")')}
+    epsg_col = "ep.epsg" if has_epsg else "NULL"
+    rows = query(
+        con, path,
+        f"""SELECT lp.token, lp.timestamp, lp.scene_token, ep.x, ep.y, ep.qw, ep.qx, ep.qy, ep.qz,
+                   ep.vx, ep.vy, ep.acceleration_x, {epsg_col}
+            FROM lidar_pc AS lp LEFT OUTER JOIN ego_pose AS ep ON lp.ego_pose_token = ep.token
+            ORDER BY lp.timestamp ASC""",
+    )
+    if not rows:
+        raise NuPlanError(f"{path}: table 'lidar_pc' is empty (expected the 20 Hz lidar rows of a log)")
+    missing_pose = [i for i, r in enumerate(rows) if r[3] is None]
+    if missing_pose:
+        raise NuPlanError(
+            f"{path}: {len(missing_pose)} lidar_pc row(s) have no ego_pose (first: token {_hex(rows[missing_pose[0]][0])}); "
+            "expected every lidar_pc.ego_pose_token to name an ego_pose row"
+        )
+    ts = np.array([r[1] for r in rows], np.int64)
+    if np.any(np.diff(ts) <= 0):
+        raise NuPlanError(f"{path}: lidar_pc timestamps are not strictly increasing (duplicate timestamps)")
+    token = [_hex(r[0]) for r in rows]
+    scene = np.array([scene_index.get(bytes(r[2]) if r[2] is not None else b"", -1) for r in rows], np.int32)
+    x, y = _f(rows, 3), _f(rows, 4)
+    yaw = quaternion_yaw(_f(rows, 5), _f(rows, 6), _f(rows, 7), _f(rows, 8))
+    vx, vy = np.nan_to_num(_f(rows, 9)), np.nan_to_num(_f(rows, 10))
+    c, s = np.cos(yaw), np.sin(yaw)
+    vel = np.stack([c * vx - s * vy, s * vx + c * vy], -1)
+    accel = np.nan_to_num(_f(rows, 11))
+    epsg = np.array([-1 if r[12] is None else int(r[12]) for r in rows], np.int64)
+    xy = np.stack([x, y], -1)
+    if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(yaw))):
+        raise NuPlanError(f"{path}: non-finite ego pose values (expected finite x, y and a quaternion)")
+    row_of = {bytes(r[0]): i for i, r in enumerate(rows)}
+    return dict(timestamp=ts, token=token, scene=scene, ego_xy=xy, ego_yaw=yaw, ego_vel=vel, ego_accel=accel,
+                ego_epsg=epsg), row_of
+
+
+def _read_tags_and_lights(con, path, row_of: dict, light: bool) -> dict:
+    """LogTables' tag_* and tl_* fields (no traffic lights when `light`)."""
+    tags = query(con, path, "SELECT lidar_pc_token, type FROM scenario_tag")
+    tag_pairs = sorted((row_of[bytes(r[0])], str(r[1])) for r in tags if r[1] is not None and bytes(r[0]) in row_of)
+    tls = [] if light else query(con, path, "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status")
+    tl = [(row_of[bytes(r[0])], int(r[1]), _TL_CODES.get(str(r[2]).lower(), datatypes.TL_UNKNOWN))
+          for r in tls if r[1] is not None and bytes(r[0]) in row_of]
+    return dict(tag_row=np.array([t[0] for t in tag_pairs], np.int64), tag_type=[t[1] for t in tag_pairs],
+                tl_row=np.array([t[0] for t in tl], np.int64), tl_connector=np.array([t[1] for t in tl], np.int64),
+                tl_status=np.array([t[2] for t in tl], np.int32))
+
+
+def _read_boxes(con, path, row_of: dict, light: bool) -> dict:
+    """LogTables' track_* and box_* fields, boxes sorted by (row, track) (none when `light`)."""
+    boxes = [] if light else query(
+        con, path,
+        """SELECT lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, lb.vx, lb.vy,
+                  lb.length, lb.width
+           FROM lidar_box AS lb
+           INNER JOIN track AS t ON t.token = lb.track_token
+           INNER JOIN category AS c ON c.token = t.category_token""",
+    )
+    boxes = [b for b in boxes if bytes(b[0]) in row_of]
+    tracks = sorted({bytes(b[1]) for b in boxes})
+    track_of = {t: i for i, t in enumerate(tracks)}
+    cat_of = {}
+    for b in boxes:
+        cat_of[bytes(b[1])] = str(b[2])
+    unknown = sorted({c for c in cat_of.values() if c not in CATEGORY_TO_TYPE})
+    if unknown:
+        raise NuPlanError(f"{path}: unknown object categor{'ies' if len(unknown) > 1 else 'y'} {unknown}; "
+                          f"expected one of {sorted(CATEGORY_TO_TYPE)}")
+    track_cat = [cat_of[t] for t in tracks]
+    track_type = np.array([CATEGORY_TO_TYPE[c] for c in track_cat], np.int32)
+    b_row = np.array([row_of[bytes(b[0])] for b in boxes], np.int64)
+    b_track = np.array([track_of[bytes(b[1])] for b in boxes], np.int64)
+    order = np.lexsort((b_track, b_row))
+    b_row, b_track = b_row[order], b_track[order]
+    bx = np.stack([_f(boxes, 3), _f(boxes, 4)], -1)[order] if boxes else np.zeros((0, 2))
+    byaw = _f(boxes, 5)[order]
+    bvel = np.stack([_f(boxes, 6), _f(boxes, 7)], -1)[order] if boxes else np.zeros((0, 2))
+    blen, bwid = _f(boxes, 8)[order], _f(boxes, 9)[order]
+    bad = ~(np.all(np.isfinite(bx), -1) & np.isfinite(byaw) & np.isfinite(blen) & np.isfinite(bwid))
+    if np.any(bad):
+        raise NuPlanError(f"{path}: {int(bad.sum())} lidar_box row(s) with non-finite x, y, yaw, length or width")
+    static = track_type[b_track] == datatypes.STATIC if len(b_track) else np.zeros((0,), bool)
+    bvel = np.where(static[:, None] | ~np.isfinite(bvel), 0.0, bvel)
+    return dict(track_token=[t.hex() for t in tracks], track_type=track_type, track_category=track_cat,
+                box_row=b_row, box_track=b_track, box_xy=bx, box_yaw=byaw, box_vel=bvel, box_length=blen,
+                box_width=bwid)
