@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 from care_jax.data import nuplan as nuplan_lib
 from care_jax.data.nuplan import db as nuplan_db
 from care_jax.data.nuplan.db import NuPlanError, read_tables
@@ -29,10 +29,6 @@ def _real_dbs(shared_data: Path) -> list[Path]:
     if len(dbs) < 2:
         pytest.skip("the two real nuPlan log databases are not in shared/data/nuplan_db")
     return dbs
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 # ----------------------------------------------------------------------------------------------
@@ -80,7 +76,7 @@ def test_real_logs_every_window_reads(shared_data):
                 assert np.median(err[moving] / speed[moving]) < 0.05, info["token"]
             assert np.all(err < 0.1 * speed + 0.3), (info["token"], err.max())
             yaw = np.asarray(w.ego.yaw, np.float64)[valid]
-            assert np.all(np.abs(_wrap(np.diff(yaw))) < 0.1)
+            assert np.all(np.abs(np_geometry.wrap_angle(np.diff(yaw))) < 0.1)
             acc = np.linalg.norm(np.diff(cd, axis=0), axis=1) / 0.1
             assert np.all(acc < 8.0)
 

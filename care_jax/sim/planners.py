@@ -252,6 +252,7 @@ class PathObstacles:
 
 
 def path_frame(cfg: RuleBasedConfig, inputs: datatypes.ModelInputs, aux: RouteAux) -> PathFrame:
+    """The route centreline in the current ego frame, the ego's progress on it and the IDM targets."""
     C = aux.center.shape[0]
     cvalid = jnp.ones((C,), bool)
     center = geometry.to_local(aux.center, inputs.origin, inputs.angle)
@@ -268,6 +269,7 @@ def path_frame(cfg: RuleBasedConfig, inputs: datatypes.ModelInputs, aux: RouteAu
 
 def path_obstacles(inputs: datatypes.ModelInputs, world: datatypes.World, aux: RouteAux, path: PathFrame,
                    t) -> PathObstacles:
+    """The agents of the inputs at "now" projected onto the path, and the route's red lights at t."""
     a_xy = inputs.agent_xy[:, -1]
     a_vel = inputs.agent_vel[:, -1]
     a_yaw = inputs.agent_yaw[:, -1]

@@ -336,7 +336,7 @@ def split_scenarios(split_name: str, nuplan_root, cfg: Any = None) -> Iterator[d
     """Worlds of a named split from a nuPlan installation laid out as the devkit documents.
 
     `nuplan_root` holds `nuplan-v1.1/splits/{trainval,val,test}/*.db` and `maps/` (or
-    $NUPLAN_MAPS_ROOT). val14 and test14-hard use the shipped token lists (care_jax/data/splits/);
+    $NUPLAN_MAPS_ROOT). val14 and test14-hard use the shipped token lists (care_jax/data/nuplan/splits/);
     test14-random is the PlanTF definition: the 14 types, 20 per type by equisampling over the test
     logs, 15 s timestamp threshold, invalid goals removed. `cfg` may give `world` (WorldSizes fields),
     `map_radius` and `maps_root`; a split needs maps.
