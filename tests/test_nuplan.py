@@ -15,9 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 from care_jax.data import nuplan as nuplan_lib
-from care_jax.data.nuplan import logs as nuplan_logs
+from care_jax.data.nuplan import db as nuplan_db
 from care_jax.data.nuplan.db import NuPlanError, read_tables
 from test_nuplan_map import BASE, EPSG, write_log, write_map
 
@@ -29,10 +29,6 @@ def _real_dbs(shared_data: Path) -> list[Path]:
     if len(dbs) < 2:
         pytest.skip("the two real nuPlan log databases are not in shared/data/nuplan_db")
     return dbs
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 # ----------------------------------------------------------------------------------------------
@@ -80,9 +76,35 @@ def test_real_logs_every_window_reads(shared_data):
                 assert np.median(err[moving] / speed[moving]) < 0.05, info["token"]
             assert np.all(err < 0.1 * speed + 0.3), (info["token"], err.max())
             yaw = np.asarray(w.ego.yaw, np.float64)[valid]
-            assert np.all(np.abs(_wrap(np.diff(yaw))) < 0.1)
+            assert np.all(np.abs(np_geometry.wrap_angle(np.diff(yaw))) < 0.1)
             acc = np.linalg.norm(np.diff(cd, axis=0), axis=1) / 0.1
             assert np.all(acc < 8.0)
+
+
+@pytest.mark.realdata
+def test_real_logs_ego_steer_from_yaw_rate(shared_data):
+    """The ego's steering angle is derived as PlanTF derives it (the simulator's bicycle starts from
+    it): atan(yaw_rate * wheel_base / |v|) on the 10 Hz steps, 0 at or below 0.2 m/s."""
+    L = datatypes.PACIFICA_WHEEL_BASE
+    n_turning = 0
+    for db in _real_dbs(shared_data):
+        for rec in nuplan_lib.iter_records(db, all_scenes=True, timestamp_threshold_s=10.0):
+            w = rec.world
+            valid = np.asarray(w.ego.valid)
+            yaw = np.unwrap(np.asarray(w.ego.yaw, np.float64)[valid])
+            vel = np.asarray(w.ego.vel, np.float64)[valid]
+            v = vel[:, 0] * np.cos(yaw) + vel[:, 1] * np.sin(yaw)
+            rate = np.empty_like(yaw)  # central differences, one-sided at the ends
+            rate[1:-1] = (yaw[2:] - yaw[:-2]) / 0.2
+            rate[0], rate[-1] = (yaw[1] - yaw[0]) / 0.1, (yaw[-1] - yaw[-2]) / 0.1
+            ref = np.zeros_like(yaw)
+            fast = np.abs(v) > 0.2
+            ref[fast] = np.arctan(rate[fast] * L / np.abs(v[fast]))
+            steer = np.asarray(w.ego.steer)
+            np.testing.assert_allclose(steer[valid], ref, atol=1e-6)
+            assert np.all(steer[~valid] == 0.0)
+            n_turning += int(np.any(np.abs(ref) > 0.02))
+    assert n_turning > 0  # the logs do turn: a zero steering channel fails above
 
 
 @pytest.mark.realdata
@@ -442,7 +464,7 @@ def test_split_scenarios_from_installation(nuplan_root):
     with pytest.raises(ValueError, match="unknown nuPlan split"):
         list(nuplan_lib.split_scenarios("val15", root))
     db = root / "nuplan-v1.1" / "splits" / "test" / "synthetic_log.db"
-    assert nuplan_logs._has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not nuplan_logs._has_any_token(db, ["00" * 8])
+    assert nuplan_db.has_any_token(db, ["00" * 8, meta["tokens"][7]]) and not nuplan_db.has_any_token(db, ["00" * 8])
     light = read_tables(db, light=True)
     assert len(light.box_row) == 0 and len(light.tl_row) == 0 and light.num_rows == len(meta["tokens"])
 
@@ -453,7 +475,7 @@ def test_shipped_token_lists():
     assert len(hard) == len(set(hard)) == 272 and len(val) == len(set(val)) == 1118
     for tok in hard + val:
         assert len(tok) == 16 and int(tok, 16) >= 0
-    # tokens quoted in research/nuplan.md (reactive-agent bug reports) are in Test14-hard
+    # tokens named in nuplan-devkit bug reports about reactive agents are in Test14-hard
     assert "4fde9018255c5f96" in hard and "6f2ce5e5530b5e3c" in hard
 
 
