@@ -1,7 +1,8 @@
-"""base variant (see configs/common.py VARIANTS). Presets: `--config configs/base.py` (paper
-sizes) or `--config configs/base.py:smoke` (tiny run, < 3 min on 2 CPU cores)."""
+"""The base variant (care_jax.presets.VARIANTS): `--config configs/base.py` (paper sizes),
+`configs/base.py:smoke` (a tiny run, < 3 min on 2 CPU cores) or `configs/base.py:study` (the study's
+reduced budget). Outside the repository the preset name `base[:smoke]` does the same."""
 
-from configs.common import variant_config
+from care_jax.presets import variant_config
 
 
 def get_config(arg=None):

@@ -1,7 +1,8 @@
-"""base_risk variant (see configs/common.py VARIANTS). Presets: `--config configs/base_risk.py` (paper
-sizes) or `--config configs/base_risk.py:smoke` (tiny run, < 3 min on 2 CPU cores)."""
+"""The base_risk variant (care_jax.presets.VARIANTS): `--config configs/base_risk.py` (paper sizes),
+`configs/base_risk.py:smoke` (a tiny run, < 3 min on 2 CPU cores) or `configs/base_risk.py:study` (the study's
+reduced budget). Outside the repository the preset name `base_risk[:smoke]` does the same."""
 
-from configs.common import variant_config
+from care_jax.presets import variant_config
 
 
 def get_config(arg=None):

@@ -1,7 +1,8 @@
-"""car variant (see configs/common.py VARIANTS). Presets: `--config configs/car.py` (paper
-sizes) or `--config configs/car.py:smoke` (tiny run, < 3 min on 2 CPU cores)."""
+"""The car variant (care_jax.presets.VARIANTS): `--config configs/car.py` (paper sizes),
+`configs/car.py:smoke` (a tiny run, < 3 min on 2 CPU cores) or `configs/car.py:study` (the study's
+reduced budget). Outside the repository the preset name `car[:smoke]` does the same."""
 
-from configs.common import variant_config
+from care_jax.presets import variant_config
 
 
 def get_config(arg=None):

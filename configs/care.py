@@ -1,7 +1,8 @@
-"""care variant (see configs/common.py VARIANTS). Presets: `--config configs/care.py` (paper
-sizes) or `--config configs/care.py:smoke` (tiny run, < 3 min on 2 CPU cores)."""
+"""The care variant (care_jax.presets.VARIANTS): `--config configs/care.py` (paper sizes),
+`configs/care.py:smoke` (a tiny run, < 3 min on 2 CPU cores) or `configs/care.py:study` (the study's
+reduced budget). Outside the repository the preset name `care[:smoke]` does the same."""
 
-from configs.common import variant_config
+from care_jax.presets import variant_config
 
 
 def get_config(arg=None):

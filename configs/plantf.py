@@ -1,7 +1,8 @@
-"""plantf variant (see configs/common.py VARIANTS). Presets: `--config configs/plantf.py` (paper
-sizes) or `--config configs/plantf.py:smoke` (tiny run, < 3 min on 2 CPU cores)."""
+"""The plantf variant (care_jax.presets.VARIANTS): `--config configs/plantf.py` (paper sizes),
+`configs/plantf.py:smoke` (a tiny run, < 3 min on 2 CPU cores) or `configs/plantf.py:study` (the study's
+reduced budget). Outside the repository the preset name `plantf[:smoke]` does the same."""
 
-from configs.common import variant_config
+from care_jax.presets import variant_config
 
 
 def get_config(arg=None):

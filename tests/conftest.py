@@ -7,6 +7,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+# The entry points (train.py, eval.py, the dataset builder; also run as subprocesses by tests) turn
+# on a persistent compilation cache under ~/.cache: tests never write there.
+os.environ["CARE_JAX_COMPILE_CACHE"] = "0"
+
 
 def shared_data_dir() -> Path | None:
     """The real-data folder: $CARE_JAX_SHARED_DATA, else ../shared/data beside the repository."""

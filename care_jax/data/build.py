@@ -1,6 +1,6 @@
 """Build a training dataset: scenarios -> World -> frames -> ModelInputs -> npz shards + manifest.
 
-    python -m care_jax.data.build --source synthetic --num 50000 --out DIR [--workers 2]
+    python -m care_jax.data.build --source synthetic --num 50000 --out DIR [--workers 2]   # or care-build-data
     python -m care_jax.data.build --source scenarionet --input DIR --out DIR
     python -m care_jax.data.build --source nuplan --input DB_OR_DIR [--map-root DIR] --out DIR
 
@@ -21,7 +21,6 @@ import argparse
 import dataclasses
 import hashlib
 import importlib
-import importlib.util
 import json
 import os
 import sys
@@ -31,9 +30,12 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from care_jax import datatypes
+import ml_collections
+
+from care_jax import compile_cache, datatypes
+from care_jax.config_util import FieldChecks, as_dict, dataclass_from, is_number, load_config
 from care_jax.data import dataset as dataset_lib
-from care_jax.data import parallel
+from care_jax.data import nuplan, parallel, scenarionet, synthetic
 
 # ---------------------------------------------------------------------------------------------
 # options and config
@@ -41,43 +43,63 @@ from care_jax.data import parallel
 
 
 @dataclasses.dataclass(frozen=True)
-class BuildOptions:
+class DataConfig:
+    """The `data` config section: which dataset, how it is built (frames, splits, jobs), where it is
+    cached and how the loader reads it. The one place these defaults live (train runs, the
+    default_dataset cache and `python -m care_jax.data.build` all start from them)."""
+
+    # synthetic | nuplan | scenarionet (a World source, built and cached by default_dataset) |
+    # random (random test batches: no learning signal beyond a toy ego future; tests and
+    # benchmarks only, never a silent fallback)
+    source: str = "synthetic"
+    num_scenes: int = 2000  # synthetic: scenarios generated (seeds seed, seed + 1, ...)
+    seed: int = 0  # synthetic: first seed
     stride: int = 10  # steps between frames of one scenario (10 = 1 s)
-    frames_per_scene: int = 0  # 0 = every frame with a full future
+    frames_per_scene: int = 4  # at most this many frames, evenly spaced; 0 = every frame with a full future
     val_fraction: float = 0.05
     test_fraction: float = 0.05
     split_seed: int = 0
     tasks_per_job: int = 32
-    workers: int = 1  # does not change the result
-    backend: str = "process"  # "process" (local) or "ray"; does not change the result
+    workers: int = 1  # build processes; does not change the result
+    cache_dir: str = "~/.cache/care_jax/datasets"
+    loader_workers: int = 2  # batch-loader processes
+    shuffle_seed: int = 0
+    num_train: int = 0  # random source only: nominal epoch size in samples (0 = 100k batches)
+
+    def __post_init__(self):
+        checks = FieldChecks("data", self)
+        sources = ("random", *sorted(SOURCES))
+        checks.need(self.source in sources, "source", f"one of {sources}")
+        checks.need(self.stride >= 1, "stride", ">= 1")
+        checks.need(self.frames_per_scene >= 0, "frames_per_scene", ">= 0 (0 = every frame)")
+        checks.need(is_number(self.val_fraction) and is_number(self.test_fraction)
+                    and 0 <= self.val_fraction and 0 <= self.test_fraction and self.val_fraction + self.test_fraction <= 1,
+                    "val_fraction", "val_fraction, test_fraction >= 0 with a sum <= 1")
+        checks.done()
 
     @classmethod
-    def from_config(cls, cfg: Any = None) -> "BuildOptions":
-        """From the `data` section: its other keys (DATA_KEYS_ELSEWHERE) are read by
-        default_dataset and the loader; any other unknown key is a typo and raises."""
-        from care_jax.config_util import dataclass_from
+    def from_config(cls, cfg: Any = None) -> "DataConfig":
+        """From a `data` section (or a full config holding one; None = the defaults)."""
+        if cfg is not None and not isinstance(cfg, cls) and "data" in cfg:
+            cfg = cfg["data"]
+        return dataclass_from(cls, cfg)
 
-        return dataclass_from(cls, cfg, ignore=DATA_KEYS_ELSEWHERE)
 
+BuildOptions = DataConfig  # its older name (the build options were a separate class before)
 
-# Keys of the `data` config section that are not build options (source and its size, the cache,
-# the loader, the random test source).
-DATA_KEYS_ELSEWHERE = ("source", "num_scenes", "seed", "cache_dir", "loader_workers", "shuffle_seed", "num_train")
-
+# DataConfig fields that change the built data (hashed into the dataset's fingerprint); the
+# others choose the source and its size (in the source args), the cache, the loader or the speed.
+BUILD_FIELDS = ("stride", "frames_per_scene", "val_fraction", "test_fraction", "split_seed", "tasks_per_job")
 
 SOURCE_SECTIONS = ("synthetic", "nuplan", "scenarionet")
 
 
 def resolve_config(cfg: Any = None) -> dict:
-    """{'world': {...}, 'features': {...}, + source sections present} from a full config
-    (None = configs/common)."""
+    """{'world': {...}, 'features': {...}, + source sections present} from a full config.
+    None = the default config (care_jax.presets.get_config(), whose only source section is
+    `synthetic`: the same sections as here, from the same dataclasses)."""
     if cfg is None:
-        try:
-            from configs import common
-
-            cfg = common.get_config()
-        except ImportError:  # installed without the configs/ folder: the dataclass defaults
-            cfg = {}
+        cfg = {"synthetic": dataclasses.asdict(synthetic.SyntheticConfig())}
     get = lambda k: cfg[k] if k in cfg else None  # noqa: E731
     out = {
         "world": dataclasses.asdict(datatypes.WorldSizes.from_config(get("world"))),
@@ -85,8 +107,7 @@ def resolve_config(cfg: Any = None) -> dict:
     }
     for section in SOURCE_SECTIONS:  # source settings change the data: keep them (and hash them)
         if get(section) is not None:
-            v = get(section)
-            out[section] = v.to_dict() if hasattr(v, "to_dict") else dict(v)
+            out[section] = as_dict(get(section))
     return out
 
 
@@ -115,8 +136,6 @@ def _synthetic_tasks(args, cfg):
 
 
 def _synthetic_load(seed, args, cfg):
-    from care_jax.data import synthetic
-
     yield synthetic.generate(int(seed), _full_config(cfg))
 
 
@@ -138,8 +157,6 @@ def _scenarionet_tasks(args, cfg):
 
 
 def _scenarionet_load(path, args, cfg):
-    from care_jax.data import scenarionet
-
     yield scenarionet.load(path, datatypes.WorldSizes(**cfg["world"]))
 
 
@@ -148,14 +165,8 @@ def _nuplan_tasks(args, cfg):
 
 
 def _nuplan_load(path, args, cfg):
-    import inspect
-
-    from care_jax.data import nuplan  # written by the nuPlan helper
-
-    kw = dict(args.get("filters") or {})
-    if "sizes" in inspect.signature(nuplan.scenarios).parameters:  # pass our padding sizes when accepted
-        kw["sizes"] = datatypes.WorldSizes(**cfg["world"])
-    yield from nuplan.scenarios(path, map_root=args.get("map_root"), **kw)
+    filters = dict(args.get("filters") or {})
+    yield from nuplan.scenarios(path, map_root=args.get("map_root"), sizes=datatypes.WorldSizes(**cfg["world"]), **filters)
 
 
 register_source("synthetic", _synthetic_tasks, _synthetic_load)
@@ -164,8 +175,6 @@ register_source("nuplan", _nuplan_tasks, _nuplan_load)
 
 
 def _full_config(cfg: dict):
-    import ml_collections
-
     return ml_collections.ConfigDict(cfg)
 
 
@@ -174,7 +183,7 @@ def _full_config(cfg: dict):
 # ---------------------------------------------------------------------------------------------
 
 
-def split_of(name: str, opts: BuildOptions) -> str:
+def split_of(name: str, opts: DataConfig) -> str:
     h = hashlib.sha256(f"{opts.split_seed}:{name}".encode()).digest()
     u = int.from_bytes(h[:8], "big") / 2.0**64
     if u < opts.test_fraction:
@@ -241,9 +250,9 @@ def job_is_done(out: Path, job_id: int) -> bool:
 def run_job(job: dict) -> dict:
     """Build the shards of one job (runs in a worker process). Returns the job record."""
     out, job_id, cfg = Path(job["out"]), job["job_id"], job["cfg"]
-    opts = BuildOptions(**job["options"])
     if job["source"] not in SOURCES:  # registered by a module this (spawned) process has not imported
         importlib.import_module(job["source_module"])
+    opts = DataConfig(**job["options"])
     src = SOURCES[job["source"]]
     fcfg = datatypes.FeatureConfig(**cfg["features"])
     sizes = datatypes.WorldSizes(**cfg["world"])
@@ -281,22 +290,22 @@ def run_job(job: dict) -> dict:
     return record
 
 
-def fingerprint(source: str, source_args: dict, cfg: dict, opts: BuildOptions) -> str:
-    o = dataclasses.asdict(opts)
-    o.pop("workers")
-    o.pop("backend")
+def fingerprint(source: str, source_args: dict, cfg: dict, opts: DataConfig) -> str:
+    o = {k: getattr(opts, k) for k in BUILD_FIELDS}
     blob = json.dumps({"format": dataset_lib.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | None = None,
-                  source_args: dict | None = None, progress: bool = True) -> Path:
-    """Build (or finish building) a dataset in `out`; returns the directory. Idempotent."""
+def build_dataset(source: str, out, cfg: Any = None, options: DataConfig | None = None,
+                  source_args: dict | None = None, progress: bool = True, backend: str = "process") -> Path:
+    """Build (or finish building) a dataset in `out`; returns the directory. Idempotent.
+    `options`: the DataConfig (its BUILD_FIELDS and workers are used; default DataConfig());
+    `backend`: "process" (local) or "ray"; neither workers nor backend change the result."""
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}; registered: {sorted(SOURCES)}")
     out = Path(out)
-    opts = options or BuildOptions()
+    opts = options or DataConfig()
     rcfg = resolve_config(cfg)
     args = dict(source_args or {})
     fp = fingerprint(source, args, rcfg, opts)
@@ -319,7 +328,7 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
     jobs = [dict(out=str(out), job_id=i, tasks=tasks[k:k + n], source=source, source_module=module, source_args=args,
                  cfg=rcfg, options=dataclasses.asdict(opts)) for i, k in enumerate(range(0, len(tasks), n))]
     pending = [j for j in jobs if not job_is_done(out, j["job_id"])]
-    parallel.run_tasks(run_job, pending, workers=opts.workers, backend=opts.backend, progress=f"build {source}" if progress else None)
+    parallel.run_tasks(run_job, pending, workers=opts.workers, backend=backend, progress=f"build {source}" if progress else None)
 
     records = [json.loads(_job_record_path(out, j["job_id"]).read_text()) for j in jobs]
     shard_list, split_of_scenario = [], {}
@@ -336,7 +345,8 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
                      "shards": len(sh)}
     manifest = {
         "format": dataset_lib.FORMAT, "fingerprint": fp, "source": source, "source_args": args, "config": rcfg,
-        "options": dataclasses.asdict(opts), "counts": counts, "shards": shard_list,
+        "options": {**{k: getattr(opts, k) for k in BUILD_FIELDS}, "workers": opts.workers, "backend": backend},
+        "counts": counts, "shards": shard_list,
         "scenario_split": split_of_scenario, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     dataset_lib.atomic_write_json(out / dataset_lib.MANIFEST, manifest)
@@ -347,28 +357,14 @@ def build_dataset(source: str, out, cfg: Any = None, options: BuildOptions | Non
 # default dataset (used by train.py when no dataset is given)
 # ---------------------------------------------------------------------------------------------
 
-DATA_DEFAULTS = dict(source="synthetic", num_scenes=2000, stride=10, frames_per_scene=4, val_fraction=0.05,
-                     test_fraction=0.05, split_seed=0, seed=0, tasks_per_job=32, workers=1,
-                     cache_dir="~/.cache/care_jax/datasets")
-
-
-def data_config(cfg: Any) -> dict:
-    d = dict(DATA_DEFAULTS)
-    if cfg is not None and "data" in cfg:
-        data = cfg["data"]
-        d.update(data.to_dict() if hasattr(data, "to_dict") else dict(data))
-    return d
-
-
 def default_dataset(cfg: Any = None, cache_dir=None, progress: bool = True) -> Path:
-    """Build once and cache (keyed by a hash of every setting that changes the data) the default
-    synthetic dataset described by cfg.data; returns its directory."""
-    d = data_config(cfg)
-    opts = BuildOptions.from_config(d)
-    args = {"num": int(d["num_scenes"]), "seed": int(d["seed"])}
-    fp = fingerprint(d["source"], args, resolve_config(cfg), opts)
-    root = Path(cache_dir or d["cache_dir"]).expanduser()
-    return build_dataset(d["source"], root / f"{d['source']}-{fp[:16]}", cfg, opts, args, progress)
+    """Build once and cache (keyed by a hash of every setting that changes the data) the dataset
+    described by cfg.data (a DataConfig section; None = the defaults); returns its directory."""
+    d = DataConfig.from_config(cfg)
+    args = {"num": int(d.num_scenes), "seed": int(d.seed)}
+    fp = fingerprint(d.source, args, resolve_config(cfg), d)
+    root = Path(cache_dir or d.cache_dir).expanduser()
+    return build_dataset(d.source, root / f"{d.source}-{fp[:16]}", cfg, d, args, progress)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,46 +372,55 @@ def default_dataset(cfg: Any = None, cache_dir=None, progress: bool = True) -> P
 # ---------------------------------------------------------------------------------------------
 
 
-def _load_config(path: str | None):
-    if not path:
-        return None
-    spec = importlib.util.spec_from_file_location("_build_cfg", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m care_jax.data.build", description=__doc__.split("\n\n")[0])
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="care-build-data", description=__doc__.split("\n\n")[0])
     p.add_argument("--source", required=True, choices=sorted(SOURCES))
     p.add_argument("--out", required=True)
     p.add_argument("--num", type=int, default=None, help="synthetic: number of scenarios; files: at most this many")
     p.add_argument("--input", default=None, help="scenarionet / nuplan: a file or a directory")
     p.add_argument("--map-root", default=None, help="nuplan: map GeoPackage root")
     p.add_argument("--seed", type=int, default=0, help="synthetic: first seed")
-    p.add_argument("--config", default=None, help="a config file with get_config() (default: configs/common.py)")
-    for f in dataclasses.fields(BuildOptions):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    p.add_argument("--config", default=None, help="a config file path.py[:preset] or a preset name variant[:preset] "
+                                                  "(default: the default config, care)")
+    defaults = DataConfig()
+    for name in (*BUILD_FIELDS, "workers"):
+        p.add_argument("--" + name.replace("_", "-"), type=type(getattr(defaults, name)), default=None,
+                       help=f"default: the config's data.{name} ({getattr(defaults, name)} in the default config)")
+    p.add_argument("--backend", default="process", choices=("process", "ray"), help="does not change the result")
     p.add_argument("--ray", action="store_true", help="run the conversion on Ray ($RAY_ADDRESS or a local instance)")
-    a = p.parse_args(argv)
-    if a.ray or os.environ.get("RAY_ADDRESS"):
-        a.backend = "ray"
+    p.add_argument("--no-compile-cache", action="store_true", help="do not use the persistent compilation cache")
+    return p
+
+
+def _source_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> dict:
     if a.source == "synthetic":
         if a.num is None:
             p.error("--source synthetic needs --num")
-        args = {"num": a.num, "seed": a.seed}
-    else:
-        if a.input is None:
-            p.error(f"--source {a.source} needs --input")
-        args = {"input": str(Path(a.input).resolve())}
-        if a.num:
-            args["num"] = a.num
-        if a.map_root:
-            args["map_root"] = a.map_root
-    opts = BuildOptions(**{f.name: getattr(a, f.name) for f in dataclasses.fields(BuildOptions)})
+        return {"num": a.num, "seed": a.seed}
+    if a.input is None:
+        p.error(f"--source {a.source} needs --input")
+    args = {"input": str(Path(a.input).resolve())}
+    if a.num:
+        args["num"] = a.num
+    if a.map_root:
+        args["map_root"] = a.map_root
+    return args
+
+
+def main(argv=None) -> int:
+    """`care-build-data` (= `python -m care_jax.data.build`). The build options default to the
+    config's data section (--config, else the default config); flags override them."""
+    p = _parser()
+    a = p.parse_args(argv)
+    backend = "ray" if a.ray or os.environ.get("RAY_ADDRESS") else a.backend
+    args = _source_args(p, a)
+    compile_cache.enable(not a.no_compile_cache)
     try:
-        out = build_dataset(a.source, a.out, _load_config(a.config), opts, args)
-    except ValueError as e:  # DatasetError, ScenarioNetError, InvalidWorldError: one clear line
+        cfg = load_config(a.config) if a.config else None
+        opts = DataConfig.from_config(cfg)
+        opts = dataclasses.replace(opts, **{k: getattr(a, k) for k in (*BUILD_FIELDS, "workers") if getattr(a, k) is not None})
+        out = build_dataset(a.source, a.out, cfg, opts, args, backend=backend)
+    except ValueError as e:  # DatasetError, ScenarioNetError, InvalidWorldError, ConfigError: one clear line
         print(f"error: {e}", file=sys.stderr)
         return 1
     m = dataset_lib.load_manifest(out)

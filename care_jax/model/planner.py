@@ -10,6 +10,7 @@ ego encoder here; risk and ALM live in the loss).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -18,11 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from care_jax.model.config import EGO_ENCODERS, ModelConfig
 from care_jax.model.encoders import AgentHistoryEncoder, EgoMLP, EgoStateAttention, MapEncoder
 from care_jax.model.layers import Dense, TransformerEncoderLayer, small_normal
 from care_jax.datatypes import AGENT_TYPES, ModelInputs, PlannerOutput
-
-EGO_ENCODERS = ("mlp", "sde", "mdca")
 
 
 class PlanTF(nn.Module):
@@ -100,17 +100,12 @@ class PlanTF(nn.Module):
 
 
 def build_model(config: Any, map_groups: int | None = None) -> PlanTF:
-    """PlanTF from a full config (reads `config.model` and `config.features.future_steps`)."""
-    m = config.model
-    return PlanTF(
-        dim=m.dim, encoder_depth=m.encoder_depth, num_heads=m.num_heads, mlp_ratio=m.mlp_ratio,
-        drop_path=m.drop_path, num_modes=m.num_modes, future_steps=config.features.future_steps,
-        ego_encoder=m.ego_encoder, ego_heads=m.ego_heads, state_dropout=m.state_dropout,
-        nat_depths=tuple(m.nat_depths), nat_heads=tuple(m.nat_heads), nat_kernels=tuple(m.nat_kernels),
-        nat_mlp_ratio=m.nat_mlp_ratio, map_capacity=m.map_capacity,
-        map_groups=m.map_groups if map_groups is None else map_groups,
-        fpn_tail_only=m.get("fpn_tail_only", True),
-    )
+    """PlanTF from a full config: `config.model` (a ModelConfig section) and
+    `config.features.future_steps`; `map_groups` overrides the section's (the trainer's shards)."""
+    model_cfg = ModelConfig.from_config(config.model)
+    if map_groups is not None:
+        model_cfg = dataclasses.replace(model_cfg, map_groups=map_groups)
+    return PlanTF(**dataclasses.asdict(model_cfg), future_steps=config.features.future_steps)
 
 
 def best_plan(output: PlannerOutput) -> jax.Array:

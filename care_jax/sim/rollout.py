@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from care_jax import datatypes
+from care_jax.config_util import as_dict, dataclass_from
+from care_jax.data import features
 from care_jax.sim import agents as agents_lib
 from care_jax.sim.controller import TrackerConfig, lqr_track, plan_to_world
 from care_jax.sim.dynamics import BicycleParams, EgoState, bicycle_step, ego_state_from_world
@@ -41,8 +43,6 @@ class SimConfig:
     def from_config(cls, cfg: Any = None, **overrides) -> "SimConfig":
         """From None / SimConfig / mapping / ConfigDict (a `sim` section or a full config).
         Nested sections `tracker`, `bicycle`, `idm` may be given as mappings."""
-        from care_jax.config_util import as_dict, dataclass_from
-
         if isinstance(cfg, cls):
             return dataclasses.replace(cfg, **overrides)
         cfg = as_dict(cfg)
@@ -55,10 +55,6 @@ class SimConfig:
 
 def default_build_fn(feature_cfg: Any = None) -> Callable:
     """`care_jax.data.features.build` with targets (the log future, for the log-replay planner)."""
-    try:
-        from care_jax.data import features
-    except ImportError as e:  # pragma: no cover - depends on the checkout
-        raise ImportError("care_jax.data.features is required by the simulator (the shared feature builder)") from e
     return _FeatureBuild(features.build, feature_cfg)
 
 
@@ -68,8 +64,6 @@ class _FeatureBuild:
 
     def __init__(self, build, feature_cfg):
         self.build, self.cfg = build, feature_cfg
-        from care_jax.config_util import as_dict
-
         self.key = None if feature_cfg is None else json.dumps(as_dict(feature_cfg), sort_keys=True, default=str)
 
     def __call__(self, world, t):

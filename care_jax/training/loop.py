@@ -9,23 +9,32 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
-import sys
+import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
 
+from care_jax.data import build as data_build
+from care_jax.data.augment import perturb
+from care_jax.data.loader import Loader
 from care_jax.model import build_model
+from care_jax.presets import check_config
 from care_jax.training import alm as alm_lib
 from care_jax.training import checkpoint as ckpt
-from care_jax.training.losses import compute_loss, risk_config
+from care_jax.training.batches import RandomBatchSource
+from care_jax.training.config import TrainConfig
+from care_jax.training.losses import LossConfig, compute_loss, risk_config
 from care_jax.training.state import TrainState, create_train_state, make_optimizer, total_steps
 
 log = logging.getLogger("care_jax.train")
@@ -57,22 +66,10 @@ def shard_batch(batch, mesh: Mesh):
     return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sh, np.asarray(x)), batch)
 
 
-# ----------------------------------------------------------------------------------------------
-# Augmentation import point
-# ----------------------------------------------------------------------------------------------
-
-
 def augment_fn(config) -> Callable | None:
     """Per-sample state perturbation `care_jax.data.augment.perturb(inputs, key, cfg)` when
-    config.train.augment; None when off. If it cannot be imported, training goes on without it and
-    says so (warning + `augment_unavailable` in the run log)."""
+    config.train.augment; None when off."""
     if not config.train.augment:
-        return None
-    try:
-        from care_jax.data.augment import perturb
-    except ImportError as e:  # the data side may not be merged yet
-        log.warning("train.augment is on but care_jax.data.augment.perturb is not importable (%s): "
-                    "training WITHOUT state perturbation", e)
         return None
     return lambda inputs, key: perturb(inputs, key, config)
 
@@ -85,7 +82,7 @@ def augment_fn(config) -> Callable | None:
 def make_train_step(model, tx, config, augment: Callable | None = None):
     """(state, batch) -> (state, metrics); pure. Non-finite loss or gradient: the update is not
     applied (params, opt_state, lambda kept; `skipped` += 1; metrics['finite'] = 0)."""
-    loss_cfg = config.loss
+    loss_cfg = LossConfig.from_config(config.loss)
     rcfg = risk_config(config.risk) if loss_cfg.risk else None
 
     def step(state: TrainState, batch, lr_fn):
@@ -121,7 +118,7 @@ def make_train_step(model, tx, config, augment: Callable | None = None):
 
 
 def make_eval_step(model, config):
-    loss_cfg = config.loss
+    loss_cfg = LossConfig.from_config(config.loss)
     rcfg = risk_config(config.risk) if loss_cfg.risk else None
 
     def step(state: TrainState, batch):
@@ -136,6 +133,7 @@ class Trainer:
     """Model, optimiser and the two jitted steps on one mesh (params replicated, batch on 'data')."""
 
     def __init__(self, config, num_train: int, example_batch, mesh: Mesh | None = None, augment="auto"):
+        """augment: "auto" (augment_fn(config)), None (off) or a per-sample fn(inputs, key)."""
         self.config = config
         self.mesh = mesh or make_mesh()
         groups = self.mesh.size if config.model.map_capacity > 0 else 1
@@ -151,7 +149,6 @@ class Trainer:
         self.data_sh = NamedSharding(self.mesh, P("data"))
         self._init_params = jax.device_get(params)
         aug = augment_fn(config) if augment == "auto" else augment
-        self.augment_available = aug is not None
         raw = make_train_step(self.model, self.tx, config, aug)
         self.train_step = jax.jit(lambda s, b: raw(s, b, self.lr_fn), in_shardings=(self.repl, self.data_sh),
                                   out_shardings=(self.repl, self.repl), donate_argnums=0)
@@ -177,40 +174,22 @@ class Trainer:
 
 
 # ----------------------------------------------------------------------------------------------
-# Data sources (import point for care_jax.data)
+# Data sources
 # ----------------------------------------------------------------------------------------------
 
 
 def data_sources(config):
     """-> (train_source, val_batches_factory, num_train).
 
-    THE import point for care_jax.data: config.data.source = synthetic | nuplan | scenarionet
-    builds (once, cached) the dataset with care_jax.data.default_dataset(config) and batches it
-    with care_jax.data.loader.Loader; "random" uses RandomBatchSource (tests / benchmarks only).
+    config.data.source = synthetic | nuplan | scenarionet builds (once, cached) the dataset with
+    care_jax.data.build.default_dataset(config) and batches it with care_jax.data.loader.Loader;
+    "random" uses RandomBatchSource (tests / benchmarks only).
     """
-    bs = config.train.batch_size // jax.process_count()
     if config.data.source == "random":
-        from care_jax.training.batches import RandomBatchSource
-
-        n_val = config.train.eval_batches or 4
-        train = RandomBatchSource(config.features, bs, seed=config.data.shuffle_seed)
-
-        def val():
-            src = RandomBatchSource(config.features, bs, seed=10_000 + config.data.shuffle_seed)
-            return [next(src) for _ in range(n_val)]
-
-        return train, val, config.data.num_train or 100_000 * config.train.batch_size
-    try:
-        from care_jax import data as data_lib
-        from care_jax.data.loader import Loader
-
-        path = data_lib.default_dataset(config)
-    except (ImportError, AttributeError) as e:
-        raise RuntimeError(
-            f"config.data.source={config.data.source!r} needs care_jax.data.default_dataset and "
-            f"care_jax.data.loader, which are not importable here ({e}). Pass --config.data.source=random "
-            "to train on random test batches instead.") from e
-    workers = int(config.data.get("loader_workers", 2))
+        return _random_sources(config)
+    bs = config.train.batch_size // jax.process_count()
+    path = data_build.default_dataset(config)
+    workers = int(config.data.loader_workers)
     train = Loader(path, "train", batch_size=bs, seed=config.data.shuffle_seed, shuffle=True, workers=workers,
                    as_inputs=True)
     n_val = config.train.eval_batches
@@ -223,11 +202,22 @@ def data_sources(config):
             out.append(b)
             if n_val and len(out) >= n_val:
                 break
-        if hasattr(it, "close"):
-            it.close()
+        it.close()
         return out
 
     return train, val, train.num_samples // jax.process_count() * jax.process_count()
+
+
+def _random_sources(config):
+    bs = config.train.batch_size // jax.process_count()
+    n_val = config.train.eval_batches or 4
+    train = RandomBatchSource(config.features, bs, seed=config.data.shuffle_seed)
+
+    def val():
+        src = RandomBatchSource(config.features, bs, seed=10_000 + config.data.shuffle_seed)
+        return [next(src) for _ in range(n_val)]
+
+    return train, val, config.data.num_train or 100_000 * config.train.batch_size
 
 
 # ----------------------------------------------------------------------------------------------
@@ -240,8 +230,6 @@ class Logger:
         self.enabled = enabled
         self.tb = None
         if enabled:
-            from tensorboardX import SummaryWriter
-
             self.tb = SummaryWriter(str(workdir / "tb"))
             self.jsonl = open(workdir / "metrics.jsonl", "a")
 
@@ -265,11 +253,126 @@ class Logger:
 
 
 class _Preempt:
+    """SIGTERM handler: sets a flag the loop reads after each step (then it saves and stops)."""
+
     def __init__(self):
         self.flag = False
 
     def __call__(self, signum, frame):
         self.flag = True
+
+
+class _Run:
+    """The state of one train_and_evaluate call: train state, checkpoints, logs and cadence."""
+
+    def __init__(self, config, workdir: Path, trainer: Trainer, source, val_batches, num_train: int, main: bool):
+        self.tc = tc = TrainConfig.from_config(config.train)
+        self.trainer, self.source, self.val_batches = trainer, source, val_batches
+        self.n_steps = total_steps(tc, num_train)
+        self.eval_every = tc.eval_every or max(1, num_train // tc.batch_size)
+        self.ckpt_every = tc.ckpt_every or self.eval_every
+        self.periodic = ckpt.manager(workdir / ckpt.PERIODIC, tc.keep)
+        self.best = ckpt.manager(workdir / ckpt.BEST, 1)
+        self.workdir, self.main = workdir, main
+        self.state, self.best_val, self.last_val = None, math.inf, {}
+        self.logger: Logger | None = None
+        self.acc, self.acc_n, self.t0 = {}, 0, 0.0
+
+    def restore(self, resume: bool, source_state0: dict) -> None:
+        """The latest complete checkpoint (state, batch-source position, best value) when resuming,
+        else a fresh state and the batch source rewound to `source_state0`."""
+        state = self.trainer.initial_state()
+        step = ckpt.latest_complete_step(self.periodic)
+        if resume and step is not None:
+            state, meta = ckpt.restore(self.periodic, state, step)
+            self.state = jax.device_put(state, self.trainer.repl)
+            self.source.set_state(meta["source"])
+            self.best_val = meta.get("best_val", self.best_val)
+            log.info("resumed from %s at step %d", self.periodic.directory, int(self.state.step))
+        else:
+            self.state = state
+            self.source.set_state(source_state0)
+
+    def begin(self) -> None:
+        """Start the samples/s clock; log the untrained baseline at step 0 (train.eval_at_start)."""
+        self.acc, self.acc_n, self.t0 = {}, 0, time.perf_counter()
+        if int(self.state.step) == 0 and self.val_batches is not None and self.tc.eval_at_start:
+            self.logger.write(0, "val", self.trainer.evaluate(self.state, self.val_batches()))
+
+    def meta(self, extra: dict | None = None) -> dict:
+        return {"step": int(self.state.step), "source": self.source.get_state(), "best_val": self.best_val,
+                **(extra or {})}
+
+    def save(self, step: int) -> None:
+        ckpt.save(self.periodic, step, self.state, self.meta())
+
+    def accumulate(self, metrics: dict) -> None:
+        for k, v in metrics.items():
+            self.acc[k] = self.acc.get(k, 0.0) + v
+        self.acc_n += 1
+
+    def log_train(self, step: int, bar) -> None:
+        """The mean of the metrics accumulated since the last log row, and the samples per second."""
+        avg = {k: float(v) / self.acc_n for k, v in jax.device_get(self.acc).items()}
+        avg["samples_per_s"] = self.acc_n * self.tc.batch_size / max(time.perf_counter() - self.t0, 1e-9)
+        self.logger.write(step, "train", avg)
+        if avg.get("map_overflow", 0) > 0:
+            log.warning("map compaction dropped %.1f valid polylines per step: raise model.map_capacity",
+                        avg["map_overflow"])
+        if bar is not None:
+            bar.set_postfix(loss=f"{avg['loss']:.3f}", sps=f"{avg['samples_per_s']:.1f}", lam=f"{avg['alm_lambda']:.3f}")
+        self.acc, self.acc_n, self.t0 = {}, 0, time.perf_counter()
+
+    def evaluate(self, step: int) -> None:
+        """Validation metrics; a new best value of train.best_metric saves best/."""
+        self.last_val = self.trainer.evaluate(self.state, self.val_batches())
+        self.logger.write(step, "val", self.last_val)
+        v = self.last_val[self.tc.best_metric]
+        if v < self.best_val:
+            self.best_val = v
+            ckpt.save(self.best, step, self.state, self.meta({"val": self.last_val}))
+
+    def after_step(self, step: int, bar) -> None:
+        """Log, evaluate and checkpoint on their cadence (and always at the last step)."""
+        last = step == self.n_steps
+        if step % self.tc.log_every == 0 or last:
+            self.log_train(step, bar)
+        if self.val_batches is not None and (step % self.eval_every == 0 or last):
+            self.evaluate(step)
+        if step % self.ckpt_every == 0 or last:
+            self.save(step)
+
+    def skipped_step(self, step: int) -> None:
+        """A non-finite loss or gradient (the update was not applied): warn, or stop with a checkpoint."""
+        msg = f"non-finite loss or gradient at step {step} (skipped; {int(self.state.skipped)} so far)"
+        log.warning(msg)
+        self.logger.write(step, "warn", {"nonfinite": 1.0})
+        if self.tc.nonfinite == "stop":
+            self.save(step)
+            raise FloatingPointError(msg + "; stopping (train.nonfinite='stop')")
+
+
+def _train_steps(run: _Run, bar, preempt: _Preempt, on_step: Callable | None) -> str:
+    """Steps until train.num_steps (-> 'done') or a SIGTERM (checkpoint, -> 'preempted')."""
+    trainer, step = run.trainer, int(run.state.step)
+    while step < run.n_steps:
+        run.state, m = trainer.train_step(run.state, trainer.put(next(run.source)))
+        run.accumulate(m)
+        new_step = int(run.state.step)
+        if new_step == step:  # non-finite step, not applied
+            run.skipped_step(step)
+            continue
+        step = new_step
+        if bar is not None:
+            bar.update(1)
+        run.after_step(step, bar)
+        if on_step is not None:
+            on_step(step, run.state)
+        if preempt.flag:
+            run.save(step)
+            log.warning("SIGTERM: saved a checkpoint at step %d and stopped", step)
+            return "preempted"
+    return "done"
 
 
 def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batches: Callable | None = None,
@@ -279,113 +382,33 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
 
     Returns a summary dict: status ('done' | 'preempted'), step, final/best validation metrics.
     """
-    from care_jax.training.config_check import check_config
-
     check_config(config)
     workdir = Path(workdir)
     main = jax.process_index() == 0
-    ckpt.write_or_check_config(workdir, config) if main else None
+    if main:
+        ckpt.write_or_check_config(workdir, config)
     if train_source is None:
         train_source, val_batches, num_train = data_sources(config)
-    src_state0 = train_source.get_state()
+    source_state0 = train_source.get_state()
     first = next(train_source)  # for shapes only; replayed below unless resuming
     trainer = trainer or Trainer(config, num_train, first, mesh=mesh)
-    tc = config.train
-    n_steps = total_steps(tc, num_train)
-    spe = max(1, num_train // tc.batch_size)
-    eval_every = tc.eval_every or spe
-    ckpt_every = tc.ckpt_every or eval_every
-    periodic = ckpt.manager(workdir / ckpt.PERIODIC, tc.keep)
-    best_mgr = ckpt.manager(workdir / ckpt.BEST, 1)
-    state = trainer.initial_state()
-    best_val = float("inf")
-    if resume and ckpt.latest_complete_step(periodic) is not None:
-        state, meta = ckpt.restore(periodic, state, ckpt.latest_complete_step(periodic))
-        state = jax.device_put(state, trainer.repl)
-        train_source.set_state(meta["source"])
-        best_val = meta.get("best_val", best_val)
-        log.info("resumed from %s at step %d", periodic.directory, int(state.step))
-    else:
-        train_source.set_state(src_state0)
-    logger = Logger(workdir, enabled=main)
-    if not trainer.augment_available and tc.augment:
-        logger.write(int(state.step), "info", {"augment_unavailable": 1.0})
-
-    def meta(extra=None):
-        return {"step": int(state.step), "source": train_source.get_state(), "best_val": best_val, **(extra or {})}
-
+    run = _Run(config, workdir, trainer, train_source, val_batches, num_train, main)
+    run.restore(resume, source_state0)
+    run.logger = Logger(workdir, enabled=main)
     preempt = _Preempt()
-    old_handler = signal.signal(signal.SIGTERM, preempt) if _in_main_thread() else None
-    step = int(state.step)
-    bar = None
-    if progress and main:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_steps, initial=step, dynamic_ncols=True, desc=config.variant)
-    acc, acc_n, t0, status, last_val = {}, 0, time.perf_counter(), "done", {}
-    if step == 0 and val_batches is not None and tc.get("eval_at_start", True):
-        logger.write(0, "val", trainer.evaluate(state, val_batches()))  # the untrained baseline
+    old_handler = signal.signal(signal.SIGTERM, preempt) if threading.current_thread() is threading.main_thread() else None
+    bar = tqdm(total=run.n_steps, initial=int(run.state.step), dynamic_ncols=True, desc=config.variant) \
+        if progress and main else None
+    run.begin()
     try:
-        while step < n_steps:
-            batch = next(train_source)
-            state, m = trainer.train_step(state, trainer.put(batch))
-            for k, v in m.items():
-                acc[k] = acc.get(k, 0.0) + v
-            acc_n += 1
-            new_step = int(state.step)
-            if new_step == step:  # non-finite step, not applied
-                msg = f"non-finite loss or gradient at step {step} (skipped; {int(state.skipped)} so far)"
-                log.warning(msg)
-                logger.write(step, "warn", {"nonfinite": 1.0})
-                if tc.nonfinite == "stop":
-                    ckpt.save(periodic, step, state, meta())
-                    raise FloatingPointError(msg + "; stopping (train.nonfinite='stop')")
-                continue
-            step = new_step
-            if bar is not None:
-                bar.update(1)
-            if step % tc.log_every == 0 or step == n_steps:
-                avg = {k: float(v) / acc_n for k, v in jax.device_get(acc).items()}
-                dt = time.perf_counter() - t0
-                avg["samples_per_s"] = acc_n * tc.batch_size / max(dt, 1e-9)
-                logger.write(step, "train", avg)
-                if avg.get("map_overflow", 0) > 0:
-                    log.warning("map compaction dropped %.1f valid polylines per step: raise model.map_capacity",
-                                avg["map_overflow"])
-                if bar is not None:
-                    bar.set_postfix(loss=f"{avg['loss']:.3f}", sps=f"{avg['samples_per_s']:.1f}",
-                                    lam=f"{avg['alm_lambda']:.3f}")
-                acc, acc_n, t0 = {}, 0, time.perf_counter()
-            is_eval = val_batches is not None and (step % eval_every == 0 or step == n_steps)
-            if is_eval:
-                last_val = trainer.evaluate(state, val_batches())
-                logger.write(step, "val", last_val)
-                v = last_val[tc.get("best_metric", "task")]
-                if v < best_val:
-                    best_val = v
-                    ckpt.save(best_mgr, step, state, meta({"val": last_val}))
-            if step % ckpt_every == 0 or step == n_steps:
-                ckpt.save(periodic, step, state, meta())
-            if on_step is not None:
-                on_step(step, state)
-            if preempt.flag:
-                ckpt.save(periodic, step, state, meta())
-                status = "preempted"
-                log.warning("SIGTERM: saved a checkpoint at step %d and stopped", step)
-                break
+        status = _train_steps(run, bar, preempt, on_step)
     finally:
         if bar is not None:
             bar.close()
-        logger.close()
+        run.logger.close()
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
         if hasattr(train_source, "close"):
             train_source.close()
-    return {"status": status, "step": step, "val": last_val, "best_val": best_val, "state": state,
-            "trainer": trainer}
-
-
-def _in_main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
+    return {"status": status, "step": int(run.state.step), "val": run.last_val, "best_val": run.best_val,
+            "state": run.state, "trainer": trainer}

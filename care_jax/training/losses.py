@@ -17,16 +17,46 @@ Risk values, the chosen mode and the soft target carry no gradient.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
 from care_jax import risk as risk_lib
-from care_jax.training import alm as alm_lib
+from care_jax.config_util import FieldChecks, dataclass_from, is_number
 from care_jax.datatypes import ModelInputs
+from care_jax.training import alm as alm_lib
 
 MODE_SCORES = ("nll", "l2")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """The loss terms and their weights (config section `loss`; eq. 18). The defaults are CARE's."""
+
+    risk: bool = True  # risk-aware mode choice + soft-target KL (Base+Risk, CARE)
+    mode_score: str = "nll"  # risk-aware imitation score: nll (paper eq. 13) | l2 (PlanTF summed L2)
+    lambda_kl: float = 0.5  # weight of KL(q || p), eq. 18
+    reg_weight: float = 1.0
+    cls_weight: float = 1.0
+    agent_weight: float = 1.0
+    alm: bool = True  # MDCA attention constraint (CAR, CARE)
+    alm_margin: float = 0.12  # m of g = mean |a - 1/C| - m (eq. 3)
+    alm_rho: float = 3.0  # penalty weight rho (eq. 4)
+
+    def __post_init__(self):
+        checks = FieldChecks("loss", self)
+        checks.need(self.mode_score in MODE_SCORES, "mode_score", f"one of {MODE_SCORES}")
+        checks.need(is_number(self.lambda_kl) and self.lambda_kl >= 0, "lambda_kl", ">= 0")
+        checks.need(is_number(self.alm_rho) and self.alm_rho >= 0, "alm_rho", ">= 0")
+        for name in ("reg_weight", "cls_weight", "agent_weight", "alm_margin"):
+            checks.need(is_number(getattr(self, name)), name, "a finite number")
+        checks.done()
+
+    @classmethod
+    def from_config(cls, cfg: Any = None) -> "LossConfig":
+        return dataclass_from(cls, cfg)
 
 
 def smooth_l1(pred: jax.Array, target: jax.Array, mask: jax.Array, delta: float = 1.0) -> jax.Array:

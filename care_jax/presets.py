@@ -1,0 +1,166 @@
+"""The default config, the five paper variants and their presets, and the one validation of a config.
+
+Each config section is built from the library dataclass that reads it, so a default lives in one
+place only:
+
+  world     -> care_jax.datatypes.WorldSizes           (padding sizes of a World)
+  features  -> care_jax.datatypes.FeatureConfig        (sizes of the model inputs)
+  risk      -> care_jax.risk.RiskConfig                (CVaR risk module)
+  model     -> care_jax.model.ModelConfig              (planner sizes, ego encoder)
+  loss      -> care_jax.training.losses.LossConfig     (mode choice, KL weight, ALM)
+  train     -> care_jax.training.config.TrainConfig    (optimiser, schedule, steps, checkpoints)
+  data      -> care_jax.data.build.DataConfig          (dataset source, size, build, cache, loader)
+  augment   -> care_jax.data.augment.AugmentConfig     (state perturbation, PlanTF's values)
+  synthetic -> care_jax.data.synthetic.SyntheticConfig (synthetic world generator)
+  sim       -> care_jax.sim.rollout.SimConfig          (closed-loop rollout: num_steps; the tracker,
+                                                         bicycle and IDM keep their dataclass defaults)
+
+    config = get_config("car:smoke")        # = variant_config("car", "smoke")
+    check_config(config)                    # ConfigError naming every bad field
+
+`configs/<variant>.py` in the repository call `variant_config`; a preset name (`care:smoke`) given
+to `--config` is read by `get_config` here (care_jax.config_util.load_config).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import ml_collections
+
+from care_jax import datatypes
+from care_jax.config_util import ConfigError, FieldChecks, section
+from care_jax.data.augment import AugmentConfig
+from care_jax.data.build import DataConfig
+from care_jax.data.synthetic import SyntheticConfig
+from care_jax.model.config import ModelConfig
+from care_jax.risk import RiskConfig
+from care_jax.sim.rollout import SimConfig
+from care_jax.training.config import TrainConfig
+from care_jax.training.losses import LossConfig
+
+SECTIONS = {
+    "world": datatypes.WorldSizes, "features": datatypes.FeatureConfig, "risk": RiskConfig, "model": ModelConfig,
+    "loss": LossConfig, "train": TrainConfig, "data": DataConfig, "augment": AugmentConfig,
+    "synthetic": SyntheticConfig, "sim": SimConfig,
+}
+SIM_FIELDS = ("num_steps",)  # the sim fields a config sets (reactive / open_loop are chosen per evaluation mode)
+
+VARIANTS = {
+    # variant: (ego encoder, risk module, ALM constraint)
+    "base": ("mlp", False, False),
+    "base_risk": ("mlp", True, False),
+    "plantf": ("sde", False, False),
+    "car": ("mdca", False, True),
+    "care": ("mdca", True, True),
+}
+PRESETS = ("", "smoke", "study")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Every section at its dataclass defaults (variant care, paper sizes)."""
+    c = ml_collections.ConfigDict()
+    c.variant = "care"
+    c.seed = 0
+    for name, cls in SECTIONS.items():
+        c[name] = section(cls, SIM_FIELDS if cls is SimConfig else None)
+    return c
+
+
+def get_config(spec: str | None = None) -> ml_collections.ConfigDict:
+    """The default config (None), or the preset named `variant[:preset]`, e.g. 'car:smoke'."""
+    if not spec:
+        return default_config()
+    variant, _, preset = spec.partition(":")
+    return variant_config(variant, preset)
+
+
+def variant_config(variant: str, arg: str | None = None) -> ml_collections.ConfigDict:
+    """The config of one paper variant; `arg` = None/'' (full run), 'smoke' (tiny, < 3 min on 2 CPU
+    cores) or 'study' (the reduced budget of experiments/, a few minutes on one CPU core)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
+    c = default_config()
+    c.variant = variant
+    c.model.ego_encoder, c.loss.risk, c.loss.alm = VARIANTS[variant]
+    if arg in (None, ""):
+        return c
+    if arg == "smoke":
+        return apply_smoke(c)
+    if arg == "study":
+        return apply_study(c)
+    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '', 'smoke' or 'study'")
+
+
+def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Small model, small inputs, few steps: a whole run (dataset build included) that learns in
+    well under 3 minutes on 2 CPU cores and leaves a checkpoint eval can score."""
+    c.features.num_agents = 8
+    c.features.max_polylines = 48
+    c.model.dim = 32
+    c.model.encoder_depth = 2
+    c.model.num_heads = 4
+    c.model.ego_heads = 4
+    c.model.nat_depths = (1, 1, 1)
+    c.model.nat_heads = (1, 2, 4)
+    c.model.drop_path = 0.1
+    c.train.batch_size = 16
+    c.train.num_steps = 400
+    c.train.warmup_steps = 20
+    c.train.log_every = 20
+    c.train.eval_every = 100
+    c.train.eval_batches = 4
+    c.data.num_scenes = 160
+    return c
+
+
+def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The reduced budget of the reproduction study (experiments/run_study.py, RESULTS.md): a
+    quarter-width, 3-layer PlanTF (dim 32) trained for 800 steps of 32 samples on a 1,200-scene
+    synthetic set, sized so that one run takes about 5 minutes on one CPU core and 22 runs plus
+    their evaluation fit a 2-core machine in about 1.5 hours.
+    Every variant and seed shares this dataset (the data section does not depend on the seed)."""
+    c = apply_smoke(c)
+    c.features.num_agents = 16
+    c.features.max_polylines = 64
+    c.model.encoder_depth = 3
+    c.model.num_heads = 4
+    c.train.batch_size = 32
+    c.train.num_steps = 800
+    c.train.warmup_steps = 50
+    c.train.log_every = 50
+    c.train.eval_every = 400
+    c.train.eval_batches = 8
+    c.data.num_scenes = 1200
+    c.data.loader_workers = 1
+    return c
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_features(features: datatypes.FeatureConfig) -> None:
+    # FeatureConfig (care_jax.datatypes) has no range checks of its own yet
+    checks = FieldChecks("features", features)
+    for name in ("num_agents", "history_steps", "future_steps", "max_polylines", "polyline_points"):
+        checks.need(getattr(features, name) >= 1, name, ">= 1")
+    checks.done()
+
+
+def check_config(config: Any) -> None:
+    """Build every section's dataclass (each checks its own fields in __post_init__) before any
+    work starts; raises one ConfigError naming every bad field, its value and what is expected."""
+    errors: list[str] = []
+    for name, cls in SECTIONS.items():
+        try:
+            value = cls.from_config(config[name])
+            if cls is datatypes.FeatureConfig:
+                _check_features(value)
+        except ConfigError as e:  # the message names the fields already
+            errors.append(str(e))
+        except (KeyError, TypeError, ValueError) as e:  # a missing section, a wrong type, RiskConfig's checks
+            errors.append(f"{name}: {e}")
+    if errors:
+        raise ConfigError(f"invalid config ({len(errors)} problem(s)): " + "; ".join(errors))
