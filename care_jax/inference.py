@@ -25,6 +25,7 @@ CONFIG_FILE = "config.json"
 COMMIT_FILE = "_CHECKPOINT_METADATA"  # orbax writes it last, before the atomic rename
 PERIODIC = "checkpoints"
 BEST = "best"
+STATE_ITEM = "state"  # the TrainState item of a checkpoint (beside `meta`)
 
 
 def read_config(run_dir: Path) -> ml_collections.ConfigDict:
@@ -65,7 +66,9 @@ def load_planner(path: str | Path):
     directory. Use as `model.apply({'params': params}, inputs, train=False)`."""
     run_dir, mdir, step = resolve_checkpoint(path)
     config = read_config(run_dir)
-    mgr = ocp.CheckpointManager(mdir, options=ocp.CheckpointManagerOptions(read_only=True))
-    out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
-    params = jax.tree.map(jax.numpy.asarray, out["state"]["params"])
+    # The `state` item read directly: a read-only CheckpointManager would log three warnings on
+    # every call (read_only=True -> save_interval_steps=0, create=False; "directory is read only").
+    with ocp.StandardCheckpointer() as checkpointer:
+        state = checkpointer.restore(mdir / str(step) / STATE_ITEM)
+    params = jax.tree.map(jax.numpy.asarray, state["params"])
     return config, build_model(config, map_groups=1), params

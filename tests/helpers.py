@@ -4,7 +4,7 @@ import numpy as np
 
 from care_jax.training.batches import random_inputs
 from care_jax.datatypes import FeatureConfig
-from configs.common import variant_config
+from care_jax.presets import variant_config
 
 
 def tiny_config(variant="care"):

@@ -6,7 +6,8 @@ import ml_collections
 import pytest
 
 from care_jax.config_util import as_dict, dataclass_from
-from care_jax.data.build import BuildOptions
+from care_jax.data.build import DataConfig
+from care_jax.presets import get_config
 from care_jax.risk import RiskConfig
 from care_jax.sim.rollout import SimConfig
 from care_jax.datatypes import FeatureConfig, WorldSizes
@@ -46,16 +47,15 @@ def test_unknown_fields_name_class_keys_and_choices():
 
 def test_every_library_reader_rejects_a_typo():
     for cls, bad in ((RiskConfig, {"alpah": 0.5}), (WorldSizes, {"max_agent": 3}), (FeatureConfig, {"num_agent": 3}),
-                     (SimConfig, {"num_step": 3}), (BuildOptions, {"val_fracton": 0.1})):
+                     (SimConfig, {"num_step": 3}), (DataConfig, {"val_fracton": 0.1})):
         with pytest.raises(ValueError, match="unknown field"):
             cls.from_config(bad)
 
 
-def test_build_options_from_the_full_data_section():
-    from configs.common import get_config
-
-    opts = BuildOptions.from_config(get_config().data)  # the other data keys are read elsewhere
-    assert opts.frames_per_scene == 4 and opts.val_fraction == 0.05
+def test_data_config_from_the_full_data_section():
+    opts = DataConfig.from_config(get_config().data)
+    assert opts == DataConfig() and opts.frames_per_scene == 4 and opts.val_fraction == 0.05
+    assert DataConfig.from_config(get_config()) == opts  # a full config: its data section
     rc = RiskConfig.from_config({"margin_clr": 2})
     assert rc.margin_clr == 2.0 and isinstance(rc.margin_clr, float)
     assert SimConfig.from_config({"sim": {"num_steps": 7}}).num_steps == 7

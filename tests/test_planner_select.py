@@ -9,6 +9,7 @@ import pytest
 
 from care_jax import risk as risk_lib
 from care_jax.evaluation import report
+from care_jax.presets import variant_config
 from care_jax.datatypes import PlannerOutput
 from care_jax.sim import planners
 from care_jax.sim.rollout import default_build_fn
@@ -69,8 +70,6 @@ def test_learned_planners_share_a_compiled_rollout_per_architecture():
 
 
 def test_feature_build_fns_are_equal_by_config_value():
-    from configs.common import variant_config
-
     c1, c2 = variant_config("care", "smoke"), variant_config("car", "smoke")
     f1, f2 = default_build_fn(c1.features), default_build_fn(c2.features)
     assert f1 == f2 and hash(f1) == hash(f2)

@@ -147,7 +147,6 @@ def test_smoke_preset_learns_end_to_end(tmp_path):
     import sys
     from pathlib import Path
 
-    pytest.importorskip("care_jax.data.loader")
     repo = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(repo))
     r = subprocess.run([sys.executable, "train.py", "--config", "configs/care.py:smoke", "--workdir", str(tmp_path / "run"),

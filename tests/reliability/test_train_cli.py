@@ -86,7 +86,8 @@ def test_config_errors_fail_before_any_work(tmp_path, override, match):
     ("data.source", "imagenet", "data.source='imagenet'"),
 ])
 def test_check_config_names_field_and_expectation(field, value, match):
-    from care_jax.training.config_check import ConfigError, check_config
+    from care_jax.config_util import ConfigError
+    from care_jax.presets import check_config
     from helpers import tiny_config
 
     c = tiny_config()
