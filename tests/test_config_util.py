@@ -55,7 +55,7 @@ def test_every_library_reader_rejects_a_typo():
 def test_data_config_from_the_full_data_section():
     opts = DataConfig.from_config(get_config().data)
     assert opts == DataConfig() and opts.frames_per_scene == 4 and opts.val_fraction == 0.05
-    assert DataConfig.from_config(get_config()) == opts  # a full config: its data section
+    assert DataConfig.of(get_config()) == opts and DataConfig.of({}) == opts and DataConfig.of(None) == opts
     rc = RiskConfig.from_config({"margin_clr": 2})
     assert rc.margin_clr == 2.0 and isinstance(rc.margin_clr, float)
     assert SimConfig.from_config({"sim": {"num_steps": 7}}).num_steps == 7

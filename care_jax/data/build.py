@@ -79,10 +79,13 @@ class DataConfig:
 
     @classmethod
     def from_config(cls, cfg: Any = None) -> "DataConfig":
-        """From a `data` section (or a full config holding one; None = the defaults)."""
-        if cfg is not None and not isinstance(cfg, cls) and "data" in cfg:
-            cfg = cfg["data"]
+        """From a `data` section (None = the defaults)."""
         return dataclass_from(cls, cfg)
+
+    @classmethod
+    def of(cls, config: Any = None) -> "DataConfig":
+        """The data section of a full config (the defaults where it has none, or config is None)."""
+        return cls.from_config(config["data"] if config is not None and "data" in config else None)
 
 
 BuildOptions = DataConfig  # its older name (the build options were a separate class before)
@@ -360,7 +363,7 @@ def build_dataset(source: str, out, cfg: Any = None, options: DataConfig | None 
 def default_dataset(cfg: Any = None, cache_dir=None, progress: bool = True) -> Path:
     """Build once and cache (keyed by a hash of every setting that changes the data) the dataset
     described by cfg.data (a DataConfig section; None = the defaults); returns its directory."""
-    d = DataConfig.from_config(cfg)
+    d = DataConfig.of(cfg)
     args = {"num": int(d.num_scenes), "seed": int(d.seed)}
     fp = fingerprint(d.source, args, resolve_config(cfg), d)
     root = Path(cache_dir or d.cache_dir).expanduser()
@@ -417,7 +420,7 @@ def main(argv=None) -> int:
     compile_cache.enable(not a.no_compile_cache)
     try:
         cfg = load_config(a.config) if a.config else None
-        opts = DataConfig.from_config(cfg)
+        opts = DataConfig.of(cfg)
         opts = dataclasses.replace(opts, **{k: getattr(a, k) for k in (*BUILD_FIELDS, "workers") if getattr(a, k) is not None})
         out = build_dataset(a.source, a.out, cfg, opts, args, backend=backend)
     except ValueError as e:  # DatasetError, ScenarioNetError, InvalidWorldError, ConfigError: one clear line
