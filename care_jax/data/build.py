@@ -28,9 +28,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-import numpy as np
-
 import ml_collections
+import numpy as np
 
 from care_jax import compile_cache, datatypes
 from care_jax.config_util import FieldChecks, as_dict, dataclass_from, is_number, load_config
