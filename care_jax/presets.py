@@ -29,7 +29,7 @@ from typing import Any
 import ml_collections
 
 from care_jax import datatypes
-from care_jax.config_util import ConfigError, FieldChecks, section
+from care_jax.config_util import ConfigError, section
 from care_jax.data.augment import AugmentConfig
 from care_jax.data.build import DataConfig
 from care_jax.data.synthetic import SyntheticConfig
@@ -141,23 +141,13 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 # ---------------------------------------------------------------------------------------------
 
 
-def _check_features(features: datatypes.FeatureConfig) -> None:
-    # FeatureConfig (care_jax.datatypes) has no range checks of its own yet
-    checks = FieldChecks("features", features)
-    for name in ("num_agents", "history_steps", "future_steps", "max_polylines", "polyline_points"):
-        checks.need(getattr(features, name) >= 1, name, ">= 1")
-    checks.done()
-
-
 def check_config(config: Any) -> None:
     """Build every section's dataclass (each checks its own fields in __post_init__) before any
     work starts; raises one ConfigError naming every bad field, its value and what is expected."""
     errors: list[str] = []
     for name, cls in SECTIONS.items():
         try:
-            value = cls.from_config(config[name])
-            if cls is datatypes.FeatureConfig:
-                _check_features(value)
+            cls.from_config(config[name])
         except ConfigError as e:  # the message names the fields already
             errors.append(str(e))
         except (KeyError, TypeError, ValueError) as e:  # a missing section, a wrong type, RiskConfig's checks

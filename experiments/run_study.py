@@ -134,7 +134,7 @@ def main(argv=None) -> int:
 
     # 1. the shared dataset, once, with every core (training runs would otherwise race to build it)
     if not args.dry_run:
-        from configs.common import variant_config
+        from care_jax.presets import variant_config
         from care_jax.data.build import default_dataset
 
         cfg = variant_config("care", args.preset or None)

@@ -3,7 +3,7 @@
 Shared by experiments/run_study.py (runs it) and experiments/make_results.py (reads it), so the
 two can never disagree on a run name or an override.
 
-Every run trains one paper variant with the `study` preset of configs/common.py (the reduced
+Every run trains one paper variant with the `study` preset of care_jax/presets.py (the reduced
 budget: see `apply_study` there and RESULTS.md) and then scores its best checkpoint with eval.py
 on the same splits. Seeds change the parameter initialisation, dropout and the data order; the
 dataset is shared by every run.

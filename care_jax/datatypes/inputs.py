@@ -9,7 +9,7 @@ from typing import Any
 import jax
 from flax import struct
 
-from care_jax.config_util import dataclass_from
+from care_jax.config_util import FieldChecks, dataclass_from
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,6 +23,14 @@ class FeatureConfig:
     polyline_points: int = 21  # resampled points per polyline (K = 20 segments)
     map_radius: float = 100.0  # m, square half-width around the ego, as PlanTF
     dt: float = 0.1  # s
+
+    def __post_init__(self):
+        checks = FieldChecks("features", self)
+        for name in ("num_agents", "history_steps", "future_steps", "max_polylines", "polyline_points"):
+            checks.need(getattr(self, name) >= 1, name, ">= 1")
+        checks.need(self.map_radius > 0, "map_radius", "> 0")
+        checks.need(self.dt > 0, "dt", "> 0")
+        checks.done()
 
     @classmethod
     def from_config(cls, cfg: Any) -> "FeatureConfig":
