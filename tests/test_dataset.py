@@ -12,6 +12,7 @@ import pytest
 from care_jax import testing
 from care_jax import datatypes
 from care_jax.data import build as build_lib
+from care_jax.data import convert as convert_lib
 from care_jax.data import dataset as dataset_lib
 from care_jax.data import features as features_lib
 from care_jax.data import loader as loader_lib
@@ -63,8 +64,7 @@ def test_build_manifest_splits_and_contents(tmp_path):
     for s in m["shards"]:
         assert dataset_lib.sha256_file(out / s["file"]) == s["sha256"]
         z = dataset_lib.read_shard(out / s["file"], s["sha256"])
-        with np.load(out / s["file"]) as raw:
-            names = list(raw["scenario_names"])
+        names = dataset_lib.scenario_names(out / s["file"])
         for n in names:  # a scenario never straddles splits
             assert seen.setdefault(n, s["split"]) == s["split"]
         # the stored samples are exactly features.build of the world at the stored t
@@ -120,7 +120,7 @@ def test_parallel_build_is_byte_identical(tmp_path):
 
 
 def _loader(out, **kw):
-    kw = {"batch_size": 4, "seed": 3, "workers": 0, "shards_per_group": 2, "process_index": 0, "process_count": 1, **kw}
+    kw = {"batch_size": 4, "seed": 3, "workers": 0, "process_index": 0, "process_count": 1, **kw}
     return loader_lib.Loader(out, "train", **kw)
 
 
@@ -163,12 +163,45 @@ def test_loader_state_resume_is_exact(built):
     for _ in range(ld.steps_per_epoch + 2):  # into the second epoch
         next(ld)
     state = json.loads(json.dumps(ld.get_state()))
+    assert state["grain"] is not None  # grain's own iterator state travels in the checkpoint
     want = [_ids(next(ld)) for _ in range(3)]
     fresh = _loader(built)
     fresh.set_state(state)
     assert [_ids(next(fresh)) for _ in range(3)] == want
     with pytest.raises(ValueError, match="batch_size"):
         _loader(built, batch_size=8).set_state(state)
+
+
+@pytest.mark.parametrize("saved_workers,resumed_workers", [(2, 2), (2, 0), (0, 2)])
+def test_loader_resume_with_worker_processes(built, saved_workers, resumed_workers):
+    """grain's multiprocess iterator state restores exactly; another worker count resumes by
+    batch index, also exact (the pipeline is a pure function of the batch index)."""
+    with _loader(built, workers=saved_workers) as ld:
+        for _ in range(ld.steps_per_epoch + 1):
+            next(ld)
+        state = json.loads(json.dumps(ld.get_state()))
+        want = [_ids(next(ld)) for _ in range(3)]
+    with _loader(built, workers=resumed_workers) as fresh:
+        fresh.set_state(state)
+        assert [_ids(next(fresh)) for _ in range(3)] == want
+        again = json.loads(json.dumps(fresh.get_state()))  # a second resume from the resumed run
+        nxt = _ids(next(fresh))
+    with _loader(built, workers=resumed_workers) as third:
+        third.set_state(again)
+        assert _ids(next(third)) == nxt
+
+
+def test_loader_order_is_a_pure_function_of_seed_and_epoch(built):
+    a = [_ids(b) for b in _loader(built, num_epochs=3)]
+    b = [_ids(b) for b in _loader(built, num_epochs=3)]
+    c = [_ids(b) for b in _loader(built, num_epochs=1, seed=4)]
+    assert a == b and c != a[: len(c)]
+    spe = _loader(built).steps_per_epoch
+    everything = set(sum((_ids(b) for b in _loader(built, batch_size=1, num_epochs=1, shuffle=False)), []))
+    for e in range(3):  # each epoch: distinct samples of the split, reshuffled
+        ids = sum(a[e * spe:(e + 1) * spe], [])
+        assert len(set(ids)) == len(ids) == 4 * spe and set(ids) <= everything
+    assert a[:spe] != a[spe:2 * spe] != a[2 * spe:]
 
 
 def test_loader_worker_processes_match_inline(built):
@@ -248,3 +281,72 @@ def test_cli_ray_build_equals_local_build(tmp_path, shared_data):
     a, b = dataset_lib.load_manifest(tmp_path / "local"), dataset_lib.load_manifest(tmp_path / "ray")
     assert a["shards"] and [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
     assert a["scenario_split"] == b["scenario_split"]
+
+
+def _as_v1(src, dst):
+    """A copy of the v2 dataset `src` in the old npz format (v1), as an old build left it."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    for rec_path in sorted((dst / "jobs").glob("job-*.json")):
+        rec = json.loads(rec_path.read_text())
+        for s in rec["shards"]:
+            z = dataset_lib.read_shard(dst / s["file"])
+            names = dataset_lib.scenario_names(dst / s["file"])
+            os.remove(dst / s["file"])
+            s["file"] = s["file"].rsplit(".", 1)[0] + ".npz"
+            s["sha256"] = convert_lib.write_npz_shard(dst / s["file"], z, names)
+        rec_path.write_text(json.dumps(rec))
+    m = dataset_lib.load_manifest(src)
+    old = {s["file"]: s for r in sorted((dst / "jobs").glob("job-*.json")) for s in json.loads(r.read_text())["shards"]}
+    m["shards"] = [old[s["file"].rsplit(".", 1)[0] + ".npz"] for s in m["shards"]]
+    m["format"], m["fingerprint"] = convert_lib.V1, "old"
+    (dst / dataset_lib.MANIFEST).write_text(json.dumps(m))
+    stamp = json.loads((dst / "build.json").read_text())
+    (dst / "build.json").write_text(json.dumps(dict(stamp, fingerprint="old")))
+    return dst
+
+
+def _refingerprint(m):  # what build.py's --convert hook passes
+    return build_lib.fingerprint(m["source"], m["source_args"], m["config"], build_lib.BuildOptions(**m["options"]))
+
+
+def test_old_npz_dataset_is_refused_then_converted(built, tmp_path, monkeypatch):
+    old = _as_v1(built, tmp_path / "old")
+    with pytest.raises(dataset_lib.DatasetError, match=rf"dataset {old}.*npz.*python -m care_jax.data.build --convert {old}"):
+        _loader(old)
+    # an interrupted conversion (dies in the second job) resumes; the v1 dataset stays readable until the end
+    real = dataset_lib.write_shard
+    calls = []
+
+    def dies_in_job_1(path, *a):
+        calls.append(path)
+        if "job-000001" in str(path):
+            raise KeyboardInterrupt
+        return real(path, *a)
+
+    monkeypatch.setattr(dataset_lib, "write_shard", dies_in_job_1)
+    with pytest.raises(KeyboardInterrupt):
+        convert_lib.convert(old, _refingerprint)
+    monkeypatch.setattr(dataset_lib, "write_shard", real)
+    assert json.loads((old / dataset_lib.MANIFEST).read_text())["format"] == convert_lib.V1
+    assert convert_lib.main([str(old)], _refingerprint) == 0
+    assert not list(old.rglob("*.npz")) and not list(old.rglob("*.tmp"))
+    want = [_ids(b) for b in _loader(built, num_epochs=2)]
+    assert [_ids(b) for b in _loader(old, num_epochs=2)] == want
+    a, b = dataset_lib.load_manifest(built), dataset_lib.load_manifest(old)
+    assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]  # byte-identical shards
+    assert b["fingerprint"] == a["fingerprint"]
+    m = dataset_lib.load_manifest(old)
+    args = m["source_args"]  # the same build command finds it finished (no "different config" refusal)
+    assert build_lib.build_dataset("stub", old, CFG, build_lib.BuildOptions(**m["options"]), args, progress=False) == old
+    assert convert_lib.convert(old) == old  # a second conversion is a no-op
+
+
+def test_convert_names_a_corrupted_npz_shard(built, tmp_path):
+    old = _as_v1(built, tmp_path / "old")
+    shard = old / json.loads((old / dataset_lib.MANIFEST).read_text())["shards"][0]["file"]
+    shard.write_bytes(shard.read_bytes()[:100])
+    assert convert_lib.main([str(old)]) == 1
+    with pytest.raises(dataset_lib.DatasetError, match=rf"shard {shard}: checksum"):
+        convert_lib.convert(old)

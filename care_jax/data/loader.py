@@ -1,47 +1,86 @@
-"""Batches of ModelInputs from a dataset directory (see care_jax.data.dataset).
+"""Batches of ModelInputs from a dataset directory (see care_jax.data.dataset), with grain.
 
-Why not grain: samples live in compressed npz shards, which can only be decompressed whole.
-grain's DataLoader shuffles single records globally (IndexSampler), so every record would cost a
-whole-shard decompression unless each worker cached every shard. This loader shuffles in two
-levels instead, with the same guarantees the training loop needs from grain:
+The pipeline is grain's dataset API over the ArrayRecord shards (`ShardSource`, random access per
+sample):
 
-* order: a pure function of (seed, epoch): shards are permuted, taken `shards_per_group` at a
-  time, and the samples of a group are permuted together;
+    MapDataset.source(ShardSource) -> shuffle(seed) -> [host::hosts] -> [:steps * B] -> batch(B)
+        -> repeat(num_epochs) -> to_iter_dataset -> mp_prefetch(workers)
+
+* order: a global shuffle of all samples of the split, a pure function of (seed, epoch) (grain's
+  index shuffle reseeds every epoch);
 * hosts: the global order is dealt round-robin over jax.process_count() hosts (each host keeps
-  N // process_count samples, so every host runs the same number of steps);
-* prefetch: groups are read, checksum-verified and gathered by worker processes ('spawn'),
-  `prefetch` groups ahead;
-* checkpoint: `get_state()` / `set_state()` are small JSON-able dicts (epoch, step), resuming
-  exactly at the next batch; batches have a leading [B] axis, the last partial batch is dropped.
+  N // process_count samples and N // process_count // B steps, so every host runs the same number
+  of steps); the last partial batch of an epoch is dropped;
+* prefetch: `workers` grain worker processes ('spawn') read and batch, `prefetch` batches ahead
+  each; workers=0 reads in this process (`prefetch` batches ahead on a reader thread);
+* checkpoint: `get_state()` is a small JSON-able dict (epoch, step, checks, and grain's own
+  iterator state); `set_state()` resumes exactly at the next batch (with grain's state when the
+  worker count is the same, else by batch index: the pipeline is a pure function of it).
 """
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures as cf
-import multiprocessing as mp
 from typing import Any
 
+import grain
 import numpy as np
 
 from care_jax.data import dataset as dataset_lib
-def _load_rows(shards: list[tuple[str, str]], keys: np.ndarray) -> dict[str, np.ndarray]:
-    """Rows keys [n, 2] = (index into shards, row) of the given (file, sha256) shards."""
-    data = {i: dataset_lib.read_shard(*shards[i]) for i in np.unique(keys[:, 0]).tolist()}
-    out = {}
-    for k in dataset_lib.FIELDS:
-        first = data[int(keys[0, 0])][k]
-        res = np.empty((len(keys),) + first.shape[1:], first.dtype)
-        for i, arrays in data.items():
-            m = keys[:, 0] == i
-            res[m] = arrays[k][keys[m, 1]]
-        out[k] = res
-    return out
+
+
+class ShardSource:
+    """grain random-access source over the shards of one split: item i = the record (bytes) of
+    sample i, checked against the split's layout; `collate` decodes a batch of them.
+
+    Shards are opened lazily in the process that reads (pickling drops the open readers, so grain
+    workers open their own); every read failure is a DatasetError naming the shard."""
+
+    def __init__(self, files: list[tuple[str, int]]):
+        self._files = [(str(f), int(n)) for f, n in files]
+        self._offsets = np.cumsum([0] + [n for _, n in self._files])
+        self._open: dict[int, dataset_lib.Shard] = {}
+        self.layout = None
+        self.layout = self._shard(0).layout if self._files else None
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def __getstate__(self):
+        return dict(self.__dict__, _open={})
+
+    def _shard(self, s: int) -> dataset_lib.Shard:
+        if s not in self._open:
+            shard = dataset_lib.Shard(*self._files[s])
+            if self.layout is not None and shard.layout != self.layout:
+                raise dataset_lib.DatasetError(f"shard {shard.path}: sample layout differs from the split's first shard")
+            self._open[s] = shard
+        return self._open[s]
+
+    def _getitems(self, indices) -> list[bytes]:
+        idx = np.asarray(indices, np.int64)
+        which = np.searchsorted(self._offsets, idx, side="right") - 1
+        out: list = [None] * len(idx)
+        for s in np.unique(which).tolist():  # one batched read per shard
+            pos = np.flatnonzero(which == s)
+            for p, rec in zip(pos.tolist(), self._shard(s).read_raw(idx[pos] - self._offsets[s])):
+                out[p] = rec
+        return out
+
+    def __getitem__(self, i: int) -> bytes:
+        return self._getitems([i])[0]
+
+    def collate(self, records: list[bytes]) -> dict[str, np.ndarray]:
+        return self.layout.decode_batch(records, dataset_lib.FIELDS)
+
+    def close(self) -> None:
+        for s in self._open.values():
+            s.close()
+        self._open = {}
 
 
 class Loader:
     def __init__(self, path, split: str = "train", batch_size: int = 32, seed: int = 0, shuffle: bool = True,
-                 num_epochs: int | None = None, workers: int = 2, prefetch: int = 2, shards_per_group: int = 4,
+                 num_epochs: int | None = None, workers: int = 2, prefetch: int = 2,
                  process_index: int | None = None, process_count: int | None = None, as_inputs: bool = False):
         if process_index is None or process_count is None:
             import jax
@@ -49,85 +88,45 @@ class Loader:
             process_index, process_count = jax.process_index(), jax.process_count()
         self.path, self.split = str(path), split
         self.batch_size, self.seed, self.shuffle, self.num_epochs = int(batch_size), int(seed), shuffle, num_epochs
-        self.workers, self.prefetch, self.group = int(workers), max(int(prefetch), 1), max(int(shards_per_group), 1)
+        self.workers, self.prefetch = max(int(workers), 0), max(int(prefetch), 1)
         self.process_index, self.process_count = int(process_index), int(process_count)
         self.as_inputs = as_inputs
         recs = dataset_lib.shards(path, split)
-        self._shards = [(r["file"], r["sha256"]) for r in recs]
-        self._sizes = np.array([r["num_samples"] for r in recs], np.int64)
-        self.num_samples = int(self._sizes.sum())
+        self._source = ShardSource([(r["file"], r["num_samples"]) for r in recs])
+        self.num_samples = len(self._source)
         self.steps_per_epoch = (self.num_samples // self.process_count) // self.batch_size
         if self.steps_per_epoch == 0:
             raise dataset_lib.DatasetError(f"dataset {path}: split {split!r} has {self.num_samples} samples, fewer than one "
-                                 f"batch of {batch_size} per host ({self.process_count} hosts)")
+                                           f"batch of {batch_size} per host ({self.process_count} hosts)")
+        self._batches = self._pipeline()
         self._epoch, self._step = 0, 0
-        self._gen = None
-        self._pool = None
+        self._it, self._start = None, 0  # grain iterator over the batches from index _start
 
-    # -- order ---------------------------------------------------------------------------------
+    def _pipeline(self) -> grain.MapDataset:
+        """The host's batches of all epochs as a random-access grain MapDataset (batch k = epoch
+        k // steps_per_epoch, step k % steps_per_epoch)."""
+        ds = grain.MapDataset.source(self._source)
+        if self.shuffle:
+            ds = ds.shuffle(seed=self.seed)
+        per_host = self.num_samples // self.process_count
+        ds = ds[self.process_index: per_host * self.process_count: self.process_count]
+        ds = ds[: self.steps_per_epoch * self.batch_size]
+        return ds.batch(self.batch_size, drop_remainder=True, batch_fn=self._source.collate).repeat(self.num_epochs)
 
-    def _plan(self, epoch: int):
-        """Host stream of (shard, row) keys for an epoch and the group id of each entry."""
-        rng = np.random.default_rng([self.seed, epoch])
-        n = len(self._shards)
-        order = rng.permutation(n) if self.shuffle else np.arange(n)
-        keys, gids = [], []
-        for g, i in enumerate(range(0, n, self.group)):
-            members = order[i:i + self.group]
-            k = np.concatenate([np.stack([np.full(self._sizes[s], s), np.arange(self._sizes[s])], 1) for s in members])
-            if self.shuffle:
-                k = k[rng.permutation(len(k))]
-            keys.append(k)
-            gids.append(np.full(len(k), g))
-        keys, gids = np.concatenate(keys), np.concatenate(gids)
-        per_host = len(keys) // self.process_count
-        sel = slice(self.process_index, self.process_index + per_host * self.process_count, self.process_count)
-        return keys[sel], gids[sel]
-
-    def _requests(self, epoch: int, step: int):
-        """(shard list, keys) load requests covering batches step.. of the epoch, group by group."""
-        keys, gids = self._plan(epoch)
-        lo, hi = step * self.batch_size, self.steps_per_epoch * self.batch_size
-        keys, gids = keys[lo:hi], gids[lo:hi]
-        bounds = np.flatnonzero(np.diff(gids)) + 1
-        for part in np.split(keys, bounds):
-            used = np.unique(part[:, 0])
-            remap = {int(s): j for j, s in enumerate(used)}
-            local = np.stack([np.array([remap[int(s)] for s in part[:, 0]]), part[:, 1]], 1)
-            yield [self._shards[int(s)] for s in used], local
+    def _iterator(self, start: int = 0):
+        self._start = start
+        ds = self._batches[start:] if start else self._batches
+        threads = 1 if self.workers else 2  # reader threads (in each worker)
+        it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=self.prefetch))
+        if self.workers:
+            # Batches come back pickled, not in shared memory: grain unlinks shared memory on a
+            # background thread that can fall behind, and then warns of leaks at every exit.
+            it_ds = grain.experimental.WithOptionsIterDataset(it_ds, grain.experimental.DatasetOptions(min_shm_size=1 << 62))
+            it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers,
+                                                                   per_worker_buffer_size=self.prefetch))
+        return iter(it_ds)
 
     # -- iteration -----------------------------------------------------------------------------
-
-    def _submit(self, req):
-        if self.workers <= 0:
-            f = cf.Future()
-            try:
-                f.set_result(_load_rows(*req))
-            except BaseException as e:  # surfaces when the batch is consumed, as with workers
-                f.set_exception(e)
-            return f
-        if self._pool is None:
-            self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
-        return self._pool.submit(_load_rows, *req)
-
-    def _batches(self, epoch: int, step: int):
-        reqs = self._requests(epoch, step)
-        pending = collections.deque()
-        buf: dict[str, np.ndarray] | None = None
-        while True:
-            while len(pending) < self.prefetch:
-                req = next(reqs, None)
-                if req is None:
-                    break
-                pending.append(self._submit(req))
-            if not pending:
-                return
-            chunk = pending.popleft().result()
-            buf = chunk if buf is None else {k: np.concatenate([buf[k], chunk[k]]) for k in dataset_lib.FIELDS}
-            while len(buf["agent_xy"]) >= self.batch_size:
-                b = self.batch_size
-                yield {k: v[:b] for k, v in buf.items()}
-                buf = {k: v[b:] for k, v in buf.items()}
 
     def __iter__(self):
         return self
@@ -135,20 +134,24 @@ class Loader:
     def __next__(self):
         if self.num_epochs is not None and self._epoch >= self.num_epochs:
             raise StopIteration
-        if self._gen is None:
-            self._gen = self._batches(self._epoch, self._step)
-        batch = next(self._gen)
+        if self._it is None:
+            self._it = self._iterator(self._epoch * self.steps_per_epoch + self._step)
+        batch = next(self._it)
         self._step += 1
         if self._step == self.steps_per_epoch:
-            self._epoch, self._step, self._gen = self._epoch + 1, 0, None
+            self._epoch, self._step = self._epoch + 1, 0
+        batch = {k: np.asarray(v) for k, v in batch.items()}
         return dataset_lib.to_inputs(batch) if self.as_inputs else batch
 
     # -- checkpointing -------------------------------------------------------------------------
 
     def get_state(self) -> dict[str, Any]:
-        return {"epoch": self._epoch, "step": self._step, "seed": self.seed, "batch_size": self.batch_size,
-                "split": self.split, "process_index": self.process_index, "process_count": self.process_count,
-                "num_samples": self.num_samples}
+        st = {"epoch": self._epoch, "step": self._step, "seed": self.seed, "batch_size": self.batch_size,
+              "split": self.split, "process_index": self.process_index, "process_count": self.process_count,
+              "num_samples": self.num_samples, "workers": self.workers}
+        if self._it is not None:
+            st["grain"], st["grain_start"] = self._it.get_state(), self._start
+        return st
 
     def set_state(self, state: dict[str, Any]) -> None:
         for k in ("seed", "batch_size", "split", "process_index", "process_count", "num_samples"):
@@ -156,13 +159,19 @@ class Loader:
                 raise ValueError(f"loader state was saved with {k}={state[k]!r}, this loader has {getattr(self, k)!r}")
         if not 0 <= int(state["step"]) < self.steps_per_epoch:
             raise ValueError(f"loader state step {state['step']} outside [0, {self.steps_per_epoch})")
-        self._epoch, self._step, self._gen = int(state["epoch"]), int(state["step"]), None
+        self.close()
+        self._epoch, self._step = int(state["epoch"]), int(state["step"])
+        k = self._epoch * self.steps_per_epoch + self._step
+        if state.get("grain") is not None and state.get("workers") == self.workers:
+            self._it = self._iterator(int(state.get("grain_start", 0)))
+            self._it.set_state(state["grain"])
+        elif k:  # no grain state (not started yet) or another worker count: the same batch by index
+            self._it = self._iterator(k)
 
     def close(self) -> None:
-        self._gen = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        it, self._it = self._it, None
+        if it is not None and hasattr(it, "close"):
+            it.close()
 
     def __enter__(self):
         return self

@@ -39,6 +39,10 @@ def _build(out, **args):
     return build_lib.build_dataset("poisoned_stub", out, CFG, opts, args, progress=False)
 
 
+def _shards(out):  # shard files (whatever their suffix): every file in a split folder
+    return [p for split in dataset_lib.SPLITS for p in (out / split).glob("*") if p.is_file()]
+
+
 N_FLOAT_LEAVES = len(_float_leaves(datatypes.to_numpy(stub_world(0))))
 
 
@@ -50,7 +54,7 @@ def test_nonfinite_in_any_float_field_is_rejected_with_the_scene_id(tmp_path_fac
     with pytest.raises(datatypes.InvalidWorldError, match=rf"'stub-0'.*{field.replace('.', '[.]')}.*non-finite"):
         _build(out / "ds", num=4, bad_seed=0, leaf=leaf, pos=pos, value=value)
     assert not (out / "ds" / dataset_lib.MANIFEST).exists()
-    assert not list((out / "ds").rglob("*.npz")), "a shard of the failed job was written"
+    assert not _shards(out / "ds"), "a shard of the failed job was written"
 
 
 def test_bad_scene_in_a_later_job_leaves_no_manifest_and_no_partial_job(tmp_path):
@@ -60,5 +64,6 @@ def test_bad_scene_in_a_later_job_leaves_no_manifest_and_no_partial_job(tmp_path
     assert not (out / dataset_lib.MANIFEST).exists()
     assert (out / "jobs" / "job-000000.json").exists()
     assert not (out / "jobs" / "job-000001.json").exists()
-    assert not [p for p in out.rglob("*.npz") if "job-000001" in p.name]
+    assert [p for p in _shards(out) if "job-000000" in p.name]  # job 0's shards are there
+    assert not [p for p in _shards(out) if "job-000001" in p.name]
     assert not list(out.rglob("*.tmp")), "a temporary file was left behind"

@@ -1,4 +1,5 @@
-"""Readers fed broken input: the ScenarioNet reader never runs pickled code and raises nothing
+"""Readers fed broken input: a dataset shard with flipped, cut or appended bytes is read back
+exactly or refused with DatasetError naming it (never silently different samples); the ScenarioNet reader never runs pickled code and raises nothing
 but ScenarioNetError (random bytes, truncated / bit-flipped real files, fields replaced by wrong
 types, NaN or huge arrays, pickles claiming huge sizes); the nuPlan reader raises NuPlanError on
 wrong-typed columns through the whole scenarios() path (random-byte and bit-flip fuzzing of
@@ -15,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from care_jax import datatypes
+from care_jax.data import dataset as dataset_lib
 from care_jax.data import scenarionet
 def FUZZ(n):  # noqa: N802
     return settings(max_examples=n, deadline=None, database=None,
@@ -30,6 +32,56 @@ def _load_ok_or_scenarionet_error(path):
         return None
     datatypes.validate_world(w)  # whatever loads is a valid (finite, well-shaped) world
     return w
+
+
+# ---------------------------------------------------------------------------------------------
+# dataset shards (ArrayRecord): Riegeli's chunk hashes must catch what a flipped byte changes
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def shard_bytes(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    fc = datatypes.FeatureConfig(num_agents=3, history_steps=4, future_steps=6, max_polylines=4, polyline_points=5)
+    from care_jax.training.batches import random_inputs
+
+    arrays = {k: np.asarray(v) for k, v in random_inputs(rng, fc, 5).__dict__.items()}
+    arrays["scenario"], arrays["t"] = np.arange(5, dtype=np.int32) % 2, np.arange(5, dtype=np.int32) * 10
+    p = tmp_path_factory.mktemp("shard") / "s.array_record"
+    dataset_lib.write_shard(p, arrays, ["a", "b"])
+    return p.read_bytes(), dataset_lib.read_shard(p)
+
+
+def _read_exact_or_named(path, want):
+    try:
+        got = dataset_lib.read_shard(path)
+    except dataset_lib.DatasetError as e:
+        assert str(path) in str(e), f"error does not name the shard: {e}"
+        return
+    assert set(got) == set(want)
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=f"silently changed field {k}")
+
+
+@given(st.lists(st.tuples(st.integers(0, 10**9), st.integers(1, 255)), min_size=1, max_size=4))
+@FUZZ(60)
+def test_flipped_bytes_in_a_shard_are_caught(shard_bytes, tmp_path_factory, edits):
+    data, want = shard_bytes
+    buf = bytearray(data)
+    for pos, x in edits:
+        buf[pos % len(buf)] ^= x
+    p = tmp_path_factory.mktemp("flip") / "s.array_record"
+    p.write_bytes(bytes(buf))
+    _read_exact_or_named(p, want)
+
+
+@given(st.floats(0.0, 1.0, exclude_max=True), st.binary(max_size=64))
+@FUZZ(25)
+def test_cut_or_extended_shard_is_caught(shard_bytes, tmp_path_factory, frac, tail):
+    data, want = shard_bytes
+    p = tmp_path_factory.mktemp("cut") / "s.array_record"
+    p.write_bytes(data[: int(frac * len(data))] + tail)
+    _read_exact_or_named(p, want)
 
 
 # ---------------------------------------------------------------------------------------------
