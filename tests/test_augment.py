@@ -1,5 +1,6 @@
 """augment.perturb: identity cases, consistent re-expression of the sample, ranges, no NaN."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,8 +32,37 @@ def _sample(agents=(testing.AgentSpec(20.0, 3.5, 4.0), testing.AgentSpec(-15.0, 
 
 
 def _tree_equal(a, b):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    chex.assert_trees_all_equal(a, b)
+
+
+class AugmentVariantsTest(chex.TestCase):
+    """perturb / recenter give the same results traced under jit and run op by op."""
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_identity_cases(self):
+        never = self.variant(lambda x, k: augment_lib.perturb(x, k, augment_lib.AugmentConfig(prob=0.0)))
+        always = self.variant(lambda x, k: augment_lib.perturb(x, k, ALWAYS))
+        s = _sample()
+        chex.assert_trees_all_equal(never(s, jax.random.key(0)), s)
+        boxed = _sample(agents=(testing.AgentSpec(1.461, 0.0, 5.0, length=12.0, width=6.0),))
+        chex.assert_trees_all_equal(always(boxed, jax.random.key(1)), boxed)  # rejected: collides
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_perturb_matches_the_jitted_reference(self):
+        s = _sample()
+        got = self.variant(lambda x, k: augment_lib.perturb(x, k, ALWAYS))(s, jax.random.key(3))
+        chex.assert_trees_all_close(got, PERTURB_ALWAYS(s, jax.random.key(3)), atol=1e-5)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_recenter_round_trip(self):
+        recenter = self.variant(augment_lib.recenter)
+        s = _sample()
+        x, y, yaw = 1.5, -0.7, 0.4
+        moved = recenter(s, jnp.array([x, y, yaw], jnp.float32))
+        back_xy = -np.asarray(geometry.rotate(jnp.array([x, y]), -yaw))
+        back = recenter(moved, jnp.array([back_xy[0], back_xy[1], -yaw], jnp.float32))
+        names = ("agent_xy", "agent_vel", "agent_hist", "map_points", "map_vectors", "ego_future", "agent_future", "origin")
+        chex.assert_trees_all_close({k: getattr(back, k) for k in names}, {k: getattr(s, k) for k in names}, atol=1e-3)
 
 
 def test_probability_zero_is_identity():

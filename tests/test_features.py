@@ -3,6 +3,7 @@ invariance, jit/vmap and edge-case tests."""
 
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -283,8 +284,39 @@ def test_agent_slot_permutation_invariance():
     perm = np.random.default_rng(0).permutation(SIZES.max_agents)
     ag = jax.tree_util.tree_map(lambda x: np.asarray(x)[perm], w.agents)
     a, b = BUILD(w, SIZES.now), BUILD(w.replace(agents=ag), SIZES.now)
-    for name in ("agent_xy", "agent_hist", "agent_future", "agent_valid", "agent_type"):
-        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), atol=1e-6, err_msg=name)
+    names = ("agent_xy", "agent_hist", "agent_future", "agent_valid", "agent_type")
+    chex.assert_trees_all_close({k: getattr(a, k) for k in names}, {k: getattr(b, k) for k in names}, atol=1e-6)
+
+
+class BuildVariantsTest(chex.TestCase):
+    """The same NumPy reference holds for `build` traced under jit and run op by op."""
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_matches_numpy_reference(self):
+        build = self.variant(lambda w, t: features_lib.build(w, t, CFG))
+        w = random_world(1)
+        for t in (SIZES.now, 3):
+            _compare(build(w, jnp.int32(t)), reference(w, t, CFG), f"{self.variant.__name__} t {t}")
+
+
+def test_build_checks_shapes_at_entry_and_the_checks_cost_nothing_under_jit():
+    w = random_world(2)
+    batched = datatypes.stack_worlds([w, w])
+    with pytest.raises(AssertionError, match="rank|shape"):  # a batch needs vmap
+        features_lib.build(batched, SIZES.now, CFG)
+    with pytest.raises(AssertionError, match="rank"):
+        features_lib.build(w, jnp.array([SIZES.now, 3]), CFG)
+
+    def hlo():
+        return jax.jit(lambda w, t: features_lib.build(w, t, CFG)).lower(w, jnp.int32(SIZES.now)).as_text()
+
+    with_checks = hlo()
+    chex.disable_asserts()
+    try:
+        without = hlo()
+    finally:
+        chex.enable_asserts()
+    assert with_checks == without  # shape checks run at trace time only: the compiled program is the same
 
 
 def test_jit_vmap_compiles_once():

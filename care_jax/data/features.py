@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -222,6 +223,20 @@ def _ego(world: datatypes.World, t, origin, angle, cfg: datatypes.FeatureConfig,
     return dict(ego_state=state, ego_shape=shape, ego_future=fut, ego_future_valid=fvalid)
 
 
+def _check_world(world: datatypes.World, t) -> None:
+    """Shapes of an unbatched world (a batched one must be vmapped); static, free under jit."""
+    n_steps = world.ego.xy.shape[0]
+    n_agents, n_lanes, n_points = world.agents.xy.shape[0], world.lanes.centerline.shape[0], world.lanes.centerline.shape[1]
+    chex.assert_rank(t, 0)
+    chex.assert_shape([world.ego.xy, world.ego.vel], (n_steps, 2))
+    chex.assert_shape([world.ego.yaw, world.ego.valid], (n_steps,))
+    chex.assert_shape([world.agents.xy, world.agents.vel], (n_agents, n_steps, 2))
+    chex.assert_shape([world.agents.yaw, world.agents.valid, world.agents.length, world.agents.width], (n_agents, n_steps))
+    chex.assert_shape([world.lanes.centerline, world.lanes.left, world.lanes.right], (n_lanes, n_points, 2))
+    chex.assert_shape(world.lanes.tl_state, (n_lanes, n_steps))
+    chex.assert_rank([world.crosswalks.polygon, world.ego.length], [3, 0])
+
+
 def build(world: datatypes.World, t, cfg: Any = None, with_targets: bool = True) -> datatypes.ModelInputs:
     """Model inputs for one (unbatched) world at time index t (int or traced int32 scalar).
 
@@ -230,6 +245,7 @@ def build(world: datatypes.World, t, cfg: Any = None, with_targets: bool = True)
     cfg = feature_config(cfg)
     world = jax.tree_util.tree_map(jnp.asarray, world)
     t = jnp.asarray(t, jnp.int32)
+    _check_world(world, t)
     origin, angle = _ego_frame(world, t)
     out = {}
     out.update(_ego(world, t, origin, angle, cfg, with_targets))
