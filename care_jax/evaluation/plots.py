@@ -1,5 +1,6 @@
 """Plots for the evaluation report: per-step VaR/CVaR of the risk (-clearance) and the ECDF of the
-scenario scores (the paper's fig. 3-4), scores by scenario type, and bird's-eye GIFs."""
+scenario scores (the paper's fig. 3-4), scores by scenario type, and bird's-eye GIFs that follow
+the ego (care_jax.viz.render_frame)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from care_jax import geometry  # noqa: E402
+from care_jax import viz  # noqa: E402
 from care_jax.evaluation.runner import tail_risk_curves  # noqa: E402
 
 
@@ -68,56 +69,20 @@ def plot_by_type(per_type_by_planner: dict, path, mode: str, title: str = ""):
     plt.close(fig)
 
 
-def _draw(ax, world, log, k, radius=45.0):
-    """Minimal bird's-eye frame (lanes, agents, ego, plan) when care_jax.viz is not available."""
-    ln = world.lanes
-    for i in np.nonzero(np.asarray(ln.valid))[0]:
-        m = np.asarray(ln.point_valid[i])
-        for arr, style in ((ln.left, "-"), (ln.right, "-"), (ln.centerline, ":")):
-            p = np.asarray(arr[i])[m]
-            ax.plot(p[:, 0], p[:, 1], style, color="0.6", lw=0.6)
-    now = 20
-    for a in np.nonzero(np.asarray(log.agent_valid[:, k]))[0]:
-        c = np.asarray(geometry.box_corners(log.agent_xy[a, k], log.agent_yaw[a, k], world.agents.length[a, now],
-                                     world.agents.width[a, now]))
-        ax.fill(c[:, 0], c[:, 1], color="tab:blue", alpha=0.6)
-    e = world.ego
-    yaw = float(log.ego_yaw[k])
-    ctr = np.asarray(log.ego_xy[k]) + float(e.rear_to_center) * np.array([np.cos(yaw), np.sin(yaw)])
-    c = np.asarray(geometry.box_corners(ctr, yaw, e.length, e.width))
-    ax.fill(c[:, 0], c[:, 1], color="tab:red", alpha=0.8)
-    lx = np.asarray(e.xy)[now:now + log.ego_xy.shape[0]]
-    ax.plot(lx[:, 0], lx[:, 1], "--", color="k", lw=0.6)
-    plan = np.asarray(geometry.to_world(log.plans[k, :, :2], log.ego_xy[k], log.ego_yaw[k]))
-    ax.plot(plan[:, 0], plan[:, 1], color="tab:green", lw=1.0)
-    ax.set_xlim(ctr[0] - radius, ctr[0] + radius)
-    ax.set_ylim(ctr[1] - radius, ctr[1] + radius)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
+def animate(world, log, path, every: int = 3, title: str = "", details: dict | None = None, window: float = 70.0,
+            px: int = viz.FRAME_PX):
+    """Bird's-eye GIF of a rollout (Pillow), one frame every `every` steps (and the first at-fault
+    collision / drivable-area violation step), following the ego in a `window` m square.
 
-
-def animate(world, log, path, every: int = 3, title: str = "", size: float = 4.0):
-    """Bird's-eye GIF of a rollout (Pillow), one frame every `every` steps."""
+    details: the scenario's score details (care_jax.metrics.closed_loop.score_details, NumPy),
+    whose per-step series mark the events and give the running sub-scores in the title."""
     from PIL import Image
 
-    try:
-        from care_jax.viz import draw_world
-    except ImportError:
-        draw_world = None
-    frames = []
-    S = log.ego_xy.shape[0]
-    for k in range(0, S, every):
-        fig, ax = plt.subplots(figsize=(size, size))
-        if draw_world is not None:
-            draw_world(ax, world, t=20 + k, sim_log=log)
-        else:
-            _draw(ax, world, log, k)
-        ax.set_title(f"{title} t={0.1 * k:.1f}s", fontsize=8)
-        fig.tight_layout()
-        fig.canvas.draw()
-        img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        plt.close(fig)
-        frames.append(Image.fromarray(img))
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=100 * every, loop=0)
+    events = viz.events_from_details(details)
+    S = np.asarray(log.ego_xy).shape[0]
+    steps = sorted(set(range(0, S, every)) | {s for s in (events["collision_step"], events["drivable_step"]) if s >= 0})
+    frames = [Image.fromarray(viz.render_frame(world, log, k, events, title, window, px)) for k in steps]
+    durations = [100 * (b - a) for a, b in zip(steps, steps[1:] + [steps[-1] + every])]
+    frames = [f.quantize(colors=128, method=Image.Quantize.MEDIANCUT) for f in frames]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=durations, loop=0, optimize=True)
     return Path(path)
