@@ -7,6 +7,7 @@ import os
 
 import ml_collections
 import numpy as np
+import psutil
 import pytest
 
 from care_jax import testing
@@ -189,6 +190,22 @@ def test_loader_resume_with_worker_processes(built, saved_workers, resumed_worke
     with _loader(built, workers=resumed_workers) as third:
         third.set_state(again)
         assert _ids(next(third)) == nxt
+
+
+def test_loader_set_state_on_a_running_pipeline(built):
+    """What the training loop does: one batch for shapes, back to the saved start (or a checkpoint's
+    state); grain's set_state on the running iterator, worker processes kept."""
+    with _loader(built, workers=2) as ld:
+        start = json.loads(json.dumps(ld.get_state()))
+        want = [_ids(next(ld)) for _ in range(ld.steps_per_epoch + 2)]
+        mid = json.loads(json.dumps(ld.get_state()))
+        after_mid = _ids(next(ld))
+        workers = psutil.Process().children(recursive=True)
+        ld.set_state(start)
+        assert [_ids(next(ld)) for _ in range(len(want))] == want
+        ld.set_state(mid)
+        assert _ids(next(ld)) == after_mid
+        assert psutil.Process().children(recursive=True) == workers  # not restarted
 
 
 def test_loader_order_is_a_pure_function_of_seed_and_epoch(built):

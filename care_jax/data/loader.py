@@ -124,7 +124,9 @@ class Loader:
             it_ds = grain.experimental.WithOptionsIterDataset(it_ds, grain.experimental.DatasetOptions(min_shm_size=1 << 62))
             it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=self.workers,
                                                                    per_worker_buffer_size=self.prefetch))
-        return iter(it_ds)
+        it = iter(it_ds)
+        self._initial_grain = it.get_state()  # (the workers start at the first next())
+        return it
 
     # -- iteration -----------------------------------------------------------------------------
 
@@ -159,14 +161,22 @@ class Loader:
                 raise ValueError(f"loader state was saved with {k}={state[k]!r}, this loader has {getattr(self, k)!r}")
         if not 0 <= int(state["step"]) < self.steps_per_epoch:
             raise ValueError(f"loader state step {state['step']} outside [0, {self.steps_per_epoch})")
-        self.close()
         self._epoch, self._step = int(state["epoch"]), int(state["step"])
         k = self._epoch * self.steps_per_epoch + self._step
         if state.get("grain") is not None and state.get("workers") == self.workers:
-            self._it = self._iterator(int(state.get("grain_start", 0)))
-            self._it.set_state(state["grain"])
-        elif k:  # no grain state (not started yet) or another worker count: the same batch by index
-            self._it = self._iterator(k)
+            start, grain_state = int(state.get("grain_start", 0)), state["grain"]
+        elif k == 0 and self._it is not None and self._start == 0:  # back to the start (as the loop does)
+            start, grain_state = 0, self._initial_grain
+        else:  # no grain state or another worker count: the same batch by index
+            start, grain_state = k, None
+        if self._it is not None and self._start == start and grain_state is not None:
+            self._it.set_state(grain_state)  # a running pipeline keeps its worker processes
+            return
+        self.close()
+        if start or grain_state is not None:
+            self._it = self._iterator(start)
+            if grain_state is not None:
+                self._it.set_state(grain_state)
 
     def close(self) -> None:
         it, self._it = self._it, None
