@@ -39,7 +39,7 @@ class ShardSource:
         self._files = [(str(f), int(n)) for f, n in files]
         self._offsets = np.cumsum([0] + [n for _, n in self._files])
         self._open: dict[int, dataset_lib.Shard] = {}
-        self.layout = None
+        self.layout = None  # that of the first shard, opened here: a bad first shard fails at once
         self.layout = self._shard(0).layout if self._files else None
 
     def __len__(self) -> int:
@@ -181,7 +181,8 @@ class Loader:
     def close(self) -> None:
         it, self._it = self._it, None
         if it is not None and hasattr(it, "close"):
-            it.close()
+            it.close()  # stops grain's worker processes
+        self._source.close()
 
     def __enter__(self):
         return self
