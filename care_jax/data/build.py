@@ -1,8 +1,9 @@
-"""Build a training dataset: scenarios -> World -> frames -> ModelInputs -> npz shards + manifest.
+"""Build a training dataset: scenarios -> World -> frames -> ModelInputs -> ArrayRecord shards + manifest.
 
     python -m care_jax.data.build --source synthetic --num 50000 --out DIR [--workers 2]   # or care-build-data
     python -m care_jax.data.build --source scenarionet --input DIR --out DIR
     python -m care_jax.data.build --source nuplan --input DB_OR_DIR [--map-root DIR] --out DIR
+    python -m care_jax.data.build --convert DIR     # an old npz (v1) dataset -> ArrayRecord shards, in place
 
 * Sources are a registry (`register_source`): `list_tasks(args, cfg)` returns cheap picklable
   tasks (a seed, a file path, ...); `load(task, args, cfg)` yields the Worlds of one task.
@@ -34,7 +35,7 @@ import numpy as np
 from care_jax import compile_cache, datatypes
 from care_jax.config_util import FieldChecks, as_dict, dataclass_from, is_number, load_config
 from care_jax.data import dataset as dataset_lib
-from care_jax.data import nuplan, parallel, scenarionet, synthetic
+from care_jax.data import convert, nuplan, parallel, scenarionet, synthetic
 
 # ---------------------------------------------------------------------------------------------
 # options and config
@@ -284,7 +285,7 @@ def run_job(job: dict) -> dict:
         arrays = {k: np.concatenate([s[k] for s in b["samples"]]) for k in dataset_lib.FIELDS}
         arrays["scenario"] = np.concatenate(b["scenario"])
         arrays["t"] = np.concatenate(b["t"])
-        rel = f"{split}/job-{job_id:06d}.npz"
+        rel = f"{split}/job-{job_id:06d}{dataset_lib.SHARD_SUFFIX}"
         sha = dataset_lib.write_shard(out / rel, arrays, b["names"])
         shards.append({"file": rel, "split": split, "num_samples": int(len(arrays["t"])), "sha256": sha})
     record = {"job": job_id, "shards": shards, "scenarios": scenarios, "frames": n_frames}
@@ -412,6 +413,10 @@ def _source_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> dict:
 def main(argv=None) -> int:
     """`care-build-data` (= `python -m care_jax.data.build`). The build options default to the
     config's data section (--config, else the default config); flags override them."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--convert"]:  # converted in place; the new fingerprint lets the same build command find it done
+        return convert.main(argv[1:], lambda m: fingerprint(m["source"], m["source_args"], m["config"],
+                                                           DataConfig(**m["options"])))
     p = _parser()
     a = p.parse_args(argv)
     backend = "ray" if a.ray or os.environ.get("RAY_ADDRESS") else a.backend
