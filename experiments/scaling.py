@@ -39,8 +39,10 @@ import json
 import os
 import queue
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -163,6 +165,34 @@ def add_wall(path: Path, key: str, seconds: float) -> None:
     tmp.replace(path)
 
 
+RUNNING: set = set()  # running train.py / eval.py processes
+_LOCK = threading.Lock()
+STOPPING = threading.Event()
+
+
+def run_child(cmd: list[str], log, env: dict) -> int:
+    """Run one command with its output into the open file `log`; the exit status."""
+    with _LOCK:
+        if STOPPING.is_set():
+            return 143
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        RUNNING.add(proc)
+    try:
+        return proc.wait()
+    finally:
+        with _LOCK:
+            RUNNING.discard(proc)
+
+
+def stop_children(signum, frame) -> None:
+    """SIGTERM / SIGINT: pass SIGTERM on (train.py saves a checkpoint and exits 143), start nothing new;
+    the jobs then fail, their wall time is recorded, and the same command resumes them."""
+    STOPPING.set()
+    with _LOCK:
+        for proc in RUNNING:
+            proc.send_signal(signal.SIGTERM)
+
+
 def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool, wall: Path | None = None,
                key: str = "") -> None:
     if core is not None and shutil.which("taskset"):
@@ -170,13 +200,15 @@ def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool
     if dry:
         sys.stdout.write(" ".join(cmd) + "\n")
         return
+    if STOPPING.is_set():
+        raise RuntimeError("stopped before it started")
     log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     try:
         with open(log, "a") as f:
             f.write(f"\n$ {' '.join(cmd)}\n")
             f.flush()
-            rc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+            rc = run_child(cmd, f, env)
     finally:
         if wall is not None:
             add_wall(wall, key, time.time() - t0)
@@ -279,6 +311,43 @@ def curve_from_args(args) -> Curve:
     return dataclasses.replace(c, **changes)
 
 
+def merge_curve(runs: Path, curve: Curve) -> Curve:
+    """The curve to record in runs/curve.json: a folder holds one recipe (every field but the widths
+    and steps must match what it already holds); widths and steps accumulate, so that a later call
+    with more budgets extends the same curve."""
+    path = runs / "curve.json"
+    if not path.exists():
+        return curve
+    old = json.loads(path.read_text())
+    new = dataclasses.asdict(curve)
+    grow = ("widths", "steps")
+    diff = [f"{k}: {old.get(k)!r} there, {v!r} now" for k, v in new.items()
+            if k not in grow and (list(v) if isinstance(v, tuple) else v) != old.get(k)]
+    if diff:
+        raise SystemExit(f"scaling: {runs} holds another curve ({'; '.join(diff)}); use another --runs-dir")
+    return dataclasses.replace(curve, **{k: tuple(sorted(set(old[k]) | set(new[k]))) for k in grow})
+
+
+def run_jobs(runs: Path, curve: Curve, todo: list, env: dict, jobs: int, dry: bool) -> list[str]:
+    """Every job of `todo` on `jobs` worker slots (each pinned to a core where taskset exists);
+    the names of the failed ones."""
+    cores: queue.Queue = queue.Queue()
+    ncpu = os.cpu_count() or 1
+    for i in range(max(1, jobs)):
+        cores.put(i % ncpu if jobs <= ncpu else None)
+    failed, t0 = [], time.time()
+    with cf.ThreadPoolExecutor(1 if dry else max(1, jobs)) as ex:  # dry run: in order
+        futs = {ex.submit(job, runs, curve, p, env, cores, dry): (p.name if p else REFERENCE) for p in todo}
+        for i, f in enumerate(cf.as_completed(futs), 1):
+            try:
+                msg = f.result()
+            except Exception as e:  # noqa: BLE001 - reported, the other jobs go on
+                msg = f"{futs[f]}: FAILED: {e}"
+                failed.append(futs[f])
+            print(f"[{i}/{len(todo)} {time.time() - t0:6.0f} s] {msg}", flush=True)
+    return failed
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     curve = curve_from_args(args)
@@ -295,25 +364,19 @@ def main(argv=None) -> int:
     print(f"scaling: {len(todo)} of {len(jobs)} jobs to do, {args.jobs} at a time, in {runs}", flush=True)
     if not args.dry_run and any(p is not None and not train_done(runs, p) for p in todo):
         build_dataset(curve)
-    runs.mkdir(parents=True, exist_ok=True)
+    recorded = merge_curve(runs, curve)
     if not args.dry_run:
-        (runs / "curve.json").write_text(json.dumps(dataclasses.asdict(curve), indent=1))
+        runs.mkdir(parents=True, exist_ok=True)
+        (runs / "curve.json").write_text(json.dumps(dataclasses.asdict(recorded), indent=1))
 
     env = subprocess_env()
-    cores: queue.Queue = queue.Queue()
-    ncpu = os.cpu_count() or 1
-    for i in range(max(1, args.jobs)):
-        cores.put(i % ncpu if args.jobs <= ncpu else None)
-    failed, t0 = [], time.time()
-    with cf.ThreadPoolExecutor(1 if args.dry_run else max(1, args.jobs)) as ex:  # dry run: in order
-        futs = {ex.submit(job, runs, curve, p, env, cores, args.dry_run): (p.name if p else REFERENCE) for p in todo}
-        for i, f in enumerate(cf.as_completed(futs), 1):
-            try:
-                msg = f.result()
-            except Exception as e:  # noqa: BLE001 - reported, the other jobs go on
-                msg = f"{futs[f]}: FAILED: {e}"
-                failed.append(futs[f])
-            print(f"[{i}/{len(todo)} {time.time() - t0:6.0f} s] {msg}", flush=True)
+    old = [signal.signal(s, stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
+    try:
+        failed = run_jobs(runs, curve, todo, env, args.jobs, args.dry_run)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old[0])
+            signal.signal(signal.SIGINT, old[1])
     if failed:
         print(f"scaling: {len(failed)} job(s) failed: {failed}; re-run the same command to retry", file=sys.stderr)
         return 1
