@@ -3,7 +3,7 @@ two model widths: `python experiments/scaling.py`.
 
 Every point of the curve is one train.py run (variant `care`, the `study` preset, model.dim = the
 point's width, its own full warm-up + cosine schedule of `steps` steps) and one eval.py run of its
-best checkpoint on test-random (PER_TYPE scenarios of each of the 14 types; OLS, NR-CLS, R-CLS).
+best checkpoint on test-random (`per_type`, 10, of each of the 14 types; OLS, NR-CLS, R-CLS).
 The reference planners (log replay, constant velocity, rule-based) are scored once on the same
 scenarios. All runs share one synthetic dataset (the curve's `data` overrides; built once, first,
 with every core). Outputs under experiments/runs/scaling/ (not committed):
@@ -17,16 +17,21 @@ Re-running the same command skips what is done (an eval with metrics.json + clea
 with SCALING_DONE) and train.py resumes a half-finished run from its latest checkpoint. Then
 `python experiments/scaling_results.py` writes docs/scaling.md and docs/img/scaling.png.
 
-    python experiments/scaling.py                       # the whole curve (see CURVE_HOURS below)
+    python experiments/scaling.py                       # the whole curve (about 2-2.5 h, see below)
     python experiments/scaling.py --only w32-s500       # one point (and nothing else)
     python experiments/scaling.py --only reference      # the reference planners only
     python experiments/scaling.py --dry-run             # print the commands
-    python experiments/scaling.py --set data.frames_per_scene=8 --runs-dir experiments/runs/scaling-fps8
-    python experiments/scaling.py --tiny --runs-dir /tmp/sc   # a seconds-long curve (tests)
+    python experiments/scaling.py --set loss.mode_score=l2 --runs-dir experiments/runs/scaling-l2
+    python experiments/scaling.py --tiny --runs-dir /tmp/sc   # smoke preset, 2..32 steps: minutes (compiles)
 
-Expected wall time of the whole default curve on the 2-core machine (2 jobs, estimated from the
-study preset's 0.375 s/step at width 32 on one core, ~2.5x that at width 64, ~6 min per eval):
-about 2.5 h; the largest run (width 64, 4,000 steps) about 1 h. The real figures are in wall.json.
+Expected wall time of the whole default curve (2 jobs, one core each, 11 evaluations, the 8,000-scene
+dataset build first): about 2-2.5 h on the 2-core machine when it is otherwise idle, the largest run
+(width 64, 4,000 steps) about 1 h. Measured train step at batch 32, one pinned core, the machine
+shared at load ~9 (so noisy, and about 2x slower than idle): width 32 ~44 samples/s (0.73 s/step),
+width 64 ~18 samples/s (1.8 s/step), i.e. width 64 costs ~2.4x width 32 (`python train.py
+--config=configs/care.py:study --config.model.dim=W --config.train.num_steps=60
+--config.data.source=random`, samples_per_s in metrics.jsonl); the study preset's note gives
+0.375 s/step at width 32 on a free core. The real figures of every run are in its wall.json.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ REFERENCE = "reference"
 REFERENCE_PLANNERS = ("log_replay", "constant_velocity", "rule_based")
 SPLIT = "test-random"
 MODES = ("ols", "nr_cls", "r_cls")
-CURVE_HOURS = 2.5  # estimate for the default curve with 2 jobs (see the module docstring)
+SCENE_SECTIONS = ("world", "synthetic", "sim")  # --set may not change these (see curve_from_args)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +88,7 @@ class Curve:
         return (f"data.num_scenes={self.num_scenes}", f"data.frames_per_scene={self.frames_per_scene}")
 
 
-# A curve that runs in seconds: tiny model and dataset, 2..32 steps (still 16x and two widths).
+# A curve for tests and trials: tiny model and dataset, 2..32 steps (still 16x and two widths).
 TINY = Curve(preset="smoke", widths=(16, 32), steps=(2, 4, 8, 32), batch_size=4, num_scenes=40, per_type=1,
              eval_batch=14)
 
@@ -306,8 +311,11 @@ def curve_from_args(args) -> Curve:
     if args.per_type is not None:
         changes["per_type"] = args.per_type
     for o in args.set:
-        if "=" not in o:
+        if "=" not in o or "." not in o.partition("=")[0]:
             raise SystemExit(f"scaling: --set {o!r}: expected section.field=value")
+        if o.split(".", 1)[0] in SCENE_SECTIONS:
+            raise SystemExit(f"scaling: --set {o!r}: the {'/'.join(SCENE_SECTIONS)} sections shape the scored scenes, "
+                             "which must stay those of the reference planners' evaluation")
     return dataclasses.replace(c, **changes)
 
 

@@ -43,6 +43,8 @@ def test_dry_run_prints_train_and_eval_commands(tmp_path, capsys):
     assert any("--planner=log_replay,constant_velocity,rule_based" in e for e in evals)
     assert "w32-s250" not in out
     assert not list(tmp_path.iterdir())  # a dry run writes nothing
+    with pytest.raises(SystemExit, match="scored scenes"):
+        scaling.main(["--dry-run", "--runs-dir", str(tmp_path), "--set", "synthetic.num_agents=3"])
     with pytest.raises(SystemExit, match="unknown point"):
         scaling.main(["--dry-run", "--runs-dir", str(tmp_path), "--only", "w7-s1"])
 
