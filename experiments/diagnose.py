@@ -185,42 +185,57 @@ def _mean(x, mask=None) -> float | None:
     return float(x.mean()) if x.size else None
 
 
-def summarize(res: dict, train_end_s: float, num_steps: int) -> dict:
-    now, n = int(res["now"]), len(res["id"])
+def first_failure_summary(res: dict, train_end_s: float) -> dict:
+    """(a) per scenario: the world time of the first failure and whether the drivable area or a
+    collision came first (a tie counts as drivable)."""
+    now = int(res["now"])
     off, hit = first_true(res["off_road"]), first_true(res["at_fault"])
     fail = first_true(res["off_road"] | res["at_fault"])
-    t_fail = np.where(fail >= 0, (now + fail) * DT, np.nan)
     failed = fail >= 0
+    t_fail = np.where(failed, (now + fail) * DT, np.nan)
     cause = np.where(~failed, "none", np.where((off >= 0) & ((hit < 0) | (off <= hit)), "drivable", "collision"))
-    by_type = {t: _mean(failed[res["type"] == t]) for t in sorted(set(res["type"]))}
-    steps = np.arange(0, num_steps + 1, QUERY_EVERY)
-    q_time = (now + steps) * DT
+    return {"failed": _mean(failed), "after_train_end": _mean(t_fail[failed] > train_end_s) if failed.any() else None,
+            "median_s": float(np.nanmedian(t_fail)) if failed.any() else None,
+            "cause_drivable": _mean(cause == "drivable"), "cause_collision": _mean(cause == "collision"),
+            "offroad_at_all": _mean(off >= 0),
+            "by_type": {t: _mean(failed[res["type"] == t]) for t in sorted(set(res["type"]))},
+            "times_s": [None if np.isnan(t) else float(t) for t in t_fail], "cause": cause.tolist()}
+
+
+def mode_choice_summary(res: dict, query_time_s: np.ndarray, train_end_s: float) -> dict:
+    """(b) over the valid open-loop queries, and split at the end of the training frames."""
     mv = res["mode_valid"].astype(bool)
-    late = np.broadcast_to(q_time[None] > train_end_s, mv.shape)
+    late = np.broadcast_to(query_time_s[None] > train_end_s, mv.shape)
     differ = res["mode_executed"] != res["mode_best"]
-    qv = res["valid"][:, steps]
+    ade = res["mode_ade_executed"]
+    return {"queries": int(mv.sum()), "differ": _mean(differ, mv), "ade_executed": _mean(ade, mv),
+            "ade_best": _mean(res["mode_ade_best"], mv), "p_executed": _mean(res["mode_p_executed"], mv),
+            "differ_before_train_end": _mean(differ, mv & ~late), "differ_after_train_end": _mean(differ, mv & late),
+            "ade_executed_after_train_end": _mean(ade, mv & late)}
+
+
+def open_closed_summary(res: dict, steps: np.ndarray, num_steps: int) -> dict:
+    """(c) the open-loop plan error h s ahead (all queries; the first query) against the closed-loop
+    drift h s after the start, and the off-road plan shares of both loops."""
     h_idx = np.array(HORIZONS_S) * QUERY_EVERY
-    cl_ok = res["valid"][:, np.minimum(h_idx, res["valid"].shape[1] - 1)] & (h_idx <= num_steps)[None]
-    ol_ok = res["ol_error_ok"]
-    return {
-        "num_scenarios": n, "train_end_s": train_end_s, "now_s": now * DT,
-        "first_failure": {"failed": _mean(failed), "after_train_end": _mean(t_fail[failed] > train_end_s) if failed.any() else None,
-                          "median_s": float(np.nanmedian(t_fail)) if failed.any() else None,
-                          "cause_drivable": _mean(cause == "drivable"), "cause_collision": _mean(cause == "collision"),
-                          "by_type": by_type, "times_s": [None if np.isnan(t) else float(t) for t in t_fail],
-                          "cause": cause.tolist()},
-        "mode_choice": {"queries": int(mv.sum()), "differ": _mean(differ, mv), "ade_executed": _mean(res["mode_ade_executed"], mv),
-                        "ade_best": _mean(res["mode_ade_best"], mv), "p_executed": _mean(res["mode_p_executed"], mv),
-                        "differ_before_train_end": _mean(differ, mv & ~late), "differ_after_train_end": _mean(differ, mv & late),
-                        "ade_executed_after_train_end": _mean(res["mode_ade_executed"], mv & late)},
-        "open_vs_closed": {
-            "horizons_s": list(HORIZONS_S),
-            "open_loop_plan_error_m": [_mean(res["ol_error"][..., i], ol_ok[..., i]) for i in range(len(HORIZONS_S))],
-            "open_loop_plan_error_start_m": [_mean(res["ol_error"][:, 0, i], ol_ok[:, 0, i]) for i in range(len(HORIZONS_S))],
-            "closed_loop_drift_m": [_mean(res["drift"][:, min(h, res["drift"].shape[1] - 1)], cl_ok[:, i]) for i, h in enumerate(h_idx)],
-            "plan_offroad_open": _mean(res["ol_offroad"], qv), "plan_offroad_closed": _mean(res["cl_offroad"], qv),
-            "scenarios_offroad_closed": _mean(off >= 0)},
-    }
+    S = res["valid"].shape[1]
+    cl_ok = res["valid"][:, np.minimum(h_idx, S - 1)] & (h_idx <= num_steps)[None]
+    err, ok = res["ol_error"], res["ol_error_ok"]
+    qv = res["valid"][:, steps]
+    return {"horizons_s": list(HORIZONS_S),
+            "open_loop_plan_error_m": [_mean(err[..., i], ok[..., i]) for i in range(len(HORIZONS_S))],
+            "open_loop_plan_error_start_m": [_mean(err[:, 0, i], ok[:, 0, i]) for i in range(len(HORIZONS_S))],
+            "closed_loop_drift_m": [_mean(res["drift"][:, min(h, S - 1)], cl_ok[:, i]) for i, h in enumerate(h_idx)],
+            "plan_offroad_open": _mean(res["ol_offroad"], qv), "plan_offroad_closed": _mean(res["cl_offroad"], qv)}
+
+
+def summarize(res: dict, train_end_s: float, num_steps: int) -> dict:
+    now = int(res["now"])
+    steps = np.arange(0, num_steps + 1, QUERY_EVERY)
+    return {"num_scenarios": len(res["id"]), "train_end_s": train_end_s, "now_s": now * DT,
+            "first_failure": first_failure_summary(res, train_end_s),
+            "mode_choice": mode_choice_summary(res, (now + steps) * DT, train_end_s),
+            "open_vs_closed": open_closed_summary(res, steps, num_steps)}
 
 
 def figures(res: dict, summ: dict, out: Path) -> dict:
@@ -298,7 +313,7 @@ def page(summ: dict, files: dict, header: str) -> str:
         lines.append(f"| {title} | " + " | ".join(_f(v, 1, 2) for v in oc[key]) + " |")
     lines += ["", f"Plans (rear axle, first {OFFROAD_HORIZON * DT:g} s) leaving the drivable area: "
               f"{_f(oc['plan_offroad_open'], 100, 0)}% of the open-loop queries, {_f(oc['plan_offroad_closed'], 100, 0)}% "
-              f"of the closed-loop ones; scenarios whose closed-loop ego leaves it: {_f(oc['scenarios_offroad_closed'], 100, 0)}%. "
+              f"of the closed-loop ones; scenarios whose closed-loop ego leaves it at some step: {_f(ff['offroad_at_all'], 100, 0)}%. "
               "Off-road plans from the log's own state are plain prediction error; off-road only in closed loop "
               "points at compounding error (states the training data never showed).", "",
               f"![open vs closed]({files['open_vs_closed']})", ""]

@@ -93,7 +93,7 @@ def test_summary_figures_and_page(tmp_path):
     ff = s["first_failure"]
     assert ff["failed"] == 0.75 and ff["cause_drivable"] == 0.5 and ff["cause_collision"] == 0.25
     assert ff["times_s"] == [2.5, 10.0, 5.0, None] and ff["after_train_end"] == pytest.approx(1 / 3)
-    assert ff["by_type"] == {"x": 1.0, "y": 0.5}
+    assert ff["by_type"] == {"x": 1.0, "y": 0.5} and ff["offroad_at_all"] == 0.5
     mc = s["mode_choice"]
     assert mc["queries"] == 40 and mc["differ"] == pytest.approx(0.2)
     assert mc["differ_before_train_end"] == 0.0 and mc["differ_after_train_end"] == 1.0  # queries at 10 and 11 s

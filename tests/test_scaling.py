@@ -165,11 +165,13 @@ def test_results_render_table_plot_and_failures(tmp_path):
     assert text.startswith("# Scaling curve") and "python experiments/scaling_results.py --runs-dir" in text.split("##")[0]
     assert "![scaling curve](img/scaling.png)" in text and fig.stat().st_size > 10_000
     s = json.loads(summ.read_text())
-    assert len(s["points"]) == len(scaling.points(curve)) - 1 and set(s["reference"]) == {"log_replay", "constant_velocity", "rule_based"}
+    assert len(s["points"]) == len(scaling.points(curve)) - 1
+    assert set(s["reference"]) == {"log_replay", "constant_velocity", "rule_based"}
     p0 = s["points"][0]
     assert p0["samples"] == p0["steps"] * curve.batch_size and p0["train_s"] == 60.0
     # every third scenario fails: types 0, 3, 6, ... of the 14 x 3 rows
-    rows = json.loads((scaling.eval_out(runs, p0["name"]) / "metrics.json").read_text())["planners"][p0["name"]][scaling.SPLIT]["per_scenario"]
+    metrics = json.loads((scaling.eval_out(runs, p0["name"]) / "metrics.json").read_text())
+    rows = metrics["planners"][p0["name"]][scaling.SPLIT]["per_scenario"]
     for ty, frac in p0["failures_by_type"].items():
         sel = [i for i, r in enumerate(rows) if r["type"] == ty]
         assert frac == pytest.approx(np.mean([i % 3 == 0 for i in sel]))
