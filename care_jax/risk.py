@@ -1,7 +1,17 @@
 """CVaR risk module of CARE Planner (paper eq. 6-17) as pure JAX functions.
 
-Per-sample functions (`pairwise_clearance` ... `cvar`) are composed and vmapped over modes and
-batch by `frame_risk_sequences` / `tail_risk`. Everything is jit-able, float32-safe and has finite
+Per-sample functions (`pairwise_clearance` / `circle_clearance` ... `cvar`) are composed and
+vmapped over modes and batch by `frame_risk_sequences` / `tail_risk`.
+
+Two clearance geometries (`RiskConfig.geometry`):
+  * "point" (the paper's eq. 6-7): distance between the ego reference point and the obstacle
+    centre minus R_eff = r_ego + r_obs. Blind to heading and size: a car touching the ego's front
+    bumper is 5-7 m from the rear axle, farther than a car in the adjacent lane.
+  * "circles": ego and every obstacle are `n_circles` circles along the long axis of their box
+    (centre, yaw, length, width), each circle covering an equal slice of the box; the clearance to
+    obstacle i is the smallest circle-to-circle gap (centre distance minus both radii). It is <= the
+    true box-to-box gap (the circles cover the boxes) and >= that gap minus the two circles'
+    overshoot (see `circle_radius`), so front, rear and corner contacts score as contacts. Everything is jit-able, float32-safe and has finite
 gradients everywhere, including masked obstacles and frames with no valid obstacle (the
 "double where" trick keeps NaNs out of unselected branches).
 
@@ -11,11 +21,15 @@ Shapes: B batch, M modes, N obstacles, T frames (time steps of the horizon).
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from care_jax import datatypes
+
+
+GEOMETRIES = ("point", "circles")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +48,11 @@ class RiskConfig:
       of a short near-miss.
     lambda_cvar = 1.0: one unit of tail risk weighs like one nat of mode likelihood.
     norm_clip = 3.0: the per-batch z-scored risk is clipped to +-3 standard deviations.
+    geometry = "point": the paper's form (today's default, so existing runs reproduce); "circles"
+      is the body-aware clearance meant for the new recipe (r_ego, r_obs are then unused: the radii
+      come from the boxes).
+    n_circles = 3: circles per box. With 3 a 5.2 x 2.3 m ego overshoots its box by <= 0.29 m at the
+      sides and a 4.7 x 1.9 m car by <= 0.28 m; an odd count keeps one circle at the box centre.
     """
 
     r_ego: float = 1.5
@@ -43,10 +62,18 @@ class RiskConfig:
     alpha: float = 0.9
     lambda_cvar: float = 1.0
     norm_clip: float = 3.0
+    geometry: str = "point"
+    n_circles: int = 3
 
     def __post_init__(self):
+        if self.geometry not in GEOMETRIES:
+            raise ValueError(f"RiskConfig.geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
+        if isinstance(self.n_circles, float) and self.n_circles.is_integer():  # from_config gives floats
+            object.__setattr__(self, "n_circles", int(self.n_circles))
+        if not isinstance(self.n_circles, int) or self.n_circles < 1:
+            raise ValueError(f"RiskConfig.n_circles must be an integer >= 1, got {self.n_circles!r}")
         # Unflattening as a pytree may fill the fields with tracers or placeholders: check only numbers.
-        if not all(isinstance(getattr(self, f.name), (int, float)) for f in dataclasses.fields(self)):
+        if not all(isinstance(getattr(self, name), (int, float)) for name in _NUMERIC_FIELDS):
             return
         for name in ("r_ego", "r_obs"):
             if getattr(self, name) < 0:
@@ -69,13 +96,14 @@ class RiskConfig:
     def from_config(cls, cfg) -> "RiskConfig":
         from care_jax.config_util import dataclass_from
 
-        return dataclass_from(cls, cfg, convert=float)
+        return dataclass_from(cls, cfg, convert=lambda v: v if isinstance(v, str) else float(v))
 
 
-# A pytree too (all fields are leaves), so a config can be passed traced as well as static.
-jax.tree_util.register_dataclass(
-    RiskConfig, data_fields=[f.name for f in dataclasses.fields(RiskConfig)], meta_fields=[]
-)
+_STATIC_FIELDS = ("geometry", "n_circles")  # choose the program, so not traced
+_NUMERIC_FIELDS = tuple(f.name for f in dataclasses.fields(RiskConfig) if f.name not in _STATIC_FIELDS)
+
+# A pytree too (the numbers are leaves), so a config can be passed traced as well as static.
+jax.tree_util.register_dataclass(RiskConfig, data_fields=list(_NUMERIC_FIELDS), meta_fields=list(_STATIC_FIELDS))
 
 _BIG = 1e30  # finite stand-in for +inf inside sorts (keeps gradients finite)
 
@@ -148,26 +176,100 @@ def cvar(z: jax.Array, alpha, valid=None) -> jax.Array:
     return value_at_risk(z, alpha, valid) + mean_excess(z, alpha, valid)
 
 
-def _mode_frame_risk(ego_xy, obs_xy, obs_valid, cfg: RiskConfig):
-    clr = pairwise_clearance(ego_xy, obs_xy, cfg.r_ego + cfg.r_obs)
+def circle_radius(length, width, n_circles: int):
+    """Radius of each of n equal circles covering a length x width box: the circle around a
+    (length / n) x width slice. It overshoots the box by at most radius - min(length / 2n, width / 2)."""
+    return jnp.sqrt((length / (2 * n_circles)) ** 2 + (width / 2) ** 2)
+
+
+def box_circles(xy: jax.Array, yaw: jax.Array, length, width, n_circles: int):
+    """Centres [..., n, 2] of n circles along the long axis of boxes (centre xy [..., 2], yaw [...],
+    length and width broadcastable to yaw) and their radius [...]."""
+    length = jnp.broadcast_to(length, yaw.shape)
+    width = jnp.broadcast_to(width, yaw.shape)
+    frac = (jnp.arange(n_circles, dtype=xy.dtype) + 0.5) / n_circles - 0.5  # slice centres, in lengths
+    heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], axis=-1)
+    centres = xy[..., None, :] + (length[..., None] * frac)[..., None] * heading[..., None, :]
+    return centres, circle_radius(length, width, n_circles)
+
+
+def circle_clearance(ego_xy, ego_yaw, ego_length, ego_width, obs_xy, obs_yaw, obs_length, obs_width,
+                     n_circles: int = 3, ego_offset=0.0) -> jax.Array:
+    """Body-aware clearance: smallest circle-to-circle gap between the ego box and each obstacle box.
+
+    ego_xy [T, 2] is the ego reference point, `ego_offset` metres behind the box centre along the
+    heading (the rear axle: rear_to_center); ego_yaw [T]; ego_length, ego_width scalars.
+    obs_xy [N, T, 2] box centres, obs_yaw [N, T], obs_length, obs_width [N] -> [N, T]."""
+    heading = jnp.stack([jnp.cos(ego_yaw), jnp.sin(ego_yaw)], axis=-1)
+    ego_c, ego_r = box_circles(ego_xy + ego_offset * heading, ego_yaw, ego_length, ego_width, n_circles)
+    obs_c, obs_r = box_circles(obs_xy, obs_yaw, jnp.asarray(obs_length)[:, None], jnp.asarray(obs_width)[:, None],
+                               n_circles)
+    # running minimum of squared gaps over the n^2 circle pairs: XLA fuses it into one pass over
+    # [N, T] (no [N, T, n, n] array) and takes one square root per obstacle and frame
+    sq = None
+    for a in range(n_circles):
+        for b in range(n_circles):
+            d = ego_c[None, :, a, :] - obs_c[:, :, b, :]
+            pair = d[..., 0] ** 2 + d[..., 1] ** 2
+            sq = pair if sq is None else jnp.minimum(sq, pair)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0) - ego_r[None, :] - obs_r
+
+
+BOX_KEYWORDS = ("ego_yaw", "ego_length", "ego_width", "obs_yaw", "obs_length", "obs_width")
+
+
+def _mode_frame_risk(ego_xy, obs_xy, obs_valid, cfg: RiskConfig, boxes):
+    if cfg.geometry == "point":
+        clr = pairwise_clearance(ego_xy, obs_xy, cfg.r_ego + cfg.r_obs)
+    else:
+        clr = circle_clearance(ego_xy, boxes["ego_yaw"], boxes["ego_length"], boxes["ego_width"], obs_xy,
+                               boxes["obs_yaw"], boxes["obs_length"], boxes["obs_width"], cfg.n_circles,
+                               boxes["ego_offset"])
     return frame_risk(soft_min_clearance(clr, obs_valid, cfg.beta_clr), cfg.margin_clr)
 
 
-def frame_risk_sequences(ego_modes: jax.Array, obs_xy: jax.Array, obs_valid: jax.Array, cfg: RiskConfig) -> jax.Array:
+def _batched_boxes(cfg: RiskConfig, ego_modes, obs_xy, ego_offset, given: dict):
+    """The box inputs of the "circles" geometry, broadcast to batch shapes ({} for "point")."""
+    if cfg.geometry == "point":
+        return {}
+    missing = [k for k in BOX_KEYWORDS if given[k] is None]
+    if missing:
+        raise ValueError(f"RiskConfig(geometry='circles') needs the keyword arguments {missing} "
+                         f"(ego_yaw [B,M,T], ego_length/ego_width [B], obs_yaw [B,N,T], obs_length/obs_width [B,N])")
+    b, n = obs_xy.shape[0], obs_xy.shape[1]
+    f32 = lambda x, shape: jnp.broadcast_to(jnp.asarray(x, obs_xy.dtype), shape)  # noqa: E731
+    return dict(ego_yaw=f32(given["ego_yaw"], ego_modes.shape[:-1]), ego_length=f32(given["ego_length"], (b,)),
+                ego_width=f32(given["ego_width"], (b,)), ego_offset=f32(ego_offset, (b,)),
+                obs_yaw=f32(given["obs_yaw"], obs_xy.shape[:-1]), obs_length=f32(given["obs_length"], (b, n)),
+                obs_width=f32(given["obs_width"], (b, n)))
+
+
+def frame_risk_sequences(ego_modes: jax.Array, obs_xy: jax.Array, obs_valid: jax.Array, cfg: RiskConfig, *,
+                         ego_yaw=None, ego_length=None, ego_width=None, ego_offset=0.0,
+                         obs_yaw=None, obs_length=None, obs_width=None) -> jax.Array:
     """Per-frame risk z_t^(k) for every mode of every sample: [B,M,T,2], [B,N,T,2], [B,N,T] -> [B,M,T].
 
-    Only [B, M, N, T] distances are ever materialised (one per ego point and obstacle)."""
-    per_mode = jax.vmap(_mode_frame_risk, in_axes=(0, None, None, None))  # over modes
-    per_batch = jax.vmap(per_mode, in_axes=(0, 0, 0, None))  # over samples
-    return per_batch(ego_modes, obs_xy, obs_valid, cfg)
+    cfg.geometry == "circles" also needs the boxes (keywords): ego_yaw [B,M,T], ego_length and
+    ego_width [B] (or scalars), ego_offset (reference point -> box centre along the heading, m; the
+    rear axle's rear_to_center), obs_yaw [B,N,T], obs_length and obs_width [B,N]; "point" ignores them.
+    Only [B, M, N, T] distances (times n_circles^2 for "circles") are ever materialised."""
+    boxes = _batched_boxes(cfg, ego_modes, obs_xy, ego_offset, dict(
+        ego_yaw=ego_yaw, ego_length=ego_length, ego_width=ego_width, obs_yaw=obs_yaw, obs_length=obs_length,
+        obs_width=obs_width))
+    mode_axes = {k: (0 if k == "ego_yaw" else None) for k in boxes}
+    per_mode = jax.vmap(_mode_frame_risk, in_axes=(0, None, None, None, mode_axes))  # over modes
+    per_batch = jax.vmap(per_mode, in_axes=(0, 0, 0, None, {k: 0 for k in boxes}))  # over samples
+    return per_batch(ego_modes, obs_xy, obs_valid, cfg, boxes)
 
 
 def tail_risk(ego_modes: jax.Array, obs_xy: jax.Array, obs_valid: jax.Array, cfg: RiskConfig,
-              frame_valid: jax.Array | None = None) -> jax.Array:
+              frame_valid: jax.Array | None = None, **boxes) -> jax.Array:
     """r_k (eq. 11) for every mode of every sample -> [B, M].
 
-    frame_valid [B, T] (optional) restricts the quantile and mean excess to valid frames."""
-    z = frame_risk_sequences(ego_modes, obs_xy, obs_valid, cfg)
+    frame_valid [B, T] (optional) restricts the quantile and mean excess to valid frames; `boxes`
+    are the keywords of `frame_risk_sequences` (needed by geometry "circles")."""
+    z = frame_risk_sequences(ego_modes, obs_xy, obs_valid, cfg, **boxes)
     if frame_valid is None:
         frame_valid = jnp.ones(z.shape[::2], bool)  # [B, T]
     per_mode = jax.vmap(mean_excess, in_axes=(0, None, None))
@@ -222,9 +324,63 @@ def risk_profile(z: jax.Array, alpha, valid=None) -> dict[str, jax.Array]:
     }
 
 
-def obstacles_from_prediction(inputs: datatypes.ModelInputs, agent_pred: jax.Array):
-    """Predicted agent positions (absolute, ego frame) [B, N, T, 2] and validity [B, N, T]."""
+class ObstacleBoxes(NamedTuple):
+    """Predicted obstacle boxes in the ego frame: centres [B,N,T,2], validity [B,N,T], yaw [B,N,T],
+    length and width [B,N]."""
+
+    xy: jax.Array
+    valid: jax.Array
+    yaw: jax.Array
+    length: jax.Array
+    width: jax.Array
+
+
+MOVING_STEP = 0.05  # m per step (0.5 m/s at 10 Hz): below it a predicted displacement is noise
+
+
+def predicted_headings(present_xy, present_yaw, obs_xy, min_step: float = MOVING_STEP) -> jax.Array:
+    """Heading of each predicted box [B,N,T]: the direction of the predicted displacement from the
+    previous step (the present position before the first); where the prediction moves less than
+    `min_step` the last moving heading is kept, and the present yaw before any motion. A turning
+    car's box turns with its track (its present yaw would point it off its lane mid-turn), and a
+    parked or waiting one keeps the heading it has."""
+    prev = jnp.concatenate([present_xy[:, :, None, :], obs_xy[:, :, :-1, :]], axis=2)
+    disp = obs_xy - prev
+    moving = jnp.sum(disp * disp, axis=-1) > min_step * min_step
+    safe = jnp.where(moving[..., None], disp, jnp.array([1.0, 0.0], disp.dtype))
+    motion_yaw = jnp.arctan2(safe[..., 1], safe[..., 0])
+    steps = jnp.arange(obs_xy.shape[2])
+    last = jax.lax.cummax(jnp.where(moving, steps, -1), axis=2)  # last moving step so far
+    held = jnp.take_along_axis(motion_yaw, jnp.maximum(last, 0), axis=2)
+    return jnp.where(last >= 0, held, present_yaw[:, :, None])
+
+
+def obstacles_from_prediction(inputs: datatypes.ModelInputs, agent_pred: jax.Array, boxes: bool = False):
+    """Predicted agent positions (absolute, ego frame) [B, N, T, 2] and validity [B, N, T]; with
+    boxes=True an ObstacleBoxes (also yaw from `predicted_headings`, size from the present frame)."""
     present = inputs.agent_xy[:, :, -1]
     obs_xy = present[:, :, None, :] + agent_pred
     valid = inputs.agent_valid[:, :, -1]
-    return obs_xy, jnp.broadcast_to(valid[:, :, None], obs_xy.shape[:-1])
+    valid = jnp.broadcast_to(valid[:, :, None], obs_xy.shape[:-1])
+    if not boxes:
+        return obs_xy, valid
+    yaw = predicted_headings(present, inputs.agent_yaw[:, :, -1], obs_xy)
+    shape = inputs.agent_shape[:, :, -1]  # (width, length)
+    return ObstacleBoxes(obs_xy, valid, yaw, shape[..., 1], shape[..., 0])
+
+
+def plan_tail_risk(trajectory: jax.Array, agent_pred: jax.Array, inputs: datatypes.ModelInputs, cfg: RiskConfig,
+                   frame_valid: jax.Array | None = None) -> jax.Array:
+    """r_k [B, M] of the planned modes (trajectory [B,M,T,4]: rear-axle x, y, cos, sin in the ego
+    frame) against the model's predicted agents, with either geometry: the one call that training
+    and the planners share."""
+    obs = obstacles_from_prediction(inputs, agent_pred, boxes=True)
+    kw = {}
+    if cfg.geometry == "circles":
+        c, s = trajectory[..., 2], trajectory[..., 3]
+        unit = (c * c + s * s) > 0
+        kw = dict(ego_yaw=jnp.arctan2(jnp.where(unit, s, 0.0), jnp.where(unit, c, 1.0)),
+                  ego_length=inputs.ego_shape[:, 1], ego_width=inputs.ego_shape[:, 0],
+                  ego_offset=datatypes.PACIFICA_REAR_TO_CENTER, obs_yaw=obs.yaw, obs_length=obs.length,
+                  obs_width=obs.width)
+    return tail_risk(trajectory[..., :2], obs.xy, obs.valid, cfg, frame_valid, **kw)

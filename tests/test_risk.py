@@ -319,3 +319,229 @@ def test_tail_risk_compiles_once_for_repeated_calls():
         ego, obs, valid = random_case(seed)
         fn(ego, obs, valid, CFG).block_until_ready()
     assert fn._cache_size() == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Body-aware geometry ("circles")
+# ---------------------------------------------------------------------------------------------
+
+CIRCLES = risk_lib.RiskConfig(geometry="circles")
+EGO_L, EGO_W, REAR = 5.176, 2.297, 1.461  # Pacifica length, width, rear axle -> centre
+
+
+def np_box_circles(c, yaw, length, width, n):
+    """n circles covering a box: centres at the middles of n equal slices along the heading."""
+    h = np.array([np.cos(yaw), np.sin(yaw)])
+    centres = [np.asarray(c, float) + (-length / 2 + length / n * (i + 0.5)) * h for i in range(n)]
+    return centres, np.hypot(length / (2 * n), width / 2)
+
+
+def np_circle_clearance(ego_xy, ego_yaw, el, ew, obs_xy, obs_yaw, ol, ow, n, offset=0.0):
+    """Loops, from the definition: smallest circle-to-circle gap (centre distance minus radii)."""
+    nn, t = obs_xy.shape[:2]
+    out = np.zeros((nn, t))
+    for i in range(nn):
+        for k in range(t):
+            ec = ego_xy[k] + offset * np.array([np.cos(ego_yaw[k]), np.sin(ego_yaw[k])])
+            ca, ra = np_box_circles(ec, ego_yaw[k], el, ew, n)
+            cb, rb = np_box_circles(obs_xy[i, k], obs_yaw[i, k], ol[i], ow[i], n)
+            out[i, k] = min(np.hypot(*(a - b)) for a in ca for b in cb) - ra - rb
+    return out
+
+
+def np_box_gap(c1, y1, l1, w1, c2, y2, l2, w2):
+    """True distance between two rectangles (0 when they overlap): separating axes + edge distances."""
+    def corners(c, y, ln, wd):
+        h, nrm = np.array([np.cos(y), np.sin(y)]), np.array([-np.sin(y), np.cos(y)])
+        return np.array([c + sx * ln / 2 * h + sy * wd / 2 * nrm for sx, sy in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
+
+    a, b = corners(c1, y1, l1, w1), corners(c2, y2, l2, w2)
+    axes = [np.array([np.cos(y), np.sin(y)]) for y in (y1, y2)] + [np.array([-np.sin(y), np.cos(y)]) for y in (y1, y2)]
+    if all(max(a @ ax) >= min(b @ ax) and max(b @ ax) >= min(a @ ax) for ax in axes):
+        return 0.0
+
+    def pt_seg(p, q, r):
+        d = r - q
+        s = np.clip(np.dot(p - q, d) / max(np.dot(d, d), 1e-12), 0, 1)
+        return np.hypot(*(p - q - s * d))
+
+    return min(min(pt_seg(p, q[i], q[(i + 1) % 4]) for p in pp for i in range(4)) for pp, q in ((a, b), (b, a)))
+
+
+def random_boxes(seed, b=2, m=3, n=4, t=6):
+    rng = np.random.default_rng(seed)
+    f = lambda *s, lo=-1.0, hi=1.0: rng.uniform(lo, hi, s).astype(np.float32)  # noqa: E731
+    return dict(ego=f(b, m, t, 2, lo=-8, hi=8), obs=f(b, n, t, 2, lo=-8, hi=8), valid=rng.random((b, n, t)) < 0.8,
+                ego_yaw=f(b, m, t, lo=-3, hi=3), ego_length=f(b, lo=3, hi=6), ego_width=f(b, lo=1.5, hi=2.5),
+                obs_yaw=f(b, n, t, lo=-3, hi=3), obs_length=f(b, n, lo=0.4, hi=12), obs_width=f(b, n, lo=0.4, hi=3))
+
+
+def box_kw(c, offset=REAR):
+    return dict(ego_yaw=c["ego_yaw"], ego_length=c["ego_length"], ego_width=c["ego_width"], ego_offset=offset,
+                obs_yaw=c["obs_yaw"], obs_length=c["obs_length"], obs_width=c["obs_width"])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_circle_clearance_and_tail_risk_match_numpy(seed):
+    c = random_boxes(seed)
+    got = np.asarray(jax.vmap(jax.vmap(
+        lambda e, ey, el, ew, o, oy, ol, ow: risk_lib.circle_clearance(e, ey, el, ew, o, oy, ol, ow, 3, REAR),
+        in_axes=(0, 0, None, None, None, None, None, None)), in_axes=(0, 0, 0, 0, 0, 0, 0, 0))(
+        c["ego"], c["ego_yaw"], c["ego_length"], c["ego_width"], c["obs"], c["obs_yaw"], c["obs_length"], c["obs_width"]))
+    for i in range(2):
+        for k in range(3):
+            want = np_circle_clearance(c["ego"][i, k], c["ego_yaw"][i, k], c["ego_length"][i], c["ego_width"][i],
+                                       c["obs"][i], c["obs_yaw"][i], c["obs_length"][i], c["obs_width"][i], 3, REAR)
+            np.testing.assert_allclose(got[i, k], want, rtol=1e-4, atol=1e-4)
+    r = np.asarray(risk_lib.tail_risk(c["ego"], c["obs"], c["valid"], CIRCLES, **box_kw(c)))
+    for i in range(2):
+        for k in range(3):
+            clr = np_circle_clearance(c["ego"][i, k], c["ego_yaw"][i, k], c["ego_length"][i], c["ego_width"][i],
+                                      c["obs"][i], c["obs_yaw"][i], c["obs_length"][i], c["obs_width"][i], 3, REAR)
+            zz = np_frame_risk(np_soft_min(clr, c["valid"][i], CIRCLES.beta_clr), CIRCLES.margin_clr)
+            assert r[i, k] == pytest.approx(np_mean_excess(zz, CIRCLES.alpha, np.ones(6, bool)), rel=1e-3, abs=1e-4)
+
+
+def frame_z(cfg, obs_xy, obs_yaw, ol, ow):
+    """Per-frame risk of a standing ego (rear axle at 0, heading +x) against one obstacle box."""
+    t = 2
+    obs = np.broadcast_to(np.asarray(obs_xy, np.float32), (1, 1, t, 2))
+    z = risk_lib.frame_risk_sequences(np.zeros((1, 1, t, 2), np.float32), obs, np.ones((1, 1, t), bool), cfg,
+                                      ego_yaw=np.zeros((1, 1, t)), ego_length=EGO_L, ego_width=EGO_W, ego_offset=REAR,
+                                      obs_yaw=np.full((1, 1, t), obs_yaw), obs_length=[[ol]], obs_width=[[ow]])
+    return float(z[0, 0, 0])
+
+
+def test_acceptance_front_contacts_outrank_side_neighbours():
+    """Issue 13 item 4: a car touching the front bumper and a pedestrian at the front corner score a
+    higher frame risk than a parallel car in the adjacent lane (3.5 m to the side) and a pedestrian
+    3 m to the side. The paper's point form gets both orders wrong (the rear axle is its reference)."""
+    front = REAR + EGO_L / 2
+    lead_contact = ([front + 4.7 / 2, 0.0], 0.0, 4.7, 1.9)
+    side_car = ([REAR, 3.5], 0.0, 4.7, 1.9)
+    ped_corner = ([front + 0.3, EGO_W / 2 + 0.3], 0.0, 0.6, 0.6)
+    ped_side = ([REAR, EGO_W / 2 + 3.0], 0.0, 0.6, 0.6)
+    assert frame_z(CIRCLES, *lead_contact) > frame_z(CIRCLES, *side_car)
+    assert frame_z(CIRCLES, *ped_corner) > frame_z(CIRCLES, *ped_side)
+    assert frame_z(CIRCLES, *lead_contact) > 2.0  # a contact: clearance below zero
+    point = risk_lib.RiskConfig()  # the paper's form, for the record
+    assert frame_z(point, *lead_contact) < frame_z(point, *side_car)
+    assert frame_z(point, *ped_corner) < frame_z(point, *ped_side)
+
+
+box_floats = st.floats(-10, 10, width=32)
+box_st = st.tuples(box_floats, box_floats, st.floats(-3.1, 3.1), st.floats(0.4, 12.0), st.floats(0.4, 3.0))
+
+
+def clr_one(a, b, n=3):
+    (x1, y1, h1, l1, w1), (x2, y2, h2, l2, w2) = a, b
+    return float(risk_lib.circle_clearance(jnp.array([[x1, y1]], jnp.float32), jnp.array([h1], jnp.float32), l1, w1,
+                                           jnp.array([[[x2, y2]]], jnp.float32), jnp.array([[h2]], jnp.float32),
+                                           [l2], [w2], n)[0, 0])
+
+
+@settings(max_examples=40, deadline=None)
+@given(a=box_st, b=box_st, shift=st.tuples(box_floats, box_floats), rot=st.floats(-3.1, 3.1))
+def test_circle_clearance_symmetric_and_rigid_invariant(a, b, shift, rot):
+    base = clr_one(a, b)
+    assert clr_one(b, a) == pytest.approx(base, abs=2e-4)
+    cr, sr = np.cos(rot), np.sin(rot)
+
+    def move(box):
+        x, y, h, ln, wd = box
+        return (cr * x - sr * y + shift[0], sr * x + cr * y + shift[1], h + rot, ln, wd)
+
+    assert clr_one(move(a), move(b)) == pytest.approx(base, abs=2e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(a=box_st, b=box_st)
+def test_circle_clearance_brackets_the_true_box_gap(a, b):
+    """The circles cover each box, so the clearance is <= the true box gap (<= 0 on overlap). The
+    circle centres lie inside the boxes, so it is >= gap - r_a - r_b; and each circle pokes out of
+    its box by at most e = r - min(l / 2n, w / 2), so a positive clearance is >= gap - e_a - e_b
+    (a negative one is a disc overlap depth, which that bound does not limit). With an odd count a circle sits at each centre: clearance <= centre distance - r_a - r_b (the
+    point form with R_eff = r_a + r_b is an upper bound)."""
+    n = 3
+    got = clr_one(a, b, n)
+    gap = np_box_gap(np.array(a[:2]), a[2], a[3], a[4], np.array(b[:2]), b[2], b[3], b[4])
+    ra, rb = (np.hypot(box[3] / (2 * n), box[4] / 2) for box in (a, b))
+    ea, eb = (r - min(box[3] / (2 * n), box[4] / 2) for r, box in ((ra, a), (rb, b)))
+    assert got <= gap + 1e-3
+    assert got >= gap - ra - rb - 1e-3
+    if got > 0:
+        assert got >= gap - ea - eb - 1e-3
+    assert got <= np.hypot(a[0] - b[0], a[1] - b[1]) - ra - rb + 1e-3
+
+
+@pytest.mark.parametrize("case", ["random", "masked", "no_obstacle", "coincident"])
+def test_circle_gradients_finite(case):
+    c = random_boxes(3)
+    if case == "masked":
+        c["valid"][:, :, ::2] = False
+        c["obs_length"][:, 0] = 0.0  # an empty slot: zero size
+        c["obs_width"][:, 0] = 0.0
+    elif case == "no_obstacle":
+        c["valid"][:] = False
+    elif case == "coincident":
+        c["obs"][:, 0] = c["ego"][:, 0]
+        c["obs_yaw"][:, 0] = c["ego_yaw"][:, 0]
+        c["obs_length"][:, 0] = c["ego_length"]
+        c["obs_width"][:, 0] = c["ego_width"]
+
+    def total(ego, obs, ego_yaw, obs_yaw):
+        kw = box_kw(c, offset=0.0) | dict(ego_yaw=ego_yaw, obs_yaw=obs_yaw)
+        return jnp.sum(risk_lib.tail_risk(ego, obs, c["valid"], CIRCLES, **kw))
+
+    grads = jax.grad(total, argnums=(0, 1, 2, 3))(c["ego"], c["obs"], c["ego_yaw"], c["obs_yaw"])
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def test_circles_needs_boxes_and_config_checks():
+    c = random_boxes(0)
+    with pytest.raises(ValueError, match="obs_yaw"):
+        risk_lib.tail_risk(c["ego"], c["obs"], c["valid"], CIRCLES, ego_yaw=c["ego_yaw"], ego_length=4.0, ego_width=2.0)
+    with pytest.raises(ValueError, match="geometry"):
+        risk_lib.RiskConfig(geometry="box")
+    with pytest.raises(ValueError, match="n_circles"):
+        risk_lib.RiskConfig(geometry="circles", n_circles=0)
+    cfg = risk_lib.RiskConfig.from_config({"geometry": "circles", "n_circles": 5})
+    assert cfg.n_circles == 5 and isinstance(cfg.n_circles, int)
+    leaves, treedef = jax.tree_util.tree_flatten(cfg)
+    assert len(leaves) == 7 and jax.tree_util.tree_unflatten(treedef, leaves) == cfg
+    # the point form ignores the box keywords
+    np.testing.assert_array_equal(np.asarray(risk_lib.tail_risk(c["ego"], c["obs"], c["valid"], CFG, **box_kw(c))),
+                                  np.asarray(risk_lib.tail_risk(c["ego"], c["obs"], c["valid"], CFG)))
+
+
+def test_predicted_headings_follow_motion_and_hold_when_still():
+    present = np.zeros((1, 2, 2), np.float32)
+    present_yaw = np.array([[0.3, 1.0]], np.float32)
+    t = np.arange(1, 7, dtype=np.float32)
+    # agent 0 drives along +y after a still first step; agent 1 drives +x then stops
+    a0 = np.stack([np.zeros(6), np.where(t > 1, (t - 1) * 1.0, 0.0)], -1)
+    a1 = np.stack([np.minimum(t, 3.0) * 1.0, np.zeros(6)], -1)
+    obs = np.stack([a0, a1])[None].astype(np.float32)
+    yaw = np.asarray(risk_lib.predicted_headings(jnp.asarray(present), jnp.asarray(present_yaw), jnp.asarray(obs)))
+    np.testing.assert_allclose(yaw[0, 0], [0.3] + [np.pi / 2] * 5, atol=1e-6)  # present yaw until it moves
+    np.testing.assert_allclose(yaw[0, 1], [0.0] * 6, atol=1e-6)  # keeps its last moving heading when it stops
+
+
+def test_plan_tail_risk_point_equals_tail_risk_and_circles_runs_under_jit():
+    rng = np.random.default_rng(0)
+    b, m, n, t, h = 2, 3, 4, 6, 3
+    traj = rng.normal(size=(b, m, t, 4)).astype(np.float32) * 5
+    pred = rng.normal(size=(b, n, t, 2)).astype(np.float32)
+
+    class Inputs:  # the ModelInputs fields obstacles_from_prediction / plan_tail_risk read
+        agent_xy = rng.normal(size=(b, n, h, 2)).astype(np.float32) * 5
+        agent_yaw = rng.normal(size=(b, n, h)).astype(np.float32)
+        agent_valid = rng.random((b, n, h)) < 0.8
+        agent_shape = np.broadcast_to(np.array([1.9, 4.7], np.float32), (b, n, h, 2))
+        ego_shape = np.broadcast_to(np.array([2.297, 5.176], np.float32), (b, 2))
+
+    obs_xy, obs_valid = risk_lib.obstacles_from_prediction(Inputs, pred)
+    np.testing.assert_allclose(np.asarray(risk_lib.plan_tail_risk(traj, pred, Inputs, CFG)),
+                               np.asarray(risk_lib.tail_risk(traj[..., :2], obs_xy, obs_valid, CFG)), rtol=1e-6)
+    r = jax.jit(lambda tr, pr: risk_lib.plan_tail_risk(tr, pr, Inputs, CIRCLES))(traj, pred)
+    assert r.shape == (b, m) and np.all(np.isfinite(np.asarray(r))) and np.all(np.asarray(r) >= 0)
