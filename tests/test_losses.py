@@ -53,8 +53,11 @@ def reference_loss(c, x, out, alm_lambda):
         rc = risk_lib.RiskConfig.from_config(c.risk)
         obs = np.asarray(x.agent_xy)[:, :, -1][:, :, None] + np.asarray(out.agent_pred)
         ov = np.broadcast_to(np.asarray(x.agent_valid)[:, :, -1][:, :, None], obs.shape[:-1])
-        r = np.asarray(risk_lib.tail_risk(jnp.asarray(traj[..., :2], jnp.float32), jnp.asarray(obs, jnp.float32), ov, rc), np.float64)
-        score = (-logp if c.loss.mode_score == "nll" else l2) + rc.lambda_cvar * r
+        r = np.asarray(risk_lib.tail_risk(jnp.asarray(traj[..., :2], jnp.float32), jnp.asarray(obs, jnp.float32), ov, rc,
+                                          frame_valid=tv), np.float64)
+        ade = l2 / np.maximum(tv.sum(-1), 1)[:, None]
+        imitation = {"nll": -logp, "l2": l2, "expert_ade": ade}[c.loss.mode_score]
+        score = imitation + rc.lambda_cvar * r
         best = score.argmin(-1)
         rt = (r - r.mean()) / (r.std() + 1e-6)
         rt = np.clip(rt, -rc.norm_clip, rc.norm_clip)
@@ -80,7 +83,8 @@ def reference_loss(c, x, out, alm_lambda):
 
 
 @pytest.mark.parametrize("variant,score", [("base", "nll"), ("car", "nll"), ("base_risk", "nll"),
-                                           ("care", "nll"), ("care", "l2")])
+                                           ("care", "nll"), ("care", "l2"), ("care", "expert_ade"),
+                                           ("base_risk", "expert_ade")])
 def test_total_loss_matches_numpy_reference(variant, score):
     c = tiny_config(variant)
     c.loss.mode_score = score
@@ -142,3 +146,60 @@ def test_nll_score_without_risk_weight_picks_the_most_likely_mode():
     total, m = compute_loss(out, x, c.loss, c.risk, 0.0)
     assert float(m["mode_best"]) == 1.0
     np.testing.assert_allclose(float(m["kl"]), 0.0, atol=1e-6)  # lambda_cvar = 0: q = p
+
+
+def test_expert_ade_picks_the_mode_closest_to_the_expert_when_risk_is_equal():
+    """With equal risk (no valid agent), "expert_ade" labels the mode nearest the expert however the
+    logits rank the modes; the paper-literal "nll" labels the most likely mode instead."""
+    c = tiny_config("care")
+    x = tiny_batch(c, batch=4, agent_frac=0.0)  # no obstacle: r_k = 0 for every mode
+    b, m = 4, c.model.num_modes
+    rng = np.random.default_rng(1)
+    offsets = rng.permutation(np.arange(m))[None].repeat(b, 0) + 0.5  # metres off the expert, mode by mode
+    traj = np.asarray(x.ego_future)[:, None].repeat(m, 1).copy()
+    traj[..., 1] += offsets[..., None]
+    logits = rng.normal(0, 1, (b, m))
+    logits[np.arange(b), offsets.argmin(-1)] = -5.0  # the closest mode is the least likely
+    out = fake_output(c, x).replace(trajectory=jnp.asarray(traj, jnp.float32), logits=jnp.asarray(logits, jnp.float32))
+    for score, want in (("expert_ade", offsets.argmin(-1)), ("nll", logits.argmax(-1))):
+        c.loss.mode_score = score
+        _, best = reference_loss(c, x, out, 0.0)
+        np.testing.assert_array_equal(best, want)
+        _, met = compute_loss(out, x, c.loss, c.risk, 0.0)
+        np.testing.assert_allclose(float(met["mode_best"]), np.mean(logits.argmax(-1) == want))
+        np.testing.assert_allclose(float(met["tail_risk"]), 0.0, atol=1e-7)
+
+
+def test_unknown_mode_score_raises():
+    c = tiny_config("care")
+    c.loss.mode_score = "bogus"
+    x = tiny_batch(c, batch=2)
+    with pytest.raises(ValueError, match="expert_ade"):
+        compute_loss(fake_output(c, x), x, c.loss, c.risk, 0.0)
+
+
+@pytest.mark.parametrize("variant,score,geometry", [("care", "expert_ade", "circles"), ("care", "nll", "point"),
+                                                    ("car", "nll", "point")])
+def test_every_term_ignores_invalid_future_steps(variant, score, geometry):
+    """A frame with a partly valid future (the last steps beyond the log): whatever the expert target
+    and the planned modes hold at invalid steps changes no loss term, no score and no tail risk."""
+    c = tiny_config(variant)
+    c.loss.mode_score = score
+    c.risk.geometry = geometry
+    c.loss.alm_margin = 0.01
+    x = tiny_batch(c, batch=4, agent_frac=1.0)
+    f = c.features.future_steps
+    fv = np.ones((4, f), bool)
+    fv[:, f // 2:] = False
+    fv[1, 2:] = False
+    x = x.replace(ego_future_valid=jnp.asarray(fv))
+    out = fake_output(c, x, scale=1.0)
+    _, base = compute_loss(out, x, c.loss, c.risk, 0.3)
+    rng = np.random.default_rng(5)
+    junk = rng.normal(0, 50, np.asarray(out.trajectory).shape)
+    traj = np.where(fv[:, None, :, None], np.asarray(out.trajectory), junk)
+    tgt = np.where(fv[..., None], np.asarray(x.ego_future), rng.normal(0, 50, np.asarray(x.ego_future).shape))
+    _, moved = compute_loss(out.replace(trajectory=jnp.asarray(traj, jnp.float32)),
+                            x.replace(ego_future=jnp.asarray(tgt, jnp.float32)), c.loss, c.risk, 0.3)
+    for k in base:
+        np.testing.assert_allclose(float(moved[k]), float(base[k]), rtol=1e-5, atol=1e-6, err_msg=k)

@@ -5,14 +5,23 @@ Mode choice m*:
   * risk off (Base, PlanTF, CAR): PlanTF's winner-takes-all, argmin_k sum_t ||xy_k(t) - xy(t)||
     over valid expert steps.
   * risk on (Base+Risk, CARE): tail risk r_k of every mode against the PREDICTED agent
-    trajectories (agent present centre + agent_pred; obstacle valid = agent slot present), then
-      mode_score = "nll": m* = argmin_k -log p_k + lambda_cvar r_k  (the paper's eq. 13-15). The
+    trajectories (agent present centre + agent_pred; obstacle valid = agent slot present; frames =
+    the valid expert steps; geometry from the risk config), then m* = argmin_k s_k with
+      mode_score = "expert_ade": s_k = ADE_k / 1 m + lambda_cvar r_k, ADE_k the mean distance of
+                   mode k to the expert over valid steps: the per-step negative log-likelihood of
+                   the expert under a radial Laplace of scale 1 m centred on mode k (up to a
+                   constant), i.e. the paper's "imitation likelihood" read as the likelihood OF THE
+                   EXPERT. It is PlanTF's WTA on a per-step scale where one metre weighs like one
+                   unit of tail risk. Meant as the default for the risk variants (docs/training.md,
+                   "Mode score").
+      mode_score = "nll": s_k = -log p_k + lambda_cvar r_k (the paper's eq. 13-15, literal). The
                    imitation part does not look at the expert: the label is the model's own most
-                   likely mode unless its risk is higher, so training keeps pushing one mode to
-                   the expert (a self-reinforcing, near uni-modal regime).
-      mode_score = "l2":  m* = argmin_k sum_t ||xy_k - xy|| + lambda_cvar r_k  (WTA kept; note the
-                   summed L2 is in metres x steps, so lambda_cvar must be large for r to matter).
-Risk values, the chosen mode and the soft target carry no gradient.
+                   likely mode unless its risk is higher, so training collapses onto one mode.
+      mode_score = "l2":  s_k = sum_t ||xy_k - xy|| + lambda_cvar r_k (WTA kept; the summed L2 is
+                   in metres x steps, so lambda_cvar must be large for r to matter).
+Risk values, the chosen mode and the soft target carry no gradient. Every term is masked by
+ego_future_valid (frames with a partly valid future): reg and the imitation scores over valid steps,
+the tail risk over valid frames; cls, KL and ALM have no time axis.
 """
 
 from __future__ import annotations
@@ -26,7 +35,8 @@ from care_jax import risk as risk_lib
 from care_jax.training import alm as alm_lib
 from care_jax.datatypes import ModelInputs
 
-MODE_SCORES = ("nll", "l2")
+MODE_SCORES = ("expert_ade", "nll", "l2")
+ADE_SCALE = 1.0  # m: the Laplace scale of "expert_ade" (one metre of mean displacement = one nat)
 
 
 def smooth_l1(pred: jax.Array, target: jax.Array, mask: jax.Array, delta: float = 1.0) -> jax.Array:
@@ -48,25 +58,40 @@ def risk_config(cfg: Any):
     return risk_lib.RiskConfig.from_config(cfg)
 
 
+def mode_ade(traj_xy: jax.Array, target_xy: jax.Array, valid: jax.Array) -> jax.Array:
+    """[B, M] mean distance of each mode to the expert over the valid steps (0 where none)."""
+    steps = jnp.maximum(jnp.sum(valid, axis=-1), 1).astype(traj_xy.dtype)
+    return summed_l2(traj_xy, target_xy, valid) / steps[:, None]
+
+
+def mode_scores(mode_score: str, logits: jax.Array, l2: jax.Array, ade: jax.Array, r: jax.Array,
+                lambda_cvar) -> jax.Array:
+    """s_k [B, M] of the risk-aware mode choice (module docstring); the label is argmin_k s_k."""
+    if mode_score == "expert_ade":
+        imitation = ade / ADE_SCALE
+    elif mode_score == "nll":
+        imitation = -jax.nn.log_softmax(logits, axis=-1)
+    elif mode_score == "l2":
+        imitation = l2
+    else:
+        raise ValueError(f"loss.mode_score must be one of {MODE_SCORES}, got {mode_score!r}")
+    return imitation + lambda_cvar * r
+
+
 def compute_loss(output, inputs: ModelInputs, loss_cfg: Any, risk_cfg: Any = None,
                  alm_lambda: jax.Array | float = 0.0):
-    """Total loss (eq. 18) and a dict of scalar metrics (every term, g, entropy, mean tail risk)."""
+    """Total loss (eq. 18) and a dict of scalar metrics (every term, g, entropy, mean tail risk,
+    p_max: the mean top mode probability, 1 when the head has collapsed onto one mode)."""
     traj, logits = output.trajectory, output.logits
     target, tvalid = inputs.ego_future, inputs.ego_future_valid
-    b, m = logits.shape
     sg = jax.lax.stop_gradient
     l2 = summed_l2(sg(traj[..., :2]), target[..., :2], tvalid)
     metrics = {}
     if loss_cfg.risk:
         rcfg = risk_config(risk_cfg)
-        obs_xy, obs_valid = risk_lib.obstacles_from_prediction(inputs, sg(output.agent_pred))
-        r = sg(risk_lib.tail_risk(sg(traj[..., :2]), obs_xy, obs_valid, rcfg))
-        if loss_cfg.mode_score == "nll":
-            best = risk_lib.risk_aware_mode(sg(logits), r, rcfg.lambda_cvar)
-        elif loss_cfg.mode_score == "l2":
-            best = jnp.argmin(l2 + rcfg.lambda_cvar * r, axis=-1)
-        else:
-            raise ValueError(f"loss.mode_score must be one of {MODE_SCORES}, got {loss_cfg.mode_score!r}")
+        r = sg(risk_lib.plan_tail_risk(sg(traj), sg(output.agent_pred), inputs, rcfg, frame_valid=tvalid))
+        ade = mode_ade(sg(traj[..., :2]), target[..., :2], tvalid)
+        best = jnp.argmin(mode_scores(loss_cfg.mode_score, sg(logits), l2, ade, r, rcfg.lambda_cvar), axis=-1)
         q = sg(risk_lib.risk_soft_target(sg(logits), r, rcfg.lambda_cvar, rcfg.norm_clip))
         kl = risk_lib.kl_soft_target(logits, q)
         metrics["tail_risk"] = jnp.mean(r)
@@ -95,5 +120,6 @@ def compute_loss(output, inputs: ModelInputs, loss_cfg: Any, risk_cfg: Any = Non
         attn_entropy=alm_lib.attention_entropy(attn),
         min_ade=jnp.mean(jnp.min(l2, axis=-1) / jnp.maximum(jnp.sum(tvalid, -1), 1)),
         mode_best=jnp.mean((jnp.argmax(logits, -1) == best).astype(jnp.float32)),
+        p_max=jnp.mean(jnp.exp(jnp.max(logp, axis=-1))),
     )
     return total, metrics
