@@ -248,3 +248,49 @@ def test_cli_ray_build_equals_local_build(tmp_path, shared_data):
     a, b = dataset_lib.load_manifest(tmp_path / "local"), dataset_lib.load_manifest(tmp_path / "ray")
     assert a["shards"] and [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
     assert a["scenario_split"] == b["scenario_split"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Frame sampling (build.frame_times): dense frames, partly valid futures
+# ---------------------------------------------------------------------------------------------
+
+
+def _opts(**kw):
+    import types
+
+    base = dict(stride=OPTS.stride, frames_per_scene=OPTS.frames_per_scene)
+    return types.SimpleNamespace(**(base | kw))  # frame_times reads these attributes only
+
+
+def test_frame_times_default_is_todays_rule():
+    """min_future_steps absent or 0: every stride-th frame with a full future, then frames_per_scene."""
+    w = stub_world(3)
+    nvs, now, f = int(w.num_valid_steps), datatypes.world_sizes(w).now, FCFG.future_steps
+    full = [t for t in range(now, SIZES.num_steps, 4) if t + f < nvs]
+    np.testing.assert_array_equal(build_lib.frame_times(w, FCFG, _opts(stride=4, frames_per_scene=0)), full)
+    np.testing.assert_array_equal(build_lib.frame_times(w, FCFG, _opts(stride=4, frames_per_scene=0, min_future_steps=0)), full)
+    np.testing.assert_array_equal(build_lib.frame_times(w, FCFG, OPTS), build_lib.frame_times(w, FCFG, _opts()))
+
+
+def test_dense_frames_with_partial_futures_reach_the_end_of_the_log():
+    w = stub_world(3)
+    nvs, now = int(w.num_valid_steps), datatypes.world_sizes(w).now
+    ts = build_lib.frame_times(w, FCFG, _opts(stride=5, frames_per_scene=0, min_future_steps=4))
+    np.testing.assert_array_equal(ts, [t for t in range(now, SIZES.num_steps, 5) if t + 4 < nvs])
+    assert ts[-1] >= nvs - 4 - 5  # the last frames of the scene are kept
+    # the features of the late frames carry the partly valid future, masked exactly past the log
+    for t in ts:
+        x = BUILD(datatypes.to_jax(w), int(t))
+        fv = np.asarray(x.ego_future_valid)
+        want = np.arange(t + 1, t + 1 + FCFG.future_steps) < nvs
+        np.testing.assert_array_equal(fv, want)
+        assert fv.sum() >= 4
+        np.testing.assert_array_equal(np.asarray(x.ego_future)[~fv], 0.0)
+
+
+def test_frame_times_rejects_bad_sampling_fields():
+    w = stub_world(3)
+    with pytest.raises(ValueError, match="min_future_steps"):
+        build_lib.frame_times(w, FCFG, _opts(min_future_steps=FCFG.future_steps + 1))
+    with pytest.raises(ValueError, match="stride"):
+        build_lib.frame_times(w, FCFG, _opts(stride=0))

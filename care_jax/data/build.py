@@ -185,10 +185,25 @@ def split_of(name: str, opts: BuildOptions) -> str:
 
 
 def frame_times(world: datatypes.World, fcfg: datatypes.FeatureConfig, opts: BuildOptions) -> np.ndarray:
+    """Training frame times of one world: every `opts.stride` steps from `now` (full history) where
+    the ego is valid and at least `min_future_steps` future steps lie inside the log; then, if
+    `opts.frames_per_scene` > 0, that many of them spread evenly.
+
+    min_future_steps = 0 (today's default) asks for the full `fcfg.future_steps` horizon. A smaller
+    value (e.g. 10) keeps the late frames of a scene, which the closed loop queries too, with a
+    partly valid future: `features.build` marks the steps past the log invalid and every loss term
+    is masked by `ego_future_valid` (tests/test_losses.py). Dense sampling is `stride` 5-10
+    (0.5-1 s) with `frames_per_scene = 0`."""
     sizes = datatypes.world_sizes(world)
     nvs = int(world.num_valid_steps)
+    # BuildOptions.min_future_steps (the data section's field; 0 where a BuildOptions predates it)
+    need = int(getattr(opts, "min_future_steps", 0)) or fcfg.future_steps
+    if not 1 <= need <= fcfg.future_steps:
+        raise ValueError(f"data.min_future_steps must lie in [0, features.future_steps = {fcfg.future_steps}], got {need}")
+    if int(opts.stride) < 1:
+        raise ValueError(f"data.stride must be >= 1 step, got {opts.stride}")
     ts = np.arange(sizes.now, sizes.num_steps, opts.stride)
-    ts = ts[(ts + fcfg.future_steps < nvs) & np.asarray(world.ego.valid)[np.minimum(ts, sizes.num_steps - 1)]]
+    ts = ts[(ts + need < nvs) & np.asarray(world.ego.valid)[np.minimum(ts, sizes.num_steps - 1)]]
     k = opts.frames_per_scene
     if k and len(ts) > k:
         ts = ts[np.unique(np.round(np.linspace(0, len(ts) - 1, k)).astype(int))]
