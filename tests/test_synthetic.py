@@ -14,6 +14,8 @@ from care_jax import geometry
 from care_jax import datatypes
 from care_jax.data.synthetic import checks
 from care_jax.data.synthetic import road_map
+from care_jax.data.synthetic import constraints
+from care_jax.data.synthetic import paths
 from care_jax.data.synthetic import simulation
 from care_jax.data import synthetic as synthetic_lib
 TYPES = synthetic_lib.SYNTHETIC_TYPES
@@ -390,13 +392,13 @@ def test_risky_moments_are_frequent():
 
 
 def test_acc_model_free_road_and_stopping():
-    a = simulation.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = constraints.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert 0 < a[0] < 1.5
     # a stationary obstacle exactly at the standstill gap: no acceleration from rest
-    a = simulation.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = constraints.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert abs(a[0]) < 1e-6
     # closing fast on a stopped car 20 m ahead: brake at least kinematically
-    a = simulation.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = constraints.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert a[0] < -12.0 ** 2 / (2 * 20.0)
 
 
@@ -405,13 +407,13 @@ def test_speed_profile_respects_curvature_and_braking():
     m = road_map.build_road(rng, 300.0, "sharp", 1, 1, 3.5, 20.0)
     lane = m.info["ids"]["fwd"][0]
     spec = simulation.VehicleSpec(lanes=lane, s=0.0, v=10.0, v_des=20.0, alat=2.0)
-    paths = simulation.build_paths(m, [spec])
-    vp = simulation.speed_profile(paths, [spec], m, b_plan=1.0)[0]
-    k = np.abs(paths["kappa"][0])
+    path = paths.build_paths(m, [spec])
+    vp = paths.speed_profile(path, [spec], m, b_plan=1.0)[0]
+    k = np.abs(path["kappa"][0])
     assert np.all(vp ** 2 * k <= 2.0 + 1e-6)
     assert np.all(vp <= 20.0 + 1e-9)
     # never needs more than b_plan to follow it
-    assert np.all(np.diff(vp ** 2) / simulation.DS_PATH >= -2 * 1.0 - 1e-6)
+    assert np.all(np.diff(vp ** 2) / paths.DS_PATH >= -2 * 1.0 - 1e-6)
 
 
 def test_ego_stays_on_its_route_lanes():
