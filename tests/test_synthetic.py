@@ -18,6 +18,8 @@ from care_jax.data.synthetic import constraints
 from care_jax.data.synthetic import paths
 from care_jax.data.synthetic import simulation
 from care_jax.data import synthetic as synthetic_lib
+from care_jax.evaluation import runner
+from care_jax.sim import planners
 TYPES = synthetic_lib.SYNTHETIC_TYPES
 
 
@@ -438,3 +440,30 @@ def test_ego_stays_on_its_route_lanes():
         k0 = int(w.route.lanes[0])
         first = np.concatenate([np.asarray(ln.left[k0]), np.asarray(ln.right[k0])[::-1]])
         assert checks._in_poly(np.asarray(e.xy[:1], float), first)[0], seed
+
+
+def test_ego_braking_jerk_within_nuplan_bound():
+    """The expert's raw braking jerk stays >= -4 m/s^3 (nuPlan's comfort bound is 4.13 on the
+    filtered signal) after the first step, hard braking included (it used to allow 15 m/s^3 below
+    -2 m/s^2), and every scene passes the filtered longitudinal jerk bound. (Positive steps remain
+    where the car comes to a stop and its deceleration ends.)"""
+    for seed in range(42):
+        w = world_of(seed)
+        jerk = np.diff(np.asarray(w.ego.accel, float))[1:] / 0.1  # the first step sets the initial accel
+        assert jerk.min() >= -4.0 - 1e-4, (seed, w.scenario_type_name(), jerk.min())
+        assert checks.comfort_ok(w)["lon_jerk"], (seed, w.scenario_type_name())
+
+
+@pytest.mark.parametrize("seed,stype", [(1005352, "starting_right_turn"), (1047540, "waiting_for_pedestrian_to_cross")])
+def test_log_replay_keeps_the_ego_box_inside_the_drivable_area_in_junction_turns(seed, stype):
+    """Replayed through the closed loop (LQR tracker + bicycle), the expert's whole box stays inside
+    the drivable area in tight right turns: with 6-7 m turn radii the tracker lagged 1-1.5 m
+    behind the path and the front corner left the exit lane by 0.57-0.72 m (eval.py log replay
+    on test-random; these two scenes)."""
+    w = synthetic_lib.generate(seed, None, stype)
+    log = runner.simulate_one(planners.LogReplayPlanner(), w, "nr_cls")
+    yaw = np.asarray(log.ego_yaw, float)
+    centre = np.asarray(log.ego_xy, float) + float(w.ego.rear_to_center) * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    corners = checks.box_corners(centre, yaw, float(w.ego.length), float(w.ego.width))
+    inside = checks.inside_drivable(w, corners.reshape(-1, 2)).reshape(-1, 4)
+    assert inside.all(), np.nonzero(~inside.all(1))[0][:5]

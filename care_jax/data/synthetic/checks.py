@@ -19,6 +19,11 @@ def ego_box_corners(w):
     return _corners(c, np.asarray(w.ego.yaw, float), float(w.ego.length), float(w.ego.width))
 
 
+def box_corners(c, yaw, length, width):
+    """Corners [..., 4, 2] of boxes with centres c [..., 2], headings yaw [...], sizes (broadcast)."""
+    return _corners(c, yaw, length, width)
+
+
 def _corners(c, yaw, length, width):
     cs, sn = np.cos(yaw), np.sin(yaw)
     hx = np.stack([cs, sn], -1) * (np.asarray(length) / 2)[..., None]

@@ -12,6 +12,10 @@ from care_jax.data.synthetic.scene_parts import (Scene, agent_spec, car_dims, ch
                                                  extend_route, fill_stream)
 from care_jax.data.synthetic.simulation import PedSpec
 
+# The expert takes junction turns at 0.4x its road lateral acceleration (0.7-1.0 m/s^2): slow
+# enough that the closed loop's LQR tracker, replaying it, keeps the box inside the lanes.
+TURN_ALAT_FACTOR = 0.4
+
 
 def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
     """mode: start_red (ego waits at the line, then green), approach (rolling up on green),
@@ -77,6 +81,7 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
             ego_front = min(ego_front, s_q - 10.0)
     ego_s = ego_front - datatypes.PACIFICA_LENGTH / 2 - datatypes.PACIFICA_REAR_TO_CENTER
     ego = ego_spec(rng, ego_lanes, ego_s, ego_v, limit, **ego_kw)
+    ego.alat *= TURN_ALAT_FACTOR
     vehicles = [ego]
     dens = opts.traffic_gap * (0.6 if stype == "near_multiple_vehicles" else 1.0)
 

@@ -20,6 +20,11 @@ import math
 import numpy as np
 
 DS = 1.0  # dense spacing of reference lines, m
+# Junction box radius beyond the half-width of the arms, m. 6 m (was 2 m) widens every junction
+# turn by 4 m of radius (crosswalks and stop lines move out with the box): nuPlan's LQR tracker
+# (care_jax.sim.controller) lags 1-1.5 m behind a rear-axle path of 6-7 m radius, so the replayed
+# expert's box left the exit lane (docs/synthetic.md, "Expert").
+BOX_MARGIN = 6.0
 
 
 @dataclasses.dataclass
@@ -224,7 +229,7 @@ def build_intersection(rng: np.random.Generator, n_arms: int, n_in: int, n_out: 
     arms = list(range(4)) if n_arms == 4 else [0, 1, 2]
     angles = {a: math.radians(90 * a + rng.uniform(-8, 8)) for a in arms}
     total_w = (n_in + n_out) * width
-    r_box = 0.5 * total_w + 2.0
+    r_box = 0.5 * total_w + BOX_MARGIN
     r_cw0, r_cw1 = r_box + 0.5, r_box + 4.0
     r_stop = r_cw1 + 1.0
     m = RoadMap([], [], [], num_tl_groups=2)

@@ -222,13 +222,14 @@ def _advance_lane_changes(c, time):
         c.lc_state = np.where(act & (x >= 1.0), 2, c.lc_state)
 
 
-def _integrate(c, a_cmd, ped_pause):
-    """Clip the command (ego: jerk and deceleration limits), then step speeds, positions, pedestrians."""
+def _integrate(c, a_cmd, ped_pause, first: bool = False):
+    """Clip the command (ego: jerk and deceleration limits), then step speeds, positions, pedestrians.
+    The first step has no jerk limit: the log starts with the acceleration the situation asks for
+    (a ramp from 0 inside the history would be a jerk no recorded car has)."""
     a_cmd = np.where(c.moving, a_cmd, 0.0)
     a_cmd = np.minimum(np.maximum(a_cmd, -c.b_max), 2.5)
-    if c.moving[0]:
-        dn = c.ego_jerk_dn if a_cmd[0] > -2.0 else 15.0
-        a_cmd[0] = min(max(a_cmd[0], c.a_prev[0] - dn * DT), c.a_prev[0] + c.ego_jerk_up * DT)
+    if c.moving[0] and not first:  # within nuPlan's 4.13 m/s^3 longitudinal jerk bound, hard braking included
+        a_cmd[0] = min(max(a_cmd[0], c.a_prev[0] - c.ego_jerk_dn * DT), c.a_prev[0] + c.ego_jerk_up * DT)
         a_cmd[0] = max(a_cmd[0], -3.8)  # savgol-smoothed log stays inside -4.05
     v, s = c.v, c.s
     v_new = v + a_cmd * DT
@@ -266,7 +267,7 @@ def simulate(m: RoadMap, specs: list, peds: list, tl: np.ndarray | None, num_ste
             _debug_row(debug, c, k, t, a_cmd, ego_params.get("debug_index", 0))
         constraints.lane_change_triggers(c, k, time)
         _advance_lane_changes(c, time)
-        _integrate(c, a_cmd, ped_pause)
+        _integrate(c, a_cmd, ped_pause, first=(t == 0))
     res = _trajectories(c.paths, S_h, V_h, A_h, D_h, DD_h, c.c_off, c.L, c.lane_w, c.pa, c.pb, c.plen, PQ_h, peds)
     res.lc_started = c.has_lc & (c.lc_state > 0)
     res.ped_started = c.pstate > 0
