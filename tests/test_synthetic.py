@@ -467,3 +467,13 @@ def test_log_replay_keeps_the_ego_box_inside_the_drivable_area_in_junction_turns
     corners = checks.box_corners(centre, yaw, float(w.ego.length), float(w.ego.width))
     inside = checks.inside_drivable(w, corners.reshape(-1, 2)).reshape(-1, 4)
     assert inside.all(), np.nonzero(~inside.all(1))[0][:5]
+
+
+def test_lane_changing_ego_yields_to_pedestrians_in_the_lane_it_enters():
+    """A pedestrian crossing in front of an ego half-way into the next lane is outside the base
+    lane.s corridor: the ego used to drive on and pass the pedestrian 0.50 m box to box (test-random
+    changing_lane 1209618; the closed-loop replay turned it into an at-fault collision)."""
+    w = synthetic_lib.generate(1209618, None, "changing_lane")
+    ped = np.asarray(w.agents.type) == datatypes.PEDESTRIAN
+    gaps = checks.box_distances(w)[ped][:, 20:]
+    assert gaps.min() >= 1.0, gaps.min()

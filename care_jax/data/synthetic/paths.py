@@ -176,6 +176,17 @@ def zone_entries(m: RoadMap, specs, pos, conflicts):
                 sj1=np.array(r[5]), prio=np.array(r[6], bool), aligned=np.array(r[7], bool), diverge=np.array(r[8], bool))
 
 
+def _ped_lanes(m: RoadMap, sp) -> list:
+    """Lanes whose pedestrian crossings a vehicle must respect: its path lanes and, when it drives
+    off-centre (lane change, pull-out), their neighbours too: a pedestrian walking in front of a
+    car half-way into the next lane is outside its base lane's corridor."""
+    lanes = list(sp.lanes)
+    if sp.lc_to is not None or sp.lat0 != 0:
+        for lid in sp.lanes:
+            lanes += [nb for nb in (m.lanes[lid].left, m.lanes[lid].right) if nb >= 0 and nb not in lanes]
+    return lanes
+
+
 def ped_entries(m: RoadMap, specs, pos, peds):
     """Per (vehicle, pedestrian) crossing: the vehicle-path range [s0, s1] where the walking line
     is within reach and the pedestrian range [q0, q1] that lies inside the lane corridor."""
@@ -199,8 +210,8 @@ def ped_entries(m: RoadMap, specs, pos, peds):
                 il, iq = np.nonzero(near_lane)[0], np.nonzero(in_corr)[0]
                 lane_hits[lid] = (lane.cum[il[0]], lane.cum[il[-1]], qs[iq[0]], qs[iq[-1]])
         for i, sp in enumerate(specs):
-            for lid in sp.lanes:
-                if lid in lane_hits:
+            for lid in _ped_lanes(m, sp):
+                if lid in lane_hits and np.isfinite(pos[i, lid]):
                     h = lane_hits[lid]
                     rows.append((i, p, pos[i, lid] + h[0], pos[i, lid] + h[1], h[2], h[3]))
     if not rows:
