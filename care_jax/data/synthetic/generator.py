@@ -27,6 +27,10 @@ from care_jax.data.synthetic.scenarios import make_scene
 from care_jax.data.synthetic.simulation import DT, simulate
 
 SYNTHETIC_TYPES = tuple(datatypes.SCENARIO_TYPES[:14])
+# Bumped whenever generate(seed) changes its worlds, so dataset caches keyed on it rebuild.
+# 2: the expert fixes of 2026-12-16 (wider junctions, slower junction turns, braking jerk <= 4 m/s^3,
+# pedestrians in the lane being entered).
+GENERATOR_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
