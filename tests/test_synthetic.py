@@ -14,8 +14,12 @@ from care_jax import geometry
 from care_jax import datatypes
 from care_jax.data.synthetic import checks
 from care_jax.data.synthetic import road_map
+from care_jax.data.synthetic import constraints
+from care_jax.data.synthetic import paths
 from care_jax.data.synthetic import simulation
 from care_jax.data import synthetic as synthetic_lib
+from care_jax.evaluation import runner
+from care_jax.sim import planners
 TYPES = synthetic_lib.SYNTHETIC_TYPES
 
 
@@ -390,13 +394,13 @@ def test_risky_moments_are_frequent():
 
 
 def test_acc_model_free_road_and_stopping():
-    a = simulation.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = constraints.acc_accel(np.array([10.0]), np.array([15.0]), np.array([1e4]), np.array([10.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert 0 < a[0] < 1.5
     # a stationary obstacle exactly at the standstill gap: no acceleration from rest
-    a = simulation.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = constraints.acc_accel(np.array([0.0]), np.array([15.0]), np.array([2.5]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert abs(a[0]) < 1e-6
     # closing fast on a stopped car 20 m ahead: brake at least kinematically
-    a = simulation.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
+    a = constraints.acc_accel(np.array([12.0]), np.array([15.0]), np.array([20.0]), np.array([0.0]), 0.0, 1.5, 2.0, 2.5, 1.5)
     assert a[0] < -12.0 ** 2 / (2 * 20.0)
 
 
@@ -405,13 +409,13 @@ def test_speed_profile_respects_curvature_and_braking():
     m = road_map.build_road(rng, 300.0, "sharp", 1, 1, 3.5, 20.0)
     lane = m.info["ids"]["fwd"][0]
     spec = simulation.VehicleSpec(lanes=lane, s=0.0, v=10.0, v_des=20.0, alat=2.0)
-    paths = simulation.build_paths(m, [spec])
-    vp = simulation.speed_profile(paths, [spec], m, b_plan=1.0)[0]
-    k = np.abs(paths["kappa"][0])
+    path = paths.build_paths(m, [spec])
+    vp = paths.speed_profile(path, [spec], m, b_plan=1.0)[0]
+    k = np.abs(path["kappa"][0])
     assert np.all(vp ** 2 * k <= 2.0 + 1e-6)
     assert np.all(vp <= 20.0 + 1e-9)
     # never needs more than b_plan to follow it
-    assert np.all(np.diff(vp ** 2) / simulation.DS_PATH >= -2 * 1.0 - 1e-6)
+    assert np.all(np.diff(vp ** 2) / paths.DS_PATH >= -2 * 1.0 - 1e-6)
 
 
 def test_ego_stays_on_its_route_lanes():
@@ -436,3 +440,40 @@ def test_ego_stays_on_its_route_lanes():
         k0 = int(w.route.lanes[0])
         first = np.concatenate([np.asarray(ln.left[k0]), np.asarray(ln.right[k0])[::-1]])
         assert checks._in_poly(np.asarray(e.xy[:1], float), first)[0], seed
+
+
+def test_ego_braking_jerk_within_nuplan_bound():
+    """The expert's raw braking jerk stays >= -4 m/s^3 (nuPlan's comfort bound is 4.13 on the
+    filtered signal) after the first step, hard braking included (it used to allow 15 m/s^3 below
+    -2 m/s^2), and every scene passes the filtered longitudinal jerk bound. (Positive steps remain
+    where the car comes to a stop and its deceleration ends.)"""
+    for seed in range(42):
+        w = world_of(seed)
+        jerk = np.diff(np.asarray(w.ego.accel, float))[1:] / 0.1  # the first step sets the initial accel
+        assert jerk.min() >= -4.0 - 1e-4, (seed, w.scenario_type_name(), jerk.min())
+        assert checks.comfort_ok(w)["lon_jerk"], (seed, w.scenario_type_name())
+
+
+@pytest.mark.parametrize("seed,stype", [(1005352, "starting_right_turn"), (1047540, "waiting_for_pedestrian_to_cross")])
+def test_log_replay_keeps_the_ego_box_inside_the_drivable_area_in_junction_turns(seed, stype):
+    """Replayed through the closed loop (LQR tracker + bicycle), the expert's whole box stays inside
+    the drivable area in tight right turns: with 6-7 m turn radii the tracker lagged 1-1.5 m
+    behind the path and the front corner left the exit lane by 0.57-0.72 m (eval.py log replay
+    on test-random; these two scenes)."""
+    w = synthetic_lib.generate(seed, None, stype)
+    log = runner.simulate_one(planners.LogReplayPlanner(), w, "nr_cls")
+    yaw = np.asarray(log.ego_yaw, float)
+    centre = np.asarray(log.ego_xy, float) + float(w.ego.rear_to_center) * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    corners = checks.box_corners(centre, yaw, float(w.ego.length), float(w.ego.width))
+    inside = checks.inside_drivable(w, corners.reshape(-1, 2)).reshape(-1, 4)
+    assert inside.all(), np.nonzero(~inside.all(1))[0][:5]
+
+
+def test_lane_changing_ego_yields_to_pedestrians_in_the_lane_it_enters():
+    """A pedestrian crossing in front of an ego half-way into the next lane is outside the base
+    lane.s corridor: the ego used to drive on and pass the pedestrian 0.50 m box to box (test-random
+    changing_lane 1209618; the closed-loop replay turned it into an at-fault collision)."""
+    w = synthetic_lib.generate(1209618, None, "changing_lane")
+    ped = np.asarray(w.agents.type) == datatypes.PEDESTRIAN
+    gaps = checks.box_distances(w)[ped][:, 20:]
+    assert gaps.min() >= 1.0, gaps.min()
