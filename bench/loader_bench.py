@@ -116,7 +116,7 @@ def main():
         return
     root = Path(a.dir or tempfile.mkdtemp(prefix="loader_bench_"))
     t0 = time.perf_counter()
-    out = build.build_dataset("bench_stub", root / "ds", None, build.BuildOptions(stride=10, frames_per_scene=0,
+    out = build.build_dataset("bench_stub", root / "ds", None, build.DataConfig(stride=10, frames_per_scene=0,
                               val_fraction=0.0, test_fraction=0.0, tasks_per_job=8), {"num": a.scenes}, progress=False)
     build_s = time.perf_counter() - t0
     v1 = _v1_copy(out, root / "ds_npz")

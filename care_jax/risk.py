@@ -374,13 +374,15 @@ def plan_tail_risk(trajectory: jax.Array, agent_pred: jax.Array, inputs: datatyp
     """r_k [B, M] of the planned modes (trajectory [B,M,T,4]: rear-axle x, y, cos, sin in the ego
     frame) against the model's predicted agents, with either geometry: the one call that training
     and the planners share."""
+    if cfg.geometry != "circles":  # the point form needs only the predicted centres
+        obs_xy, obs_valid = obstacles_from_prediction(inputs, agent_pred)
+        return tail_risk(trajectory[..., :2], obs_xy, obs_valid, cfg, frame_valid)
     obs = obstacles_from_prediction(inputs, agent_pred, boxes=True)
-    kw = {}
-    if cfg.geometry == "circles":
-        c, s = trajectory[..., 2], trajectory[..., 3]
-        unit = (c * c + s * s) > 0
-        kw = dict(ego_yaw=jnp.arctan2(jnp.where(unit, s, 0.0), jnp.where(unit, c, 1.0)),
-                  ego_length=inputs.ego_shape[:, 1], ego_width=inputs.ego_shape[:, 0],
-                  ego_offset=datatypes.PACIFICA_REAR_TO_CENTER, obs_yaw=obs.yaw, obs_length=obs.length,
-                  obs_width=obs.width)
+    c, s = trajectory[..., 2], trajectory[..., 3]
+    unit = (c * c + s * s) > 0
+    # ModelInputs carry no rear_to_center: the ego box is the nuPlan vehicle's (as in training data)
+    kw = dict(ego_yaw=jnp.arctan2(jnp.where(unit, s, 0.0), jnp.where(unit, c, 1.0)),
+              ego_length=inputs.ego_shape[:, 1], ego_width=inputs.ego_shape[:, 0],
+              ego_offset=datatypes.PACIFICA_REAR_TO_CENTER, obs_yaw=obs.yaw, obs_length=obs.length,
+              obs_width=obs.width)
     return tail_risk(trajectory[..., :2], obs.xy, obs.valid, cfg, frame_valid, **kw)

@@ -25,7 +25,7 @@ FCFG = datatypes.FeatureConfig(num_agents=4, future_steps=20, max_polylines=6, m
 CFG = ml_collections.ConfigDict({"world": {k: getattr(SIZES, k) for k in SIZES.__dataclass_fields__},
                                  "features": {k: getattr(FCFG, k) for k in FCFG.__dataclass_fields__}})
 BUILD = features_lib.make_builder(FCFG)
-OPTS = build_lib.BuildOptions(stride=8, frames_per_scene=3, val_fraction=0.2, test_fraction=0.2, tasks_per_job=5)
+OPTS = build_lib.DataConfig(stride=8, frames_per_scene=3, val_fraction=0.2, test_fraction=0.2, tasks_per_job=5)
 
 
 def stub_world(seed: int) -> datatypes.World:
@@ -47,7 +47,7 @@ build_lib.register_source("stub", _stub_tasks, _stub_load)
 
 
 def _build(tmp_path, name="ds", num=17, workers=1, opts=OPTS):
-    return build_lib.build_dataset("stub", tmp_path / name, CFG, build_lib.BuildOptions(**{**opts.__dict__, "workers": workers}),
+    return build_lib.build_dataset("stub", tmp_path / name, CFG, build_lib.DataConfig(**{**opts.__dict__, "workers": workers}),
                            {"num": num}, progress=False)
 
 
@@ -325,7 +325,7 @@ def _as_v1(src, dst):
 
 
 def _refingerprint(m):  # what build.py's --convert hook passes
-    return build_lib.fingerprint(m["source"], m["source_args"], m["config"], build_lib.BuildOptions(**m["options"]))
+    return build_lib.fingerprint(m["source"], m["source_args"], m["config"], build_lib.options_from_manifest(m))
 
 
 def test_old_npz_dataset_is_refused_then_converted(built, tmp_path, monkeypatch):
@@ -356,7 +356,7 @@ def test_old_npz_dataset_is_refused_then_converted(built, tmp_path, monkeypatch)
     assert b["fingerprint"] == a["fingerprint"]
     m = dataset_lib.load_manifest(old)
     args = m["source_args"]  # the same build command finds it finished (no "different config" refusal)
-    assert build_lib.build_dataset("stub", old, CFG, build_lib.BuildOptions(**m["options"]), args, progress=False) == old
+    assert build_lib.build_dataset("stub", old, CFG, build_lib.options_from_manifest(m), args, progress=False) == old
     assert convert_lib.convert(old) == old  # a second conversion is a no-op
 
 
@@ -375,10 +375,8 @@ def test_convert_names_a_corrupted_npz_shard(built, tmp_path):
 
 
 def _opts(**kw):
-    import types
-
     base = dict(stride=OPTS.stride, frames_per_scene=OPTS.frames_per_scene)
-    return types.SimpleNamespace(**(base | kw))  # frame_times reads these attributes only
+    return build_lib.DataConfig(**(base | kw))
 
 
 def test_frame_times_default_is_todays_rule():

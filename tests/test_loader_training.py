@@ -28,7 +28,7 @@ def setup(tmp_path_factory, fast_compile):  # noqa: F811
     c.train.eval_every = 4
     cfg = ml_collections.ConfigDict({"world": {k: getattr(SIZES, k) for k in SIZES.__dataclass_fields__},
                                      "features": c.features.to_dict()})
-    opts = build_lib.BuildOptions(**{**OPTS.__dict__, "val_fraction": 0.0, "test_fraction": 0.0})
+    opts = build_lib.DataConfig(**{**OPTS.__dict__, "val_fraction": 0.0, "test_fraction": 0.0})
     path = build_lib.build_dataset("stub", tmp_path_factory.mktemp("ds") / "ds", cfg, opts, {"num": 6}, progress=False)
     return c, path, Trainer(c, 64, tiny_batch(c))
 

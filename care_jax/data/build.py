@@ -55,7 +55,8 @@ class DataConfig:
     num_scenes: int = 2000  # synthetic: scenarios generated (seeds seed, seed + 1, ...)
     seed: int = 0  # synthetic: first seed
     stride: int = 10  # steps between frames of one scenario (10 = 1 s)
-    frames_per_scene: int = 4  # at most this many frames, evenly spaced; 0 = every frame with a full future
+    frames_per_scene: int = 4  # at most this many frames, evenly spaced; 0 = every frame that qualifies
+    min_future_steps: int = 0  # frames need this many valid future steps (0 = the full features.future_steps)
     val_fraction: float = 0.05
     test_fraction: float = 0.05
     split_seed: int = 0
@@ -72,6 +73,7 @@ class DataConfig:
         checks.need(self.source in sources, "source", f"one of {sources}")
         checks.need(self.stride >= 1, "stride", ">= 1")
         checks.need(self.frames_per_scene >= 0, "frames_per_scene", ">= 0 (0 = every frame)")
+        checks.need(self.min_future_steps >= 0, "min_future_steps", ">= 0 (0 = the full horizon)")
         checks.need(is_number(self.val_fraction) and is_number(self.test_fraction)
                     and 0 <= self.val_fraction and 0 <= self.test_fraction and self.val_fraction + self.test_fraction <= 1,
                     "val_fraction", "val_fraction, test_fraction >= 0 with a sum <= 1")
@@ -88,11 +90,17 @@ class DataConfig:
         return cls.from_config(config["data"] if config is not None and "data" in config else None)
 
 
-BuildOptions = DataConfig  # its older name (the build options were a separate class before)
+
+
+def options_from_manifest(manifest: dict) -> DataConfig:
+    """The DataConfig a dataset was built with, from its manifest's `options` (what the fingerprint
+    reads; fields a manifest predates keep their defaults)."""
+    return DataConfig(**{k: v for k, v in manifest["options"].items() if k in BUILD_FIELDS})
 
 # DataConfig fields that change the built data (hashed into the dataset's fingerprint); the
 # others choose the source and its size (in the source args), the cache, the loader or the speed.
-BUILD_FIELDS = ("stride", "frames_per_scene", "val_fraction", "test_fraction", "split_seed", "tasks_per_job")
+BUILD_FIELDS = ("stride", "frames_per_scene", "min_future_steps", "val_fraction", "test_fraction", "split_seed",
+                "tasks_per_job")
 
 SOURCE_SECTIONS = ("synthetic", "nuplan", "scenarionet")
 
@@ -196,7 +204,7 @@ def split_of(name: str, opts: DataConfig) -> str:
     return "train"
 
 
-def frame_times(world: datatypes.World, fcfg: datatypes.FeatureConfig, opts: BuildOptions) -> np.ndarray:
+def frame_times(world: datatypes.World, fcfg: datatypes.FeatureConfig, opts: DataConfig) -> np.ndarray:
     """Training frame times of one world: every `opts.stride` steps from `now` (full history) where
     the ego is valid and at least `min_future_steps` future steps lie inside the log; then, if
     `opts.frames_per_scene` > 0, that many of them spread evenly.
@@ -208,8 +216,7 @@ def frame_times(world: datatypes.World, fcfg: datatypes.FeatureConfig, opts: Bui
     (0.5-1 s) with `frames_per_scene = 0`."""
     sizes = datatypes.world_sizes(world)
     nvs = int(world.num_valid_steps)
-    # BuildOptions.min_future_steps (the data section's field; 0 where a BuildOptions predates it)
-    need = int(getattr(opts, "min_future_steps", 0)) or fcfg.future_steps
+    need = int(opts.min_future_steps) or fcfg.future_steps
     if not 1 <= need <= fcfg.future_steps:
         raise ValueError(f"data.min_future_steps must lie in [0, features.future_steps = {fcfg.future_steps}], got {need}")
     if int(opts.stride) < 1:
@@ -225,7 +232,7 @@ def frame_times(world: datatypes.World, fcfg: datatypes.FeatureConfig, opts: Bui
 _BUILDERS: dict = {}
 
 
-def _featurize(world: datatypes.World, ts: np.ndarray, cfg: dict, opts: BuildOptions) -> dict[str, np.ndarray]:
+def _featurize(world: datatypes.World, ts: np.ndarray, cfg: dict, opts: DataConfig) -> dict[str, np.ndarray]:
     """ModelInputs for the frames ts of one world, as NumPy arrays [len(ts), ...]. The time axis is
     padded to a fixed length so the jitted builder compiles once per process."""
     import jax
@@ -310,8 +317,10 @@ def run_job(job: dict) -> dict:
 
 def fingerprint(source: str, source_args: dict, cfg: dict, opts: DataConfig) -> str:
     o = {k: getattr(opts, k) for k in BUILD_FIELDS}
-    blob = json.dumps({"format": dataset_lib.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o},
-                      sort_keys=True, default=str)
+    what = {"format": dataset_lib.FORMAT, "source": source, "args": source_args, "cfg": cfg, "options": o}
+    if source == "synthetic":  # a generator change (a fixed expert) must not reuse worlds cached before it
+        what["generator"] = synthetic.GENERATOR_VERSION
+    blob = json.dumps(what, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -431,7 +440,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["--convert"]:  # converted in place; the new fingerprint lets the same build command find it done
         return convert.main(argv[1:], lambda m: fingerprint(m["source"], m["source_args"], m["config"],
-                                                           DataConfig(**m["options"])))
+                                                           options_from_manifest(m)))
     p = _parser()
     a = p.parse_args(argv)
     backend = "ray" if a.ray or os.environ.get("RAY_ADDRESS") else a.backend

@@ -151,8 +151,7 @@ class LearnedPlanner(Planner):
 def risk_aware_plan(out, inputs: datatypes.ModelInputs, risk_cfg) -> jax.Array:
     """[B, F, 3] plan of the mode argmin_k -log p_k + lambda_cvar r_k (eq. 13-15), r_k = tail risk
     of mode k against the predicted agents (as in training, care_jax.training.losses)."""
-    obs_xy, obs_valid = risk_lib.obstacles_from_prediction(inputs, out.agent_pred)
-    r = risk_lib.tail_risk(out.trajectory[..., :2], obs_xy, obs_valid, risk_cfg)
+    r = risk_lib.plan_tail_risk(out.trajectory, out.agent_pred, inputs, risk_cfg)
     k = risk_lib.risk_aware_mode(out.logits, r, risk_cfg.lambda_cvar)
     return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
 

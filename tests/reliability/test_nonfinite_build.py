@@ -35,7 +35,7 @@ build_lib.register_source("poisoned_stub", lambda args, cfg: list(range(int(args
 
 
 def _build(out, **args):
-    opts = build_lib.BuildOptions(**{**OPTS.__dict__, "tasks_per_job": 2, "workers": 1})
+    opts = build_lib.DataConfig(**{**OPTS.__dict__, "tasks_per_job": 2, "workers": 1})
     return build_lib.build_dataset("poisoned_stub", out, CFG, opts, args, progress=False)
 
 
