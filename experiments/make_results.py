@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
+from care_jax.metrics.registry import TABLE2  # noqa: E402  (the paper's Table 2 columns)
 from experiments import study as study_lib  # noqa: E402
 
 SUMMARY = study_lib.RESULTS_DIR / "summary.json"
@@ -36,9 +37,6 @@ MODES = ("ols", "nr_cls", "r_cls")
 MODE_TITLES = {"ols": "OLS", "nr_cls": "NR-CLS", "r_cls": "R-CLS"}
 SPLIT_TITLES = {"test-random": "test-random", "test-hard": "test-hard", "womd_scenarionet": "Waymo (real)",
                 "nuscenes_scenarionet": "nuScenes (real)"}
-TABLE2 = (("Collisions", "no_at_fault_collisions"), ("TTC", "ttc_within_bound"),
-          ("Drivable", "drivable_area_compliance"), ("Comfort", "comfortable"), ("Progress", "progress"),
-          ("Speed", "speed_limit_compliance"))
 SHOWCASE_TYPES = ("starting_right_turn", "near_multiple_vehicles")
 SHOWCASE_SPLIT = "test-hard"
 REF_TITLES = {"log_replay": "Log replay (expert)", "rule_based": "Rule-based (PDM-Closed-like)",

@@ -11,7 +11,7 @@ from hypothesis import given, settings, strategies as st
 from care_jax import geometry as geometry_lib
 from care_jax import testing
 from care_jax import datatypes
-from care_jax.metrics import closed_loop
+from care_jax.metrics import aggregate, closed_loop, registry
 from care_jax.sim import expert_log
 from care_jax.metrics import geom
 from care_jax.metrics.savgol import savgol, savgol_matrix
@@ -400,42 +400,35 @@ def test_score_scenario_jit_vmap_matches_single():
     assert set(shapes) == set(out)
     assert all(v.shape == (3,) and v.dtype == jnp.float32 for v in shapes.values())
     assert out["score"][0] == 0.0 and 0.0 < out["score"][1] < 1.0
-    from care_jax.metrics import aggregate
-    agg = aggregate.aggregate(out, np.array([datatypes.SCENARIO_UNKNOWN, 3, 3]))
-    assert agg["overall"]["score"] == pytest.approx(100 * float(jnp.mean(out["score"])), abs=1e-4)
-    assert agg["per_type"]["unknown"]["no_at_fault_collisions"] == 0.0
-    assert agg["overall"]["num_at_fault"] == pytest.approx(float(jnp.mean(out["num_at_fault"])))
+    # the score is the registry's combination of the sub-metric values
+    for i in range(3):
+        mult = np.prod([out[k][i] for k in registry.MULTIPLIERS])
+        wavg = sum(registry.BY_NAME[k].weight * out[k][i] for k in registry.WEIGHTED) / 16.0
+        assert out["score"][i] == pytest.approx(mult * wavg, abs=1e-6)
 
 
 # ------------------------------------------------------------------------------------------
-# aggregation
+# registry and aggregation
 # ------------------------------------------------------------------------------------------
 
 
-def test_aggregate_per_type_then_count_weighted_overall():
-    from care_jax.metrics import aggregate
-    score = np.array([1.0, 0.0, 0.5, 0.25, 0.75, 0.9])
-    ttc = np.array([1.0, 0.0, 1.0, 1.0, 0.0, 1.0])
-    min_ttc = np.array([3.0, 0.0, 1.2, 2.0, 0.5, 0.1])
-    types = np.array([3, 3, 5, 5, 5, 0])
-    valid = np.array([True, True, True, True, True, False])
-    agg = aggregate.aggregate({"score": score, "ttc_within_bound": ttc, "min_ttc": min_ttc, "ttc_steps": np.zeros((6, 4))},
-                       types, valid)
-    assert agg["num_scenarios"] == 5
-    pt = agg["per_type"]
-    assert set(pt) == {datatypes.SCENARIO_TYPES[3], datatypes.SCENARIO_TYPES[5]}  # the invalid type-0 scenario is dropped
-    assert pt[datatypes.SCENARIO_TYPES[3]]["score"] == pytest.approx(50.0)
-    assert pt[datatypes.SCENARIO_TYPES[5]]["score"] == pytest.approx(100 * 1.5 / 3)
-    assert pt[datatypes.SCENARIO_TYPES[5]]["num_scenarios"] == 3
-    # overall = sum(type mean * n) / N = plain mean over valid scenarios, in 0-100
-    assert agg["overall"]["score"] == pytest.approx(100 * score[:5].mean())
-    assert agg["overall"]["ttc_within_bound"] == pytest.approx(60.0)
-    assert agg["overall"]["min_ttc"] == pytest.approx(min_ttc[:5].mean())  # raw: not scaled
-    assert "ttc_steps" not in agg["overall"]
-    row = aggregate.table2_row(agg)
-    assert row == {"TTC": pytest.approx(60.0)}
-    with pytest.raises(ValueError):
-        aggregate.aggregate({"score": score[:3]}, types)
+def test_registry_lists_every_submetric_once_with_nuplan_weights():
+    names = [m.name for m in registry.CLS_SUBMETRICS]
+    assert len(set(names)) == len(names) == 8
+    assert registry.MULTIPLIERS == ("no_at_fault_collisions", "drivable_area_compliance",
+                                    "driving_direction_compliance", "making_progress")
+    assert {k: registry.BY_NAME[k].weight for k in registry.WEIGHTED} == {
+        "progress": 5.0, "ttc_within_bound": 5.0, "speed_limit_compliance": 4.0, "comfortable": 2.0}
+    assert [t for t, _ in registry.TABLE2] == ["Collisions", "TTC", "Drivable", "Comfort", "Progress", "Speed"]
+
+
+def test_summarize_is_the_plain_mean_per_mode():
+    rows = [{"id": str(i), "type": "t", "nr_cls": {"score": s, "min_ttc": m}}
+            for i, (s, m) in enumerate([(1.0, 3.0), (0.0, 0.0), (0.5, 1.2)])]
+    out = aggregate.summarize(rows, ("nr_cls",))
+    assert out["nr_cls"]["score"] == pytest.approx(0.5)
+    assert out["nr_cls"]["min_ttc"] == pytest.approx(1.4)
+    assert out["nr_cls"]["num_scenarios"] == 3
 
 
 def test_speed_limit_score_decreases_with_overspeed():

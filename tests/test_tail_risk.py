@@ -1,4 +1,4 @@
-"""Tail-risk diagnostics: NumPy reference of eq. 6-12, log-replay consistency, ECDF, invariance."""
+"""Plan tail risk: NumPy reference of eq. 6-12, danger ordering, invariance, vmap."""
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +9,6 @@ from hypothesis import given, settings, strategies as st
 from care_jax import risk as risk_lib
 from care_jax import testing
 from care_jax import datatypes
-from care_jax.metrics import closed_loop
 from care_jax.sim import expert_log
 from care_jax.metrics import tail_risk
 from care_jax.datatypes import SimLog
@@ -18,7 +17,6 @@ _lfw = jax.jit(expert_log.log_from_world)  # the log-replay SimLog of a world (c
 
 CFG = risk_lib.RiskConfig()
 _plan = jax.jit(tail_risk.plan_risk)
-_exec = jax.jit(tail_risk.executed_risk, static_argnames=("ego_point", "window", "min_frames"))
 
 
 def random_log(rng, S=30, F=12, A=3):
@@ -51,12 +49,11 @@ def np_risk(ego, obs, obs_ok, frame_ok, cfg):
     return q, me, q + me
 
 
-def test_plan_and_executed_risk_match_numpy_reference():
+def test_plan_risk_matches_numpy_reference():
     rng = np.random.default_rng(0)
     log = random_log(rng)
     S, F = log.plans.shape[:2]
     pr = _plan(log)
-    er = _exec(log, window=F)
     for k in range(S):
         c, s = np.cos(log.ego_yaw[k]), np.sin(log.ego_yaw[k])
         plan_w = log.plans[k, :, :2] @ np.array([[c, s], [-s, c]]) + log.ego_xy[k]
@@ -69,68 +66,37 @@ def test_plan_and_executed_risk_match_numpy_reference():
         obs_ok = log.agent_valid[:, ic] & ok[None]
         q, me, cv = np_risk(plan_w, log.agent_xy[:, ic], obs_ok, ok, CFG)
         np.testing.assert_allclose([pr["var"][k], pr["mean_excess"][k], pr["cvar"][k]], [q, me, cv], rtol=1e-4, atol=1e-5)
-        if ok.all():
-            q, me, cv = np_risk(log.ego_xy[ic], log.agent_xy[:, ic], obs_ok, ok, CFG)
-            assert bool(er["valid"][k])
-            np.testing.assert_allclose([er["var"][k], er["cvar"][k]], [q, cv], rtol=1e-4, atol=1e-5)
-        else:
-            assert not bool(er["valid"][k]) and float(er["cvar"][k]) == 0.0
 
 
 SIZES = datatypes.WorldSizes(max_agents=4, max_lanes=2, max_drivable=1, max_route=2, max_crosswalks=1)
 
 
-def test_log_replay_plan_risk_equals_executed_risk_and_danger_ordering():
+def test_log_replay_plan_risk_danger_ordering():
     # a car approaching head-on in the ego lane: risk rises towards the encounter
     w = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=0.0, vx=-8.0),))
     log = _lfw(w)
-    pr, er = _plan(log), _exec(log)
-    full = np.asarray(er["valid"])
-    assert full.sum() == 151 - 80
-    np.testing.assert_allclose(np.asarray(pr["cvar"])[full], np.asarray(er["cvar"])[full], atol=1e-4)
-    assert float(jnp.max(er["cvar"])) > 1.0
+    pr = _plan(log)
+    assert float(jnp.max(pr["cvar"])) > 1.0
     # the same car one lane over is much less risky; far away it is harmless
     w2 = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=3.5, vx=-8.0),))
     w3 = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=40.0, vx=-8.0),))
-    c1 = float(jnp.max(_exec(log)["cvar"]))
-    c2 = float(jnp.max(_exec(_lfw(w2))["cvar"]))
-    c3 = float(jnp.max(_exec(_lfw(w3))["cvar"]))
+    c1 = float(jnp.max(pr["cvar"]))
+    c2 = float(jnp.max(_plan(_lfw(w2))["cvar"]))
+    c3 = float(jnp.max(_plan(_lfw(w3))["cvar"]))
     assert c1 > c2 > c3 and c3 < 1e-6
     rep = jax.jit(tail_risk.tail_risk_report)(log)
     assert rep["plan_cvar_max"] == pytest.approx(float(jnp.max(pr["cvar"])))
-    v, p = rep["exec_cvar_ecdf"]
-    assert p[-1] == 1.0 and np.all(np.diff(np.asarray(v)) >= 0)
+    np.testing.assert_array_equal(np.asarray(rep["plan_valid"]), np.asarray(pr["valid"]))
 
 
 def test_center_point_option_shifts_ego():
     w = testing.straight_road(SIZES, ego_speed=8.0, agents=(testing.AgentSpec(x=150, y=0.0, vx=-8.0),))
     log = _lfw(w)
-    a = _exec(log, ego_point="rear")
-    b = _exec(log, ego_point="center", rear_to_center=0.0)
+    a = _plan(log)
+    b = jax.jit(tail_risk.plan_risk, static_argnames=("ego_point",))(log, ego_point="center", rear_to_center=0.0)
     np.testing.assert_allclose(np.asarray(a["cvar"]), np.asarray(b["cvar"]), atol=1e-6)
     with pytest.raises(ValueError):
-        tail_risk.executed_risk(log, ego_point="nose")
-
-
-_ecdf = jax.jit(tail_risk.ecdf)
-
-
-@settings(max_examples=20, deadline=None)
-# subnormals excluded: XLA on CPU flushes them to zero, NumPy does not
-@given(st.lists(st.floats(-5, 5, width=32, allow_subnormal=False), min_size=1, max_size=20), st.integers(0, 2**20))
-def test_ecdf_matches_numpy(vals, seed):
-    x = np.zeros(20, np.float32)  # fixed padded length: one compilation
-    x[: len(vals)] = vals
-    valid = (np.random.default_rng(seed).random(20) < 0.7) & (np.arange(20) < len(vals))
-    v, p = _ecdf(x, valid)
-    v, p = np.asarray(v), np.asarray(p)
-    n = valid.sum()
-    if n == 0:
-        assert np.all(v == 0) and np.all(p == 0)
-        return
-    np.testing.assert_array_equal(v[:n], np.sort(x[valid]))
-    np.testing.assert_allclose(p[:n], np.arange(1, n + 1) / n, rtol=1e-6)
-    assert np.all(p[n:] == 1.0) and np.all(v[n:] == v[n - 1])
+        tail_risk.plan_risk(log, ego_point="nose")
 
 
 @settings(max_examples=5, deadline=None)

@@ -11,34 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from care_jax.evaluation.runner import MODES, tail_risk_curves
+from care_jax.metrics.registry import TABLE2
 
 MODE_TITLES = {"ols": "OLS", "nr_cls": "NR-CLS", "r_cls": "R-CLS"}
-# Table 2 columns: (title, substrings to look for in the closed-loop metric names, in order)
-# (exact names from care_jax.metrics.closed_loop first, then nuPlan's names, then substrings)
-TABLE2 = (
-    ("Collisions", ("no_at_fault_collisions", "no_ego_at_fault_collisions")),
-    ("TTC", ("ttc_within_bound", "time_to_collision_within_bound")),
-    ("Drivable", ("drivable_area_compliance",)),
-    ("Comfort", ("comfortable", "ego_is_comfortable")),
-    ("Progress", ("progress", "ego_progress_along_expert_route")),
-    ("Speed", ("speed_limit_compliance",)),
-)
-
-
-def find_metric(keys, patterns):
-    """The metric named exactly like one of `patterns` (in order), else the first key containing one
-    (only 0..1 scores are meant: raw values such as min_ttc are not matched exactly)."""
-    keys = sorted(keys)
-    for p in patterns:
-        if p in keys:
-            return p
-    for p in patterns:
-        for k in keys:
-            if p in k and not k.startswith(("min_", "max_", "num_")):
-                return k
-    return None
-
-
 def to_json(results: dict, extra: dict | None = None) -> dict:
     out = {"planners": {}, **(extra or {})}
     for pname, splits in results.items():
@@ -98,10 +73,7 @@ def table2(results: dict) -> str:
                 ov = r["overall"].get(m)
                 if not ov:
                     continue
-                cells = []
-                for _, pats in TABLE2:
-                    k = find_metric([k for k in ov if k not in ("score", "num_scenarios")], pats)
-                    cells.append(_fmt(ov[k]) if k else "-")
+                cells = [_fmt(ov.get(k)) for _, k in TABLE2]
                 rows.append(f"| {pname} | {s} | {MODE_TITLES[m]} | " + " | ".join(cells) + f" | {_fmt(ov.get('score'))} |")
     return "\n".join(rows)
 

@@ -25,6 +25,8 @@ import numpy as np
 from care_jax import geometry
 from care_jax import datatypes
 from care_jax.datatypes import SimLog
+from care_jax.metrics import closed_loop, open_loop
+from care_jax.metrics.aggregate import summarize
 from care_jax.sim.planners import Planner
 from care_jax.sim.rollout import SimConfig, default_build_fn, make_rollout
 
@@ -44,8 +46,6 @@ class MetricFns:
 def nuplan_ols(world: datatypes.World, log: SimLog) -> dict:
     """nuPlan OLS from an open-loop SimLog: frames every 10 steps (1 Hz); frames whose 8 s expert
     future is not in the world are masked (care_jax.metrics.open_loop.ols_from_plans)."""
-    from care_jax.metrics import open_loop
-
     S = log.plans.shape[0]
     frames = jnp.arange(0, S, 10)
     t = datatypes.world_sizes(world).now + frames
@@ -56,11 +56,6 @@ def nuplan_ols(world: datatypes.World, log: SimLog) -> dict:
 
 @functools.lru_cache(maxsize=1)
 def default_metric_fns() -> MetricFns:
-    try:
-        from care_jax.metrics import closed_loop, open_loop  # noqa: F401
-    except ImportError as e:
-        raise RuntimeError("care_jax.metrics (open_loop.ols_from_plans, closed_loop.score_scenario) is not "
-                           "available; pass metric_fns explicitly") from e
     return MetricFns(cls=lambda w, log, reactive: closed_loop.score_scenario(w, log, reactive), ols=nuplan_ols)
 
 
@@ -191,16 +186,6 @@ def evaluate_planner(planner: Planner, worlds: Iterable[datatypes.World], modes:
             "per_type": {ty: summarize([r for r in per_scen if r["type"] == ty], modes)
                          for ty in sorted({r["type"] for r in per_scen})},
             "clearance": {m: np.concatenate(v, 0) for m, v in clear.items()}, "worlds": kept}
-
-
-def summarize(rows: list, modes: Sequence[str]) -> dict:
-    """Mean of every metric over scenarios (the nuPlan aggregate: plain mean of scenario scores)."""
-    out = {}
-    for m in modes:
-        keys = sorted({k for r in rows for k in r.get(m, {})})
-        out[m] = {k: float(np.mean([r[m][k] for r in rows if k in r[m]])) for k in keys}
-        out[m]["num_scenarios"] = len(rows)
-    return out
 
 
 def tail_risk_curves(clear: np.ndarray, alpha: float = 0.9) -> dict:
