@@ -1,6 +1,7 @@
 """Closed-loop simulator throughput: scenario-steps per second on this machine.
 
-  (a) simulator (+ metrics when care_jax.metrics is importable) with the log-replay planner;
+  (a) simulator alone, then simulator + all CLS metrics (unless --no-metrics), log-replay planner,
+      with the ratio of the two throughputs (target: >= 0.5, scoring costs no more than simulating);
   (b) the same rollout with a PlanTF-size learned planner (random parameters) against the planner's
       own batched forward passes on the same inputs (overhead ratio), and per-sample throughput.
 
@@ -21,6 +22,8 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from care_jax.metrics import closed_loop
 
 
 def load_features(path):
@@ -95,14 +98,7 @@ def main(argv=None):
 
     features = load_features(args.features_file)
     build = lambda w, t: features.build(w, t, None, with_targets=True)  # noqa: E731
-    metrics = None
-    if not args.no_metrics:
-        try:
-            from care_jax.metrics.closed_loop import score_scenario
-
-            metrics = score_scenario
-        except ImportError:
-            print("# care_jax.metrics not importable: timing the simulator alone")
+    metrics = None if args.no_metrics else closed_loop.score_scenario
     from care_jax.sim.planners import LogReplayPlanner
 
     import os
@@ -110,11 +106,16 @@ def main(argv=None):
     print(f"# load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"# jax {jax.__version__} on {jax.devices()[0].platform}, {args.steps} steps, "
           f"{'reactive (IDM)' if args.reactive else 'non-reactive'}")
-    print("| planner | scenarios | compile s | run s | scenario-steps/s |")
-    print("|---|---|---|---|---|")
+    print("| planner | scenarios | what | compile s | run s | scenario-steps/s | ratio to simulator |")
+    print("|---|---|---|---|---|---|---|")
     for n in (int(x) for x in args.scenarios.split(",")):
-        r = bench_rollout(LogReplayPlanner(), n, args.steps, args.reactive, build, metrics, args.reps)
-        print(f"| log_replay | {n} | {r['compile_s']:.1f} | {r['run_s']:.2f} | {r['steps_per_s']:.0f} |", flush=True)
+        sim = bench_rollout(LogReplayPlanner(), n, args.steps, args.reactive, build, None, args.reps)
+        print(f"| log_replay | {n} | simulator | {sim['compile_s']:.1f} | {sim['run_s']:.2f} | {sim['steps_per_s']:.0f} | 1 |",
+              flush=True)
+        if metrics is not None:  # both sides in one run: the metrics' cost relative to the simulator's
+            r = bench_rollout(LogReplayPlanner(), n, args.steps, args.reactive, build, metrics, args.reps)
+            print(f"| log_replay | {n} | simulator + CLS metrics | {r['compile_s']:.1f} | {r['run_s']:.2f} | "
+                  f"{r['steps_per_s']:.0f} | {r['steps_per_s'] / sim['steps_per_s']:.2f} |", flush=True)
 
     if args.learned:
         from configs.plantf import get_config

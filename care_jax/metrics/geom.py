@@ -90,3 +90,46 @@ def successor_matrix(successors: jax.Array, num_lanes: int) -> jax.Array:
     """[L, S] successor indices (-1 = none) -> [L, L] bool adjacency (i -> j)."""
     onehot = (successors[..., None] == jnp.arange(num_lanes)) & (successors[..., None] >= 0)
     return jnp.any(onehot, -2)
+
+
+def _half_extent(yaw, half_len, half_wid, axis):
+    """Half extent of a box (heading yaw) along the unit vectors axis [..., 2]."""
+    return (half_len * jnp.abs(jnp.cos(yaw) * axis[..., 0] + jnp.sin(yaw) * axis[..., 1])
+            + half_wid * jnp.abs(-jnp.sin(yaw) * axis[..., 0] + jnp.cos(yaw) * axis[..., 1]))
+
+
+def overlap_interval(c1, yaw1, l1, w1, v1, c2, yaw2, l2, w2, v2):
+    """Times [lo, hi] during which two boxes translating at constant velocities v1, v2 [..., 2]
+    (headings fixed) overlap; empty where lo > hi. Separating axes: the boxes overlap at time t
+    iff on each of the 4 box axes n, |(c2 - c1 + (v2 - v1) t) . n| <= e1(n) + e2(n) (touching
+    counts, as in geometry.box_overlap). One pass over the pairs instead of one SAT per time."""
+    r0 = c2 - c1
+    u = v2 - v1
+    lo = jnp.full(jnp.broadcast_shapes(r0.shape[:-1], jnp.shape(yaw1), jnp.shape(yaw2)), -jnp.inf)
+    hi = jnp.full(lo.shape, jnp.inf)
+    for yaw in (yaw1, yaw2):
+        for n in (jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1), jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)], -1)):
+            R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, n) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, n)
+            p = jnp.sum(r0 * n, -1)
+            q = jnp.sum(u * n, -1)
+            still = q == 0.0
+            qs = jnp.where(still, 1.0, q)
+            t1, t2 = (-R - p) / qs, (R - p) / qs
+            inside = jnp.abs(p) <= R
+            lo = jnp.maximum(lo, jnp.where(still, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2)))
+            hi = jnp.minimum(hi, jnp.where(still, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2)))
+    return lo, hi
+
+
+def boxes_overlap(c1, yaw1, l1, w1, c2, yaw2, l2, w2) -> jax.Array:
+    """Oriented boxes overlap (touching counts): on each of the 4 box axes n the centre distance
+    |(c2 - c1) . n| is at most the sum of the half extents (the separating-axis test of
+    geometry.box_overlap without building corners). Broadcasts."""
+    r = c2 - c1
+    out = None
+    for yaw in (yaw1, yaw2):
+        for n in (jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1), jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)], -1)):
+            R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, n) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, n)
+            ok = jnp.abs(jnp.sum(r * n, -1)) <= R
+            out = ok if out is None else out & ok
+    return out

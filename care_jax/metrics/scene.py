@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from care_jax import datatypes, geometry
-from care_jax.metrics import geom
+from care_jax.metrics import geom, map_query
 from care_jax.metrics.cls_config import CLSConfig
 
 
@@ -53,6 +53,7 @@ class Scene:
     in_common: jax.Array  # [S] bool, corners in common or connected lanes
     in_intersection: jax.Array  # [S] bool, rear axle in a lane connector
     current_lane: jax.Array  # [S] int32, -1 off-lane
+    map_overflow: jax.Array  # [S] bool, more polygons touched the ego box than were tested
 
 
 def prefix_len(valid):
@@ -102,28 +103,6 @@ def common_or_connected(corner_in_lane, adj):
     return all_on & (common | (rear_ok & front_ok))
 
 
-def _map_queries(world, corners, center, rear, yaw, cfg):
-    """Per step: lanes holding each corner / the centre / the rear axle, extra drivable polygons
-    holding each corner, corner distance to the drivable area, lane alignment at the centre."""
-    lanes = world.lanes
-    lpoly, lpv = geom.lane_polygons(lanes)
-    dpoly, dpv = world.drivable.polygon, world.drivable.point_valid & world.drivable.valid[:, None]
-
-    def one(xs):  # pts [6, 2] = 4 corners, centre, rear axle of one step; ego yaw []
-        pts, psi = xs
-        in_l = geom.in_polygons(pts, lpoly, lpv)  # [6, L]
-        in_d = geom.in_polygons(pts[:4], dpoly, dpv)  # [4, D]
-        d_l = jnp.min(geom.boundary_distance(pts[:4], lpoly, lpv), -1)
-        d_d = jnp.min(geom.boundary_distance(pts[:4], dpoly, dpv), -1) if dpoly.shape[0] else jnp.full_like(d_l, jnp.inf)
-        lane_dir = jax.vmap(lambda c, v: geometry.project_to_polyline(pts[4], c, v)[2])(lanes.centerline, lanes.point_valid)
-        aligned = jnp.abs(geometry.wrap_angle(lane_dir - psi)) < 0.5 * jnp.pi  # [L]
-        return in_l, in_d, jnp.minimum(d_l, d_d), aligned
-
-    # chunked over steps to bound the memory of the [points, polygons, vertices] tests
-    pts = jnp.concatenate([corners, center[:, None], rear[:, None]], 1)  # [S, 6, 2]
-    return jax.lax.map(one, (pts, yaw), batch_size=cfg.map_chunk)
-
-
 def build_scene(world: datatypes.World, log: datatypes.SimLog, reactive=False, cfg: CLSConfig = CLSConfig()) -> Scene:
     """The shared quantities of one scenario. `reactive` may be a Python or a traced bool."""
     world = jax.tree_util.tree_map(jnp.asarray, world)
@@ -148,7 +127,7 @@ def build_scene(world: datatypes.World, log: datatypes.SimLog, reactive=False, c
 
     lanes = world.lanes
     adj = geom.successor_matrix(lanes.successors, Ln) & lanes.valid[:, None] & lanes.valid[None, :]
-    in_l, corner_in_drv, d_area, center_aligned = _map_queries(world, corners, center, rear, yaw, cfg)
+    in_l, corner_in_drv, d_area, center_aligned, overflow = map_query.map_queries(world, corners, center, rear, yaw, cfg)
     corner_in_lane, center_in_lane, rear_in_lane = in_l[:, :4], in_l[:, 4], in_l[:, 5]  # [S,4,L], [S,L], [S,L]
     return Scene(
         world=world, log=log, t_idx=t_idx, in_world=in_world, step_valid=step_valid, n_steps=prefix_len(step_valid),
@@ -160,4 +139,5 @@ def build_scene(world: datatypes.World, log: datatypes.SimLog, reactive=False, c
         in_common=common_or_connected(corner_in_lane, adj),
         in_intersection=jnp.any(rear_in_lane & (lanes.lane_type == datatypes.LANE_CONNECTOR), -1),  # connector ~ intersection
         current_lane=current_lane(center_in_lane, center_aligned, adj, lanes.lane_type, step_valid),
+        map_overflow=overflow & step_valid,
     )

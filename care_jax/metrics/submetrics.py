@@ -39,8 +39,8 @@ def at_fault_collisions(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     A = sc.a_xy.shape[0]
     ar = jnp.arange(A)
     e_len, e_wid = sc.world.ego.length, sc.world.ego.width
-    overlap = geometry.box_overlap(sc.center[None], sc.yaw[None], e_len, e_wid, sc.a_xy, sc.a_yaw, sc.a_len,
-                                   sc.a_wid) & sc.a_valid  # [A, S]
+    overlap = geom.boxes_overlap(sc.center[None], sc.yaw[None], e_len, e_wid, sc.a_xy, sc.a_yaw, sc.a_len,
+                                 sc.a_wid) & sc.a_valid  # [A, S]
     hits_so_far = jnp.cumsum(overlap.astype(jnp.int32), -1)
     first_contact = overlap & (hits_so_far == 1)
     has_hit = jnp.any(overlap, -1)  # [A]
@@ -84,17 +84,16 @@ def time_to_collision(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     tracks = sc.a_valid & ~col.raw["collided"] & (ahead | (widen & not_behind))
     n_t = int(round(cfg.ttc_horizon / cfg.ttc_step))
     times = (jnp.arange(1, n_t) * cfg.ttc_step).astype(f32)  # 0.1 ... 2.9
-    e_c = sc.center[:, None] + (sc.speed[:, None, None] * times[None, :, None]) * sc.heading[:, None]  # [S, K, 2]
-    a_head = jnp.stack([jnp.cos(sc.a_yaw), jnp.sin(sc.a_yaw)], -1)
-    a_c = sc.a_xy[:, :, None] + (sc.a_speed[..., None, None] * times[None, None, :, None]) * a_head[:, :, None]  # [A, S, K, 2]
-
-    def hits_at(xs):  # one projection time: ego [S, 2], agents [A, S, 2] -> [S] any relevant hit
-        ec, ac = xs
-        return jnp.any(geometry.box_overlap(ec[None], sc.yaw[None], e_len, e_wid, ac, sc.a_yaw, sc.a_len, sc.a_wid)
-                       & tracks, 0)
-
-    any_t = jax.lax.map(hits_at, (jnp.moveaxis(e_c, 1, 0), jnp.moveaxis(a_c, 2, 0))).T  # [S, K]
-    ttc_proj = jnp.where(jnp.any(any_t, -1), times[jnp.argmax(any_t, -1)], jnp.inf)
+    # the boxes only translate, so the projection times at which they overlap form one interval
+    v_e = sc.speed[:, None] * sc.heading  # [S, 2]
+    v_a = sc.a_speed[..., None] * jnp.stack([jnp.cos(sc.a_yaw), jnp.sin(sc.a_yaw)], -1)  # [A, S, 2]
+    lo, hi = geom.overlap_interval(sc.center[None], sc.yaw[None], e_len, e_wid, v_e[None],
+                                   sc.a_xy, sc.a_yaw, sc.a_len, sc.a_wid, v_a)  # [A, S]
+    k = jnp.clip(jnp.ceil(lo / cfg.ttc_step), 1, n_t - 1).astype(jnp.int32)  # first projection index >= lo
+    k = jnp.where(times[k - 1] < lo, k + 1, k)  # rounding of the division
+    t_hit = times[jnp.clip(k - 1, 0, n_t - 2)]
+    hit = tracks & (k <= n_t - 1) & (t_hit >= lo) & (t_hit <= hi)
+    ttc_proj = jnp.min(jnp.where(hit, t_hit, jnp.inf), 0)  # [S]
     no_track = ~jnp.any(tracks, 0)
     ttc = jnp.where(col.steps, 0.0, jnp.where(no_track | (sc.speed <= cfg.ttc_stopped_speed), jnp.inf, ttc_proj))
     ttc = jnp.where(sc.step_valid, ttc, jnp.inf)
