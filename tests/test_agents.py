@@ -30,7 +30,7 @@ def run_reactive(world, steps, ego_xy=None, cfg=agents_lib.IDMConfig()):
         e = world.ego
         c = e.xy[t] + e.rear_to_center * jnp.stack([jnp.cos(e.yaw[t]), jnp.sin(e.yaw[t])]) if ego_xy is None else jnp.asarray(ego_xy, jnp.float32)
         vel = e.vel[t] if ego_xy is None else jnp.zeros(2)
-        state = agents_lib.idm_step(paths, state, frame, L, Wd, c, e.yaw[t], vel, e.length, e.width, cfg)
+        state = agents_lib.idm_step(paths, state, frame, L, Wd, c, e.yaw[t], vel, e.length, e.width, cfg, world.lanes, t)
         return state, frame
 
     _, frames = jax.jit(lambda s: jax.lax.scan(body, s, NOW + jnp.arange(steps)))(state)
@@ -86,7 +86,51 @@ def test_replay_types_and_late_vehicles():
         np.testing.assert_allclose(np.asarray(fr.xy[k, 2]), np.asarray(log.xy[2]), atol=1e-5)
         np.testing.assert_allclose(np.asarray(log.xy[1]), w.agents.xy[1, t], atol=1e-5)
     assert not np.asarray(fr.valid[:, 1]).any()
-    assert np.asarray(fr.valid[:, 0]).all() and np.asarray(fr.valid[:, 2]).all()
+    assert np.asarray(fr.valid[:, 0]).all()
+    assert not np.asarray(fr.valid[:, 2]).any()  # bicycles are removed from the reactive scene (nuPlan)
+
+
+def test_bicycles_leave_the_reactive_scene_unless_replayed():
+    # nuPlan's reactive (IDM) scene has no bicycles: they are neither drawn for the planner nor
+    # obstacles for IDM (defect 3 of issue 14: they used to be replayed)
+    agents = (testing.AgentSpec(x=20.0, y=0.0, vx=4.0, type=datatypes.BICYCLE), testing.AgentSpec(x=0.0, y=0.0, vx=8.0))
+    w = testing.straight_road(ego_speed=0.0, ego_y=20.0, agents=agents)
+    fr = run_reactive(w, 60, ego_xy=(0.0, 20.0), cfg=agents_lib.IDMConfig(radius=1e4))
+    assert not np.asarray(fr.valid[:, 0]).any()
+    x_car = np.asarray(fr.xy[:, 1, 0])
+    assert x_car[-1] > 20.0 + 4.0 * 6.0  # the car drives through where the bicycle would be
+    replayed = run_reactive(w, 60, ego_xy=(0.0, 20.0), cfg=agents_lib.IDMConfig(radius=1e4, replay_bicycles=True))
+    assert np.asarray(replayed.valid[:, 0]).all()
+    assert np.asarray(replayed.xy[:, 1, 0])[-1] < np.asarray(replayed.xy[:, 0, 0])[-1]  # it follows the bicycle
+
+
+def _with_red_connector(w, x0=50.0, x1=80.0, y=3.5, red=True):
+    ln = w.lanes
+    i = 2
+    xs = np.linspace(x0, x1, ln.centerline.shape[1], dtype=np.float32)
+    ln.centerline[i, :, 0], ln.centerline[i, :, 1] = xs, y
+    ln.left[i, :, 0], ln.left[i, :, 1] = xs, y + 1.75
+    ln.right[i, :, 0], ln.right[i, :, 1] = xs, y - 1.75
+    ln.point_valid[i], ln.valid[i] = True, True
+    ln.lane_type[i] = datatypes.LANE_CONNECTOR
+    ln.tl_state[i] = datatypes.TL_RED if red else datatypes.TL_GREEN
+    return w
+
+
+def test_idm_vehicle_stops_at_a_red_connector_and_drives_on_green():
+    # defect 2 of issue 14: IDM agents drove through red lights
+    agents = (testing.AgentSpec(x=10.0, y=3.5, vx=8.0),)
+    cfg = agents_lib.IDMConfig(radius=1e4, extension_s=30.0)
+    red = _with_red_connector(testing.straight_road(ego_speed=0.0, ego_y=-20.0, agents=agents))
+    fr = run_reactive(red, 150, ego_xy=(0.0, -20.0), cfg=cfg)
+    front = np.asarray(fr.xy[:, 0, 0]) + 2.25
+    assert front.max() < 50.0  # stopped before the stop line
+    assert np.linalg.norm(np.asarray(fr.vel[-1, 0])) < 0.1
+    green = _with_red_connector(testing.straight_road(ego_speed=0.0, ego_y=-20.0, agents=agents), red=False)
+    assert (np.asarray(run_reactive(green, 150, ego_xy=(0.0, -20.0), cfg=cfg).xy[:, 0, 0]) + 2.25).max() > 80.0
+    # a red connector of the opposite direction at the same place does not stop it
+    opposite = _with_red_connector(testing.straight_road(ego_speed=0.0, ego_y=-20.0, agents=agents), x0=80.0, x1=50.0)
+    assert (np.asarray(run_reactive(opposite, 150, ego_xy=(0.0, -20.0), cfg=cfg).xy[:, 0, 0]) + 2.25).max() > 80.0
 
 
 def test_agents_far_from_the_ego_are_removed():

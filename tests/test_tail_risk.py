@@ -27,6 +27,7 @@ def random_log(rng, S=30, F=12, A=3):
         ego_steer=np.zeros(S, np.float32), ego_yaw_rate=np.zeros(S, np.float32),
         agent_xy=(rng.normal(size=(A, S, 2)) * 5).astype(np.float32), agent_yaw=np.zeros((A, S), np.float32),
         agent_vel=np.zeros((A, S, 2), np.float32), agent_valid=rng.random((A, S)) < 0.7,
+        agent_length=np.full((A, S), 4.5, np.float32), agent_width=np.full((A, S), 2.0, np.float32),
         valid=np.arange(S) < S - 3,
         plans=np.concatenate([rng.normal(size=(S, F, 2)) * 5, rng.normal(size=(S, F, 1))], -1).astype(np.float32),
     )

@@ -26,6 +26,8 @@ class SimLog:
     agent_yaw: jax.Array  # [A, S] float32, rad
     agent_vel: jax.Array  # [A, S, 2] float32, m/s
     agent_valid: jax.Array  # [A, S] bool
+    agent_length: jax.Array  # [A, S] float32, box as simulated (IDM agents keep their start size past their log)
+    agent_width: jax.Array  # [A, S] float32
     # steps that exist in the world (False past World.num_valid_steps)
     valid: jax.Array  # [S] bool
     # the plan chosen at each step, ego frame of that step: (x, y, yaw) at +0.1 ... +8 s

@@ -86,11 +86,7 @@ def clearance(world: datatypes.World, log: SimLog) -> jax.Array:
     e = world.ego
     c = log.ego_xy + e.rear_to_center * jnp.stack([jnp.cos(log.ego_yaw), jnp.sin(log.ego_yaw)], -1)  # [S, 2]
     r_e = 0.5 * jnp.hypot(e.length, e.width)
-    now = datatypes.world_sizes(world).now
-    S = log.ego_xy.shape[0]
-    size_l = world.agents.length[:, now:now + S]
-    size_w = world.agents.width[:, now:now + S]
-    r_a = 0.5 * jnp.hypot(size_l, size_w)
+    r_a = 0.5 * jnp.hypot(log.agent_length, log.agent_width)  # the simulated boxes
     d = jnp.linalg.norm(log.agent_xy - c[None], axis=-1) - r_a - r_e  # [A, S]
     d = jnp.where(log.agent_valid, d, 50.0)
     return jnp.minimum(jnp.min(d, 0), 50.0)

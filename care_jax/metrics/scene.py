@@ -132,8 +132,8 @@ def build_scene(world: datatypes.World, log: datatypes.SimLog, reactive=False, c
     return Scene(
         world=world, log=log, t_idx=t_idx, in_world=in_world, step_valid=step_valid, n_steps=prefix_len(step_valid),
         rear=rear, yaw=yaw, heading=heading, center=center, speed=jnp.linalg.norm(log.ego_vel, axis=-1),
-        corners=corners, a_xy=log.agent_xy, a_yaw=log.agent_yaw, a_len=world.agents.length[:, t_idx],
-        a_wid=world.agents.width[:, t_idx], a_speed=a_speed,
+        corners=corners, a_xy=log.agent_xy, a_yaw=log.agent_yaw, a_len=log.agent_length, a_wid=log.agent_width,
+        a_speed=a_speed,
         a_valid=log.agent_valid & step_valid[None] & keep_type[:, None],
         adj=adj, corner_in_lane=corner_in_lane, corner_in_drivable=corner_in_drv, corner_area_distance=d_area,
         in_common=common_or_connected(corner_in_lane, adj),

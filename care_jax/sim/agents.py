@@ -3,8 +3,10 @@
 * Non-reactive (NR-CLS): every track is replayed from the log (`log_replay`).
 * Reactive (R-CLS), after nuPlan's `IDMAgents` (research/nuplan.md §4.3): the VEHICLES present at the
   simulation start are driven by the Intelligent Driver Model along their own logged path;
-  pedestrians, static objects and (by default) bicycles are replayed open-loop; vehicles that
-  appear later in the log never appear (as in nuPlan).
+  pedestrians and static objects are replayed open-loop; bicycles are removed (as nuPlan's
+  reactive scene has none); vehicles that appear later in the log never appear (as in nuPlan).
+  Red lane connectors stop IDM agents at their entry (nuPlan's IDM agent manager puts red
+  connectors into the agents' occupancy map): `red_stop_gap`.
 
 IDM (nuPlan's parameters): target speed = speed limit of the lane nearest the agent's start
 (10 m/s where unknown), s0 = 1 m, T = 1.5 s, a = 1 m/s^2, b = 2 m/s^2, delta = 4:
@@ -56,7 +58,11 @@ class IDMConfig:
     candidates: int = 8  # nearest objects (not behind) tested against each agent's path
     extension_s: float = 10.0  # path extension beyond the log, in seconds of the final speed
     lane_snap_distance: float = 5.0  # m, lane used for the speed limit must be this close
-    replay_bicycles: bool = True  # nuPlan drops bicycles in R-CLS; we replay them by default
+    replay_bicycles: bool = False  # nuPlan removes bicycles from the reactive scene; True replays them
+    stop_at_red: bool = True  # red lane connectors stop IDM agents at their entry (nuPlan's occupancy map)
+    stop_candidates: int = 4  # nearest red stop lines tested against each agent's path
+    stop_line_width: float = 3.5  # m, across the connector entry
+    stop_line_max_angle_deg: float = 30.0  # a stop line counts only roughly along the path
     dt: float = 0.1
 
 
@@ -213,6 +219,47 @@ def _first_min_onehot(x):
     return first.astype(jnp.float32)
 
 
+def red_stop_gap(paths: AgentPaths, state: IDMState, frame: AgentFrame, lanes: datatypes.Lanes, t,
+                 cfg: IDMConfig = IDMConfig()):
+    """Gap [A] from each agent's front to the nearest red stop line on its path (+inf if none).
+
+    A stop line is the entry of a lane connector whose light is red at world index t: a segment
+    `stop_line_width` wide across the connector's first centreline point. It is on an agent's
+    path when it projects ahead onto the agent's lookahead polyline, within half the agent's width
+    plus half the line's width of it, and the connector starts roughly along the path (nuPlan puts
+    the red connectors' polygons into the IDM agents' occupancy map, so they stop before them)."""
+    start = lanes.centerline[:, 0]  # [L, 2]
+    d01 = lanes.centerline[:, 1] - start
+    c_yaw = jnp.arctan2(d01[:, 1], d01[:, 0])
+    red = lanes.valid & (lanes.lane_type == datatypes.LANE_CONNECTOR) & (lanes.tl_state[:, t] == datatypes.TL_RED)
+    K = cfg.lookahead_points
+    ds = jnp.linspace(0.0, cfg.lookahead, K)
+    s_look = jnp.minimum(state.s[:, None] + ds[None], paths.cum[:, -1:])
+    look = jax.vmap(_interp_uniform)(paths.cum, paths.xy, s_look)  # [A, K, 2]
+    rel = start[None] - frame.xy[:, None]  # [A, L, 2]
+    fwd = rel[..., 0] * jnp.cos(frame.yaw)[:, None] + rel[..., 1] * jnp.sin(frame.yaw)[:, None]
+    dist = jnp.linalg.norm(rel, axis=-1)
+    ok = red[None] & (fwd > 0.0) & (dist < cfg.lookahead + 5.0)
+    M = min(cfg.stop_candidates, start.shape[0])
+    _, idx = jax.lax.top_k(jnp.where(ok, -dist, -jnp.inf), M)  # [A, M]
+    q = start[idx]  # [A, M, 2]
+    a, b = look[:, :-1], look[:, 1:]
+    ab = b - a
+    ab2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-9)
+    seg_s = jnp.concatenate([jnp.zeros((a.shape[0], 1)), jnp.cumsum(jnp.sqrt(ab2), 1)[:, :-1]], 1)
+    r = q[:, :, None] - a[:, None]  # [A, M, K-1, 2]
+    tt = jnp.clip(jnp.sum(r * ab[:, None], -1) / ab2[:, None], 0.0, 1.0)
+    d2 = jnp.sum((r - tt[..., None] * ab[:, None]) ** 2, -1)
+    oh = _first_min_onehot(d2)
+    s_k = jnp.sum((seg_s[:, None] + tt * jnp.sqrt(ab2)[:, None]) * oh, -1)
+    h_k = jnp.sum(jnp.arctan2(ab[..., 1], ab[..., 0])[:, None] * oh, -1)
+    lat = jnp.sqrt(jnp.sum(d2 * oh, -1))
+    along = jnp.cos(geometry.wrap_angle(c_yaw[idx] - h_k)) > jnp.cos(jnp.deg2rad(cfg.stop_line_max_angle_deg))
+    on_path = (jnp.take_along_axis(ok, idx, 1) & along & (s_k > 1e-3) & (s_k < cfg.lookahead - 1e-3)
+               & (lat <= 0.5 * paths.width[:, None] + 0.5 * cfg.stop_line_width))
+    return jnp.min(jnp.where(on_path, s_k - 0.5 * paths.length[:, None], jnp.inf), 1)
+
+
 def find_leads(paths: AgentPaths, state: IDMState, frame: AgentFrame, agent_len, agent_wid,
                ego_center, ego_yaw, ego_vel, ego_length, ego_width, cfg: IDMConfig = IDMConfig()):
     """Gap [A] and lead speed [A] for every agent along its path (no lead: end of path, speed 0).
@@ -271,11 +318,17 @@ def find_leads(paths: AgentPaths, state: IDMState, frame: AgentFrame, agent_len,
 
 
 def idm_step(paths: AgentPaths, state: IDMState, frame: AgentFrame, agent_len, agent_wid, ego_center, ego_yaw,
-             ego_vel, ego_length, ego_width, cfg: IDMConfig = IDMConfig()) -> IDMState:
+             ego_vel, ego_length, ego_width, cfg: IDMConfig = IDMConfig(), lanes: datatypes.Lanes | None = None,
+             t=None) -> IDMState:
     """Advance the IDM agents by one step given the current frame (all agents, with their box sizes
-    agent_len/agent_wid [A]) and the ego box (centre, heading, velocity, length, width)."""
+    agent_len/agent_wid [A]) and the ego box (centre, heading, velocity, length, width). With the
+    world's `lanes` and the world index `t`, red lane connectors stop the agents (cfg.stop_at_red)."""
     gap, v_lead = find_leads(paths, state, frame, agent_len, agent_wid, ego_center, ego_yaw, ego_vel,
                              ego_length, ego_width, cfg)
+    if cfg.stop_at_red and lanes is not None:
+        stop = red_stop_gap(paths, state, frame, lanes, t, cfg)
+        v_lead = jnp.where(stop < gap, 0.0, v_lead)
+        gap = jnp.minimum(gap, stop)
     acc = idm_accel(state.v, paths.target_speed, gap, v_lead, cfg)
     s = jnp.minimum(state.s + cfg.dt * state.v, paths.cum[:, -1])
     v = jnp.maximum(state.v + cfg.dt * acc, 0.0)

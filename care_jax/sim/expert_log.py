@@ -34,6 +34,7 @@ def log_from_world(world: datatypes.World, num_steps: int = 151, now: int = 20, 
         ego_accel=e.accel[tc], ego_steer=e.steer[tc], ego_yaw_rate=yaw_rate_all[tc],
         agent_xy=world.agents.xy[:, tc], agent_yaw=world.agents.yaw[:, tc], agent_vel=world.agents.vel[:, tc],
         agent_valid=world.agents.valid[:, tc] & valid[None],
+        agent_length=world.agents.length[:, tc], agent_width=world.agents.width[:, tc],
         valid=valid,
         plans=jnp.concatenate([f_xy, f_yaw[..., None]], -1).astype(jnp.float32),
     )

@@ -5,7 +5,7 @@ At each step t the simulated ego and agent states are written into a copy of the
 agent arrays at index t (`lax.dynamic_update_slice`), and the planner is fed
 `build_fn(world_sim, t)`: the SAME feature builder as training (`care_jax.data.features.build`),
 so the history the planner sees is the simulated one. The whole rollout is one `lax.scan`;
-`make_rollout` vmaps it over scenarios and jits it. The result is a `SimLog` (care_jax/sim/log.py).
+`make_rollout` vmaps it over scenarios and jits it. The result is a `SimLog` (care_jax/datatypes/sim_log.py).
 """
 
 from __future__ import annotations
@@ -133,6 +133,7 @@ def rollout_scenario(world: datatypes.World, planner: Planner, params, key: jax.
         else:
             frame = agents_lib.log_replay(world, t)
             sz = None
+        boxes = sz if sz is not None else (world.agents.length[:, t], world.agents.width[:, t])
         ego_arr, ag_arr = _write(ego_arr, ag_arr, t, ego, frame, sz)
         inputs = build_fn(world.replace(ego=ego_arr, agents=ag_arr), t)
         key, sub = jax.random.split(key)
@@ -145,12 +146,13 @@ def rollout_scenario(world: datatypes.World, planner: Planner, params, key: jax.
         if cfg.reactive:
             c = ego.xy + e_center * jnp.stack([jnp.cos(ego.yaw), jnp.sin(ego.yaw)])
             idm_next = agents_lib.idm_step(paths, idm, frame, sz[0], sz[1], c, ego.yaw, ego.vel, world.ego.length,
-                                   world.ego.width, cfg.idm)
+                                           world.ego.width, cfg.idm, world.lanes, t)
         else:
             idm_next = idm
         rec = dict(ego_xy=ego.xy, ego_yaw=ego.yaw, ego_vel=ego.vel, ego_speed=ego.v, ego_accel=ego.accel,
                    ego_steer=ego.steer, ego_yaw_rate=ego.yaw_rate, agent_xy=frame.xy, agent_yaw=frame.yaw,
-                   agent_vel=frame.vel, agent_valid=frame.valid, valid=t < world.num_valid_steps, plans=plan)
+                   agent_vel=frame.vel, agent_valid=frame.valid, agent_length=boxes[0], agent_width=boxes[1],
+                   valid=t < world.num_valid_steps, plans=plan)
         return (ego_arr, ag_arr, ego_next, idm_next, key), rec
 
     carry = (world.ego, world.agents, ego0, idm0, key)
@@ -160,7 +162,8 @@ def rollout_scenario(world: datatypes.World, planner: Planner, params, key: jax.
         ego_xy=rec["ego_xy"], ego_yaw=rec["ego_yaw"], ego_vel=rec["ego_vel"], ego_speed=rec["ego_speed"],
         ego_accel=rec["ego_accel"], ego_steer=rec["ego_steer"], ego_yaw_rate=rec["ego_yaw_rate"],
         agent_xy=sw(rec["agent_xy"]), agent_yaw=sw(rec["agent_yaw"]), agent_vel=sw(rec["agent_vel"]),
-        agent_valid=sw(rec["agent_valid"]), valid=rec["valid"], plans=rec["plans"],
+        agent_valid=sw(rec["agent_valid"]), agent_length=sw(rec["agent_length"]), agent_width=sw(rec["agent_width"]),
+        valid=rec["valid"], plans=rec["plans"],
     )
 
 
