@@ -57,7 +57,41 @@ def test_runner_and_report_fast(tmp_path):
     assert [x["id"] for x in r["per_scenario"]] == ["road_a", "curve_b"]
     assert r["overall"]["ols"]["score"] > 0.999 and r["overall"]["ols"]["num_scenarios"] == 2
     md = report.write_report({"log_replay": {"toy": r}}, tmp_path / "report.md")
-    assert "| log_replay | 100.00 |" in md
+    assert "| log_replay | 100.00 [100.00, 100.00] |" in md  # mean [95% bootstrap interval]
+    assert r["overall_ci95"]["ols"]["score"][0] <= r["overall"]["ols"]["score"] <= r["overall_ci95"]["ols"]["score"][1]
+
+
+def test_fresh_synthetic_split_is_balanced_and_refuses_reserved_seeds():
+    items = splits.fresh_synthetic("synthetic:3000000:30")
+    assert [s for s, _ in items] == list(range(3_000_000, 3_000_030))
+    types = [t for _, t in items]
+    assert types[:14] == list(splits.CHALLENGE_TYPES) and types[14:28] == list(splits.CHALLENGE_TYPES)
+    for bad in ("synthetic:0:10", "synthetic:999995:10", "synthetic:1500000:5", "synthetic:2999999:2",
+                "synthetic:3000000:0", "synthetic:3000000", "synthetic:a:b"):
+        with pytest.raises(splits.SplitError):
+            splits.fresh_synthetic(bad)
+    assert splits.TRAIN_SEED_LIMIT <= splits.RANDOM_SEED_RANGE[0] and splits.HARD_POOL_RANGE[1] < splits.FRESH_SEED_RANGE[0]
+    w = next(splits.iter_split("synthetic:3000014:3"))
+    assert datatypes.decode_id(w.scenario_id).endswith("3000014")
+    assert datatypes.SCENARIO_TYPES[int(w.scenario_type)] == splits.CHALLENGE_TYPES[0]
+
+
+def test_bootstrap_intervals_and_paired_differences_match_numpy():
+    from care_jax.metrics import aggregate
+    rng = np.random.default_rng(3)
+    a, b = rng.random(40), rng.random(40)
+    rows_a = [{"id": str(i), "type": "t", "nr_cls": {"score": float(x)}} for i, x in enumerate(a)]
+    rows_b = [{"id": str(i), "type": "t", "nr_cls": {"score": float(x)}} for i, x in enumerate(b)][::-1]  # any order
+    ci = aggregate.summarize_ci(rows_a, ("nr_cls",), num=500, seed=7)["nr_cls"]["score"]
+    idx = np.random.default_rng(7).integers(0, 40, size=(500, 40))
+    np.testing.assert_allclose(ci, np.percentile(a[idx].mean(1), [2.5, 97.5]))
+    assert ci == aggregate.summarize_ci(rows_a, ("nr_cls",), num=500, seed=7)["nr_cls"]["score"]  # reproducible
+    d = aggregate.paired_difference(rows_a, rows_b, ("nr_cls",), ("score",), num=500, seed=7)["nr_cls"]["score"]
+    assert d["mean"] == pytest.approx(float(np.mean(a - b))) and d["n"] == 40
+    np.testing.assert_allclose(d["ci95"], np.percentile((a - b)[idx].mean(1), [2.5, 97.5]))
+    # a planner against itself: exactly 0
+    same = aggregate.paired_difference(rows_a, rows_a, ("nr_cls",), ("score",))["nr_cls"]["score"]
+    assert same["mean"] == 0.0 and same["ci95"] == [0.0, 0.0]
 
 
 @pytest.mark.slow
@@ -82,6 +116,8 @@ def test_runner_scores_reference_planners_and_log_replay_wins(tmp_path):
     assert len(back["planners"]["log_replay"]["toy"]["tail_risk"]["r_cls"]["cvar"]) == STEPS + 1
     md = report.write_report(res, tmp_path / "report.md")
     assert "| log_replay |" in md and "Collisions" in md and "R-CLS" in md
+    assert "| toy | log_replay - constant_velocity | OLS | 3 |" in md  # paired differences, same scenarios
+    assert back["paired"]["toy"]["log_replay - constant_velocity"]["ols"]["score"]["n"] == 3
     plots.plot_tail_risk({k: v["toy"]["clearance"]["ols"] for k, v in res.items()}, tmp_path / "tr.png")
     plots.plot_ecdf({k: [r["ols"]["score"] for r in v["toy"]["per_scenario"]] for k, v in res.items()},
                     tmp_path / "ecdf.png")

@@ -25,7 +25,7 @@ import numpy as np
 from care_jax import geometry
 from care_jax import datatypes
 from care_jax.datatypes import SimLog
-from care_jax.metrics import closed_loop, open_loop
+from care_jax.metrics import aggregate, closed_loop, open_loop
 from care_jax.metrics.aggregate import summarize
 from care_jax.sim.planners import Planner
 from care_jax.sim.rollout import SimConfig, default_build_fn, make_rollout
@@ -139,7 +139,9 @@ def evaluate_planner(planner: Planner, worlds: Iterable[datatypes.World], modes:
                      build_fn: Callable | None = None, batch_size: int = 16, seed: int = 0,
                      progress: bool = False, total: int | None = None, keep_worlds: bool = True) -> dict:
     """Simulate and score one planner. Returns {"per_scenario": [...], "overall": {mode: {k: mean}},
-    "per_type": {type: {mode: {k: mean}}}, "clearance": {mode: [N, S] array}, "worlds": [...]}."""
+    "overall_ci95": {mode: {k: [lo, hi]}} (bootstrap over scenarios, seeded by `seed`),
+    "per_type": {type: {mode: {k: mean}}}, "per_type_ci95", "clearance": {mode: [N, S] array},
+    "worlds": [...]}."""
     for m in modes:
         if m not in MODES:
             raise ValueError(f"unknown mode {m!r}; expected a subset of {MODES}")
@@ -178,9 +180,12 @@ def evaluate_planner(planner: Planner, worlds: Iterable[datatypes.World], modes:
     bar.close()
     if not per_scen:
         raise ValueError("evaluate_planner: the split has no scenarios")
+    types = sorted({r["type"] for r in per_scen})
+    by_type = {ty: [r for r in per_scen if r["type"] == ty] for ty in types}
     return {"per_scenario": per_scen, "overall": summarize(per_scen, modes),
-            "per_type": {ty: summarize([r for r in per_scen if r["type"] == ty], modes)
-                         for ty in sorted({r["type"] for r in per_scen})},
+            "overall_ci95": aggregate.summarize_ci(per_scen, modes, seed=seed),
+            "per_type": {ty: summarize(by_type[ty], modes) for ty in types},
+            "per_type_ci95": {ty: aggregate.summarize_ci(by_type[ty], modes, seed=seed) for ty in types},
             "clearance": {m: np.concatenate(v, 0) for m, v in clear.items()}, "worlds": kept}
 
 

@@ -7,6 +7,8 @@ A split name is one of
       `test-hard`:   per scenario type, the candidates on which the rule-based planner scores worst
                      (NR-CLS), from a fixed pool of synthetic seeds (the way Test14-hard was mined
                      with PDM-Closed); built once by `build_hard_split` and committed;
+  * `synthetic:<first_seed>:<count>`: a fresh split generated on the fly from consecutive seeds in
+    FRESH_SEED_RANGE, balanced over the 14 types (`fresh_synthetic`);
   * a folder of ScenarioNet pickles (care_jax.data.scenarionet.load);
   * `nuplan:<split name>` with a nuPlan root folder (care_jax.data.nuplan.split_scenarios).
 """
@@ -20,14 +22,18 @@ from typing import Any, Iterator
 import numpy as np
 
 from care_jax import datatypes
+from care_jax.data import synthetic
 
 SPLIT_DIR = Path(__file__).with_name("splits")
 BUILTIN = ("test-random", "test-hard")
 CHALLENGE_TYPES = datatypes.SCENARIO_TYPES[:-1]  # the 14 nuPlan types
 
-# Seed ranges of the synthetic generator. Training should use seeds below 1_000_000.
+# Seed ranges of the synthetic generator (inclusive). Training data must use seeds below
+# TRAIN_SEED_LIMIT (care_jax/data/build.py draws seeds seed, seed + 1, ..., from data.seed = 0).
+TRAIN_SEED_LIMIT = 1_000_000
 RANDOM_SEED_RANGE = (1_000_000, 1_999_999)
 HARD_POOL_RANGE = (2_000_000, 2_999_999)
+FRESH_SEED_RANGE = (3_000_000, 2**31 - 1)  # reserved for on-the-fly `synthetic:<first_seed>:<count>` splits
 
 
 class SplitError(ValueError):
@@ -76,6 +82,28 @@ def build_hard_split(score_fn, per_type_pool: int = 100, keep: int = 20, seed: i
     }
 
 
+def fresh_synthetic(split: str) -> list[tuple[int, str]]:
+    """(seed, scenario type) of `synthetic:<first_seed>:<count>`: seeds first_seed ... first_seed +
+    count - 1, the i-th of type CHALLENGE_TYPES[i % 14] (balanced over the 14 types). The seeds
+    must lie in FRESH_SEED_RANGE, disjoint from training seeds (< TRAIN_SEED_LIMIT) and from the
+    seed ranges of test-random and test-hard."""
+    parts = split.split(":")
+    try:
+        first, count = int(parts[1]), int(parts[2])
+        if len(parts) != 3:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise SplitError(f"split {split!r}: expected synthetic:<first_seed>:<count> with two integers") from None
+    lo, hi = FRESH_SEED_RANGE
+    if count < 1:
+        raise SplitError(f"split {split!r}: count must be >= 1")
+    if first < lo or first + count - 1 > hi:
+        raise SplitError(f"split {split!r}: seeds {first} ... {first + count - 1} must lie in [{lo:,}, {hi:,}], the range "
+                         f"reserved for fresh evaluation splits (training uses seeds below {TRAIN_SEED_LIMIT:,}, "
+                         f"test-random {RANDOM_SEED_RANGE}, test-hard's pool {HARD_POOL_RANGE})")
+    return [(first + i, CHALLENGE_TYPES[i % len(CHALLENGE_TYPES)]) for i in range(count)]
+
+
 def load_split_file(name: str) -> dict:
     path = SPLIT_DIR / f"{name}.json"
     if not path.is_file():
@@ -111,20 +139,18 @@ def iter_split(split: str, cfg: Any = None, nuplan_root: str | None = None,
             count += 1
             yield w
 
-    if split in BUILTIN:
-        spec = load_split_file(split)
-        try:
-            from care_jax.data import synthetic
-        except ImportError as e:
-            raise SplitError(f"split {split!r} needs care_jax.data.synthetic (the synthetic generator)") from e
+    if split in BUILTIN or split.startswith("synthetic:"):
+        if split in BUILTIN:
+            items = [(sc["seed"], sc["type"]) for sc in load_split_file(split)["scenarios"]]
+        else:
+            items = fresh_synthetic(split)
         seen: dict = {}
         chosen = []
-        for sc in spec["scenarios"]:
-            seen[sc["type"]] = seen.get(sc["type"], 0) + 1
-            if per_type is None or seen[sc["type"]] <= per_type:
-                chosen.append(sc)
-        gen = ({"seed": s["seed"], "type": s["type"]} for s in chosen)
-        yield from limit(synthetic.generate(g["seed"], cfg, scenario_type=g["type"]) for g in gen)
+        for seed, ty in items:
+            seen[ty] = seen.get(ty, 0) + 1
+            if per_type is None or seen[ty] <= per_type:
+                chosen.append((seed, ty))
+        yield from limit(synthetic.generate(seed, cfg, scenario_type=ty) for seed, ty in chosen)
     elif split.startswith("nuplan:"):
         if not nuplan_root:
             raise SplitError(f"split {split!r} needs --nuplan-root DIR")
@@ -160,7 +186,6 @@ def main(argv=None):  # pragma: no cover - build tool
     if args.build_hard:
         from care_jax.evaluation import runner
         from care_jax.sim.planners import RuleBasedPlanner
-        from care_jax.data import synthetic
 
         planner = RuleBasedPlanner()
 
