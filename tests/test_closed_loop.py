@@ -11,7 +11,7 @@ from hypothesis import given, settings, strategies as st
 from care_jax import geometry as geometry_lib
 from care_jax import testing
 from care_jax import datatypes
-from care_jax.metrics import aggregate, closed_loop, registry
+from care_jax.metrics import aggregate, closed_loop, registry, scene, submetrics
 from care_jax.sim import expert_log
 from care_jax.metrics import geom
 from care_jax.metrics.savgol import savgol, savgol_matrix
@@ -520,3 +520,74 @@ def test_log_replay_on_real_scenes(shared_data):
         # the ego is the expert: full progress; no at-fault collision in these logs (observed)
         assert r["progress"] == pytest.approx(1.0) and r["making_progress"] == 1.0, p.name
         assert r["no_at_fault_collisions"] == 1.0, p.name
+
+
+# ------------------------------------------------------------------------------------------
+# devkit details of the lane bookkeeping (issue 14, defect 5)
+# ------------------------------------------------------------------------------------------
+
+
+def _corners(L, fl, rl, rr, fr):
+    m = np.zeros((1, 4, L), bool)
+    for c, lanes in enumerate((fl, rl, rr, fr)):
+        m[0, c, list(lanes)] = True
+    return jnp.asarray(m)
+
+
+def test_common_or_connected_needs_one_lane_for_both_diagonals_and_allows_front_predecessors():
+    L = 5
+    adj = np.zeros((L, L), bool)
+    # 0 -> 1 -> 2 (a lane, its successor and the next); 3 -> 4 (a parallel pair); 0 -> 3
+    adj[0, 1] = adj[1, 2] = adj[3, 4] = adj[0, 3] = True
+    adj = jnp.asarray(adj)
+    f = lambda *c: bool(scene.common_or_connected(_corners(L, *c), adj)[0])  # noqa: E731
+    assert f({1}, {1}, {1}, {1})  # one common lane
+    assert f({1}, {0}, {0}, {1})  # rear in 0, front in its successor 1
+    # two hops: rear in 0, front in 2; lane 1 is a predecessor of the front lane and a successor of
+    # the rear lane, the same lane for both diagonals -> connected (the devkit's incoming edges)
+    assert f({2}, {0}, {0}, {2})
+    # each diagonal is connected, but through different lanes (FL-RR via {1, 0}, FR-RL via {4, 3}):
+    # no lane common to both checks -> not connected
+    assert not f({1}, {3}, {0}, {4})
+    assert not f({1}, set(), {0}, {1})  # a corner off the lanes
+
+
+def _devkit_deltas(lane, s, valid):
+    """The devkit's per-step progress along the driven lane's baseline, in plain Python."""
+    out, prev_id, prev_d = [], None, None
+    if valid[0] and lane[0] >= 0:
+        prev_id = lane[0]
+    for cur, d, ok in zip(lane, s, valid):
+        if not ok or cur < 0:
+            out.append(0.0)
+            continue
+        if prev_id is not None and cur == prev_id:
+            out.append(d - prev_d if (prev_d is not None and d) else 0.0)
+            prev_d = d
+        else:
+            prev_d = None
+            out.append(0.0)
+            prev_id = cur
+    return np.asarray(out)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_lane_progress_deltas_match_the_devkit_rule(seed):
+    rng = np.random.default_rng(seed)
+    S = 40
+    lane = rng.choice([-1, 0, 1, 2], size=S, p=[0.15, 0.45, 0.3, 0.1]).astype(np.int32)
+    lane = np.where(rng.random(S) < 0.5, np.roll(lane, 1), lane).astype(np.int32)  # runs of one lane
+    s = np.cumsum(rng.normal(0.5, 1.0, S)).astype(np.float32)
+    s[rng.random(S) < 0.05] = 0.0
+    valid = np.arange(S) < S - int(rng.integers(0, 5))
+    got = np.asarray(jax.jit(submetrics.lane_progress_deltas)(jnp.asarray(lane), jnp.asarray(s), jnp.asarray(valid)))
+    np.testing.assert_allclose(got, _devkit_deltas(lane, s, valid), atol=1e-5)
+
+
+def test_driving_direction_counts_no_delta_at_lane_entry():
+    # lane 0 then lane 1 from step 5 on: the devkit's first delta in lane 1 is at step 7
+    lane = jnp.asarray([0] * 5 + [1] * 5, jnp.int32)
+    s = jnp.arange(10, dtype=jnp.float32) + 1.0
+    got = np.asarray(submetrics.lane_progress_deltas(lane, s, jnp.ones(10, bool)))
+    np.testing.assert_allclose(got, [0, 1, 1, 1, 1, 0, 0, 1, 1, 1])

@@ -86,20 +86,26 @@ def current_lane(center_in_lane, aligned, adj, lane_type, step_valid):
 
 
 def common_or_connected(corner_in_lane, adj):
-    """corner_in_lane [S, 4, L] (FL, RL, RR, FR) -> [S] bool: the 4 corners share a lane, or the
-    rear corners are in the same / successive lanes and each front corner is in the diagonally
-    opposite rear corner's lane or one of its successors. False if any corner is off-lane."""
+    """corner_in_lane [S, 4, L] (FL, RL, RR, FR) -> [S] bool, the devkit's "common or connected
+    lanes" test: every corner is on a lane, and either one lane holds all four, or (a) a rear
+    corner's lane is the other rear corner's lane or one of its successors and (b) one lane X is
+    both in (FL's lanes or their predecessors) and (RR's lanes or their successors) and in (FR's
+    lanes or their predecessors) and (RL's lanes or their successors)."""
     M = corner_in_lane
     adj_f = adj.astype(jnp.float32)
 
-    def ext(x):  # lanes in x or their successors
-        return x | ((x.astype(jnp.float32) @ adj_f) > 0)
+    def succ(x):
+        return (x.astype(jnp.float32) @ adj_f) > 0
+
+    def pred(x):
+        return (x.astype(jnp.float32) @ adj_f.T) > 0
 
     fl, rl, rr, fr = M[:, 0], M[:, 1], M[:, 2], M[:, 3]
     all_on = jnp.all(jnp.any(M, -1), -1)
     common = jnp.any(jnp.all(M, 1), -1)
-    rear_ok = jnp.any(rl & ext(rr), -1) | jnp.any(rr & ext(rl), -1)
-    front_ok = jnp.any(fl & ext(rr), -1) & jnp.any(fr & ext(rl), -1)
+    rl_ext, rr_ext = rl | succ(rl), rr | succ(rr)
+    rear_ok = jnp.any(rl & rr_ext, -1) | jnp.any(rr & rl_ext, -1)
+    front_ok = jnp.any((fl | pred(fl)) & rr_ext & (fr | pred(fr)) & rl_ext, -1)
     return all_on & (common | (rear_ok & front_ok))
 
 

@@ -115,6 +115,30 @@ def drivable_area(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     return MetricResult(value=(~jnp.any(far)).astype(f32), steps=far_steps, valid=sc.step_valid, raw=raw)
 
 
+def lane_progress_deltas(lane, s_on, valid):
+    """Per-step progress along the current lane's baseline, as the devkit counts it: 0 off-lane
+    (the last lane is remembered across the gap); on entering another lane 0, and 0 again at the
+    next step (the first distance in a lane has nothing to compare with); then the change of the
+    arc length s_on; a distance of exactly 0.0 gives 0 (the devkit's truthiness test).
+    lane [S] int32 (-1 off-lane), s_on [S], valid [S] -> [S] float32."""
+
+    def step(carry, xs):
+        prev_lane, prev_s, has_prev = carry
+        cur, s, ok = xs
+        on = ok & (cur >= 0)
+        same = on & (prev_lane >= 0) & (cur == prev_lane)
+        out = jnp.where(same & has_prev & (s != 0.0), s - prev_s, 0.0)
+        prev_s = jnp.where(same, s, prev_s)
+        has_prev = jnp.where(on, same, has_prev)
+        prev_lane = jnp.where(on, cur, prev_lane)
+        return (prev_lane, prev_s, has_prev), out
+
+    first = jnp.where(valid[0], lane[0], -1)
+    init = (first.astype(jnp.int32), jnp.zeros((), f32), jnp.zeros((), bool))
+    _, out = jax.lax.scan(step, init, (lane, s_on.astype(f32), valid))
+    return out
+
+
 def driving_direction(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     """driving_direction_compliance: worst backward progress along the current lane over a trailing
     1 s window; steps = the window sums."""
@@ -124,8 +148,7 @@ def driving_direction(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     lane_c = jnp.clip(cur, 0, Ln - 1)
     s_on = jax.vmap(lambda p, l: geometry.project_to_polyline(p, lanes.centerline[l], lanes.point_valid[l])[1])(
         sc.center, lane_c)
-    same = (cur >= 0) & (cur == jnp.roll(cur, 1)) & (jnp.arange(S) > 0) & sc.step_valid
-    delta = jnp.where(same, s_on - jnp.roll(s_on, 1), 0.0)
+    delta = lane_progress_deltas(cur, s_on, sc.step_valid)
     c = jnp.cumsum(delta)
     n = cfg.ddc_window_steps
     c_shift = jnp.concatenate([jnp.zeros((n + 1,), f32), c[: S - n - 1]]) if S > n + 1 else jnp.zeros_like(c)
