@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from care_jax import geometry, testing
 from care_jax import datatypes
@@ -57,9 +58,32 @@ def test_nearest_polygon_queries_equal_testing_every_polygon():
     fast = closed_loop.CLSConfig()
     run = lambda cfg: jax.jit(jax.vmap(lambda w, lg: closed_loop.score_details(w, lg, False, cfg)))(worlds, logs)  # noqa: E731
     a, b = run(full), run(fast)
-    assert float(jnp.sum(a["map_overflow_steps"])) == 0.0  # testing everything never overflows
+    assert float(jnp.sum(a["num_map_overflow"])) == 0.0  # testing everything never overflows
     for k in a:
-        if k == "map_overflow_steps":
+        if k == "num_map_overflow":
             continue  # the fast path's certificate is conservative: it may flag steps that came out exact
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
     assert float(jnp.min(a["drivable_area_compliance"])) == 0.0  # the drift leaves the road
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_nearest_polygon_queries_are_exact_on_the_real_scenes(shared_data):
+    # real maps (many short, overlapping lanes; road-edge drivable polygons) are where a small
+    # candidate set fails: with 4 distance lanes / 4 drivable polygons, 3 of 12 scenes changed DAC
+    from care_jax.data import scenarionet
+
+    paths = sorted(p for p in shared_data.glob("*_scenarionet/*.pkl") if not p.name.startswith("dataset_"))
+    if not paths:
+        pytest.skip("no ScenarioNet pickles")
+    full = closed_loop.CLSConfig(map_lanes=10_000, map_distance_lanes=10_000, map_drivable=10_000)
+    f_full = jax.jit(lambda w, lg: closed_loop.score_details(w, lg, False, full))
+    f_fast = jax.jit(lambda w, lg: closed_loop.score_details(w, lg, False))
+    lfw = jax.jit(expert_log.log_from_world)
+    for p in paths:
+        w = scenarionet.load(p)
+        lg = lfw(w)
+        a, b = f_full(w, lg), f_fast(w, lg)
+        assert float(b["num_map_overflow"]) == 0.0, p.name
+        for k in a:
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=f"{p.name}: {k}")

@@ -63,7 +63,7 @@ def score_details(world: datatypes.World, log, reactive=False, cfg: CLSConfig | 
     out = dict(combine(values), **values)
     for r in res.values():
         out.update({k: v for k, v in r.raw.items() if k not in _INTERNAL})
-    out.update(num_steps=sc.n_steps.astype(jnp.float32), map_overflow_steps=jnp.sum(sc.map_overflow).astype(jnp.float32),
+    out.update(num_steps=sc.n_steps.astype(jnp.float32), num_map_overflow=jnp.sum(sc.map_overflow).astype(jnp.float32),
                in_common_lane_steps=sc.in_common,
                current_lane_steps=sc.current_lane)
     return out

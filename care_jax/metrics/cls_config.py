@@ -51,9 +51,9 @@ class CLSConfig:
     max_abs_yaw_accel: float = 1.93
     physical_lateral_accel: bool = False  # False: nuPlan's simulated lateral accel (= 0); True: v * yaw rate
     # map queries: per step only the lanes / drivable polygons whose bounding boxes are nearest to
-    # the ego box are tested (exact while no more than these touch the ego box: `map_overflow_steps`)
+    # the ego box are tested (exact while no more than these touch the ego box: `num_map_overflow`)
     map_lanes: int = 16  # containment tests
-    map_distance_lanes: int = 4  # corner-distance tests (care_jax/metrics/map_query.py)
-    map_drivable: int = 4
+    map_distance_lanes: int = 16  # corner-distance tests (care_jax/metrics/map_query.py); 4 fails on real maps
+    map_drivable: int = 8
     # memory: steps per chunk of the map containment / distance queries (lax.map batch_size)
     map_chunk: int = 4

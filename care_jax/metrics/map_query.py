@@ -13,7 +13,7 @@ corner distance. Both are exact under a certificate that is computed alongside:
     the tested ones is exact while it does not exceed the next untested polygon's box distance.
 Steps where a certificate fails for a decision that matters (a corner outside the drivable area
 with an untested polygon possibly within `dac_max_violation`, or more touching polygons than
-tested) are flagged in `overflow` (reported as `map_overflow_steps`).
+tested) are flagged in `overflow` (reported as `num_map_overflow`).
 """
 
 from __future__ import annotations
