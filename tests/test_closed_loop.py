@@ -11,7 +11,7 @@ from hypothesis import given, settings, strategies as st
 from care_jax import geometry as geometry_lib
 from care_jax import testing
 from care_jax import datatypes
-from care_jax.metrics import closed_loop
+from care_jax.metrics import aggregate, closed_loop, registry, scene, submetrics
 from care_jax.sim import expert_log
 from care_jax.metrics import geom
 from care_jax.metrics.savgol import savgol, savgol_matrix
@@ -400,42 +400,35 @@ def test_score_scenario_jit_vmap_matches_single():
     assert set(shapes) == set(out)
     assert all(v.shape == (3,) and v.dtype == jnp.float32 for v in shapes.values())
     assert out["score"][0] == 0.0 and 0.0 < out["score"][1] < 1.0
-    from care_jax.metrics import aggregate
-    agg = aggregate.aggregate(out, np.array([datatypes.SCENARIO_UNKNOWN, 3, 3]))
-    assert agg["overall"]["score"] == pytest.approx(100 * float(jnp.mean(out["score"])), abs=1e-4)
-    assert agg["per_type"]["unknown"]["no_at_fault_collisions"] == 0.0
-    assert agg["overall"]["num_at_fault"] == pytest.approx(float(jnp.mean(out["num_at_fault"])))
+    # the score is the registry's combination of the sub-metric values
+    for i in range(3):
+        mult = np.prod([out[k][i] for k in registry.MULTIPLIERS])
+        wavg = sum(registry.BY_NAME[k].weight * out[k][i] for k in registry.WEIGHTED) / 16.0
+        assert out["score"][i] == pytest.approx(mult * wavg, abs=1e-6)
 
 
 # ------------------------------------------------------------------------------------------
-# aggregation
+# registry and aggregation
 # ------------------------------------------------------------------------------------------
 
 
-def test_aggregate_per_type_then_count_weighted_overall():
-    from care_jax.metrics import aggregate
-    score = np.array([1.0, 0.0, 0.5, 0.25, 0.75, 0.9])
-    ttc = np.array([1.0, 0.0, 1.0, 1.0, 0.0, 1.0])
-    min_ttc = np.array([3.0, 0.0, 1.2, 2.0, 0.5, 0.1])
-    types = np.array([3, 3, 5, 5, 5, 0])
-    valid = np.array([True, True, True, True, True, False])
-    agg = aggregate.aggregate({"score": score, "ttc_within_bound": ttc, "min_ttc": min_ttc, "ttc_steps": np.zeros((6, 4))},
-                       types, valid)
-    assert agg["num_scenarios"] == 5
-    pt = agg["per_type"]
-    assert set(pt) == {datatypes.SCENARIO_TYPES[3], datatypes.SCENARIO_TYPES[5]}  # the invalid type-0 scenario is dropped
-    assert pt[datatypes.SCENARIO_TYPES[3]]["score"] == pytest.approx(50.0)
-    assert pt[datatypes.SCENARIO_TYPES[5]]["score"] == pytest.approx(100 * 1.5 / 3)
-    assert pt[datatypes.SCENARIO_TYPES[5]]["num_scenarios"] == 3
-    # overall = sum(type mean * n) / N = plain mean over valid scenarios, in 0-100
-    assert agg["overall"]["score"] == pytest.approx(100 * score[:5].mean())
-    assert agg["overall"]["ttc_within_bound"] == pytest.approx(60.0)
-    assert agg["overall"]["min_ttc"] == pytest.approx(min_ttc[:5].mean())  # raw: not scaled
-    assert "ttc_steps" not in agg["overall"]
-    row = aggregate.table2_row(agg)
-    assert row == {"TTC": pytest.approx(60.0)}
-    with pytest.raises(ValueError):
-        aggregate.aggregate({"score": score[:3]}, types)
+def test_registry_lists_every_submetric_once_with_nuplan_weights():
+    names = [m.name for m in registry.CLS_SUBMETRICS]
+    assert len(set(names)) == len(names) == 8
+    assert registry.MULTIPLIERS == ("no_at_fault_collisions", "drivable_area_compliance",
+                                    "driving_direction_compliance", "making_progress")
+    assert {k: registry.BY_NAME[k].weight for k in registry.WEIGHTED} == {
+        "progress": 5.0, "ttc_within_bound": 5.0, "speed_limit_compliance": 4.0, "comfortable": 2.0}
+    assert [t for t, _ in registry.TABLE2] == ["Collisions", "TTC", "Drivable", "Comfort", "Progress", "Speed"]
+
+
+def test_summarize_is_the_plain_mean_per_mode():
+    rows = [{"id": str(i), "type": "t", "nr_cls": {"score": s, "min_ttc": m}}
+            for i, (s, m) in enumerate([(1.0, 3.0), (0.0, 0.0), (0.5, 1.2)])]
+    out = aggregate.summarize(rows, ("nr_cls",))
+    assert out["nr_cls"]["score"] == pytest.approx(0.5)
+    assert out["nr_cls"]["min_ttc"] == pytest.approx(1.4)
+    assert out["nr_cls"]["num_scenarios"] == 3
 
 
 def test_speed_limit_score_decreases_with_overspeed():
@@ -527,3 +520,74 @@ def test_log_replay_on_real_scenes(shared_data):
         # the ego is the expert: full progress; no at-fault collision in these logs (observed)
         assert r["progress"] == pytest.approx(1.0) and r["making_progress"] == 1.0, p.name
         assert r["no_at_fault_collisions"] == 1.0, p.name
+
+
+# ------------------------------------------------------------------------------------------
+# devkit details of the lane bookkeeping (issue 14, defect 5)
+# ------------------------------------------------------------------------------------------
+
+
+def _corners(L, fl, rl, rr, fr):
+    m = np.zeros((1, 4, L), bool)
+    for c, lanes in enumerate((fl, rl, rr, fr)):
+        m[0, c, list(lanes)] = True
+    return jnp.asarray(m)
+
+
+def test_common_or_connected_needs_one_lane_for_both_diagonals_and_allows_front_predecessors():
+    L = 5
+    adj = np.zeros((L, L), bool)
+    # 0 -> 1 -> 2 (a lane, its successor and the next); 3 -> 4 (a parallel pair); 0 -> 3
+    adj[0, 1] = adj[1, 2] = adj[3, 4] = adj[0, 3] = True
+    adj = jnp.asarray(adj)
+    f = lambda *c: bool(scene.common_or_connected(_corners(L, *c), adj)[0])  # noqa: E731
+    assert f({1}, {1}, {1}, {1})  # one common lane
+    assert f({1}, {0}, {0}, {1})  # rear in 0, front in its successor 1
+    # two hops: rear in 0, front in 2; lane 1 is a predecessor of the front lane and a successor of
+    # the rear lane, the same lane for both diagonals -> connected (the devkit's incoming edges)
+    assert f({2}, {0}, {0}, {2})
+    # each diagonal is connected, but through different lanes (FL-RR via {1, 0}, FR-RL via {4, 3}):
+    # no lane common to both checks -> not connected
+    assert not f({1}, {3}, {0}, {4})
+    assert not f({1}, set(), {0}, {1})  # a corner off the lanes
+
+
+def _devkit_deltas(lane, s, valid):
+    """The devkit's per-step progress along the driven lane's baseline, in plain Python."""
+    out, prev_id, prev_d = [], None, None
+    if valid[0] and lane[0] >= 0:
+        prev_id = lane[0]
+    for cur, d, ok in zip(lane, s, valid):
+        if not ok or cur < 0:
+            out.append(0.0)
+            continue
+        if prev_id is not None and cur == prev_id:
+            out.append(d - prev_d if (prev_d is not None and d) else 0.0)
+            prev_d = d
+        else:
+            prev_d = None
+            out.append(0.0)
+            prev_id = cur
+    return np.asarray(out)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_lane_progress_deltas_match_the_devkit_rule(seed):
+    rng = np.random.default_rng(seed)
+    S = 40
+    lane = rng.choice([-1, 0, 1, 2], size=S, p=[0.15, 0.45, 0.3, 0.1]).astype(np.int32)
+    lane = np.where(rng.random(S) < 0.5, np.roll(lane, 1), lane).astype(np.int32)  # runs of one lane
+    s = np.cumsum(rng.normal(0.5, 1.0, S)).astype(np.float32)
+    s[rng.random(S) < 0.05] = 0.0
+    valid = np.arange(S) < S - int(rng.integers(0, 5))
+    got = np.asarray(jax.jit(submetrics.lane_progress_deltas)(jnp.asarray(lane), jnp.asarray(s), jnp.asarray(valid)))
+    np.testing.assert_allclose(got, _devkit_deltas(lane, s, valid), atol=1e-5)
+
+
+def test_driving_direction_counts_no_delta_at_lane_entry():
+    # lane 0 then lane 1 from step 5 on: the devkit's first delta in lane 1 is at step 7
+    lane = jnp.asarray([0] * 5 + [1] * 5, jnp.int32)
+    s = jnp.arange(10, dtype=jnp.float32) + 1.0
+    got = np.asarray(submetrics.lane_progress_deltas(lane, s, jnp.ones(10, bool)))
+    np.testing.assert_allclose(got, [0, 1, 1, 1, 1, 0, 0, 1, 1, 1])

@@ -25,6 +25,8 @@ import numpy as np
 from care_jax import geometry
 from care_jax import datatypes
 from care_jax.datatypes import SimLog
+from care_jax.metrics import aggregate, closed_loop, open_loop
+from care_jax.metrics.aggregate import summarize
 from care_jax.sim.planners import Planner
 from care_jax.sim.rollout import SimConfig, default_build_fn, make_rollout
 
@@ -44,8 +46,6 @@ class MetricFns:
 def nuplan_ols(world: datatypes.World, log: SimLog) -> dict:
     """nuPlan OLS from an open-loop SimLog: frames every 10 steps (1 Hz); frames whose 8 s expert
     future is not in the world are masked (care_jax.metrics.open_loop.ols_from_plans)."""
-    from care_jax.metrics import open_loop
-
     S = log.plans.shape[0]
     frames = jnp.arange(0, S, 10)
     t = datatypes.world_sizes(world).now + frames
@@ -56,11 +56,6 @@ def nuplan_ols(world: datatypes.World, log: SimLog) -> dict:
 
 @functools.lru_cache(maxsize=1)
 def default_metric_fns() -> MetricFns:
-    try:
-        from care_jax.metrics import closed_loop, open_loop  # noqa: F401
-    except ImportError as e:
-        raise RuntimeError("care_jax.metrics (open_loop.ols_from_plans, closed_loop.score_scenario) is not "
-                           "available; pass metric_fns explicitly") from e
     return MetricFns(cls=lambda w, log, reactive: closed_loop.score_scenario(w, log, reactive), ols=nuplan_ols)
 
 
@@ -91,11 +86,7 @@ def clearance(world: datatypes.World, log: SimLog) -> jax.Array:
     e = world.ego
     c = log.ego_xy + e.rear_to_center * jnp.stack([jnp.cos(log.ego_yaw), jnp.sin(log.ego_yaw)], -1)  # [S, 2]
     r_e = 0.5 * jnp.hypot(e.length, e.width)
-    now = datatypes.world_sizes(world).now
-    S = log.ego_xy.shape[0]
-    size_l = world.agents.length[:, now:now + S]
-    size_w = world.agents.width[:, now:now + S]
-    r_a = 0.5 * jnp.hypot(size_l, size_w)
+    r_a = 0.5 * jnp.hypot(log.agent_length, log.agent_width)  # the simulated boxes
     d = jnp.linalg.norm(log.agent_xy - c[None], axis=-1) - r_a - r_e  # [A, S]
     d = jnp.where(log.agent_valid, d, 50.0)
     return jnp.minimum(jnp.min(d, 0), 50.0)
@@ -148,7 +139,9 @@ def evaluate_planner(planner: Planner, worlds: Iterable[datatypes.World], modes:
                      build_fn: Callable | None = None, batch_size: int = 16, seed: int = 0,
                      progress: bool = False, total: int | None = None, keep_worlds: bool = True) -> dict:
     """Simulate and score one planner. Returns {"per_scenario": [...], "overall": {mode: {k: mean}},
-    "per_type": {type: {mode: {k: mean}}}, "clearance": {mode: [N, S] array}, "worlds": [...]}."""
+    "overall_ci95": {mode: {k: [lo, hi]}} (bootstrap over scenarios, seeded by `seed`),
+    "per_type": {type: {mode: {k: mean}}}, "per_type_ci95", "clearance": {mode: [N, S] array},
+    "worlds": [...]}."""
     for m in modes:
         if m not in MODES:
             raise ValueError(f"unknown mode {m!r}; expected a subset of {MODES}")
@@ -187,20 +180,13 @@ def evaluate_planner(planner: Planner, worlds: Iterable[datatypes.World], modes:
     bar.close()
     if not per_scen:
         raise ValueError("evaluate_planner: the split has no scenarios")
+    types = sorted({r["type"] for r in per_scen})
+    by_type = {ty: [r for r in per_scen if r["type"] == ty] for ty in types}
     return {"per_scenario": per_scen, "overall": summarize(per_scen, modes),
-            "per_type": {ty: summarize([r for r in per_scen if r["type"] == ty], modes)
-                         for ty in sorted({r["type"] for r in per_scen})},
+            "overall_ci95": aggregate.summarize_ci(per_scen, modes, seed=seed),
+            "per_type": {ty: summarize(by_type[ty], modes) for ty in types},
+            "per_type_ci95": {ty: aggregate.summarize_ci(by_type[ty], modes, seed=seed) for ty in types},
             "clearance": {m: np.concatenate(v, 0) for m, v in clear.items()}, "worlds": kept}
-
-
-def summarize(rows: list, modes: Sequence[str]) -> dict:
-    """Mean of every metric over scenarios (the nuPlan aggregate: plain mean of scenario scores)."""
-    out = {}
-    for m in modes:
-        keys = sorted({k for r in rows for k in r.get(m, {})})
-        out[m] = {k: float(np.mean([r[m][k] for r in rows if k in r[m]])) for k in keys}
-        out[m]["num_scenarios"] = len(rows)
-    return out
 
 
 def tail_risk_curves(clear: np.ndarray, alpha: float = 0.9) -> dict:
