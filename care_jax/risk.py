@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -254,6 +255,11 @@ def frame_risk_sequences(ego_modes: jax.Array, obs_xy: jax.Array, obs_valid: jax
     ego_width [B] (or scalars), ego_offset (reference point -> box centre along the heading, m; the
     rear axle's rear_to_center), obs_yaw [B,N,T], obs_length and obs_width [B,N]; "point" ignores them.
     Only [B, M, N, T] distances (times n_circles^2 for "circles") are ever materialised."""
+    # shape checks run once at trace time (free under jit)
+    chex.assert_rank([ego_modes, obs_xy, obs_valid], [4, 4, 3])
+    chex.assert_axis_dimension(ego_modes, 3, 2)
+    chex.assert_shape(obs_xy, (ego_modes.shape[0], None, ego_modes.shape[2], 2))
+    chex.assert_shape(obs_valid, obs_xy.shape[:3])
     boxes = _batched_boxes(cfg, ego_modes, obs_xy, ego_offset, dict(
         ego_yaw=ego_yaw, ego_length=ego_length, ego_width=ego_width, obs_yaw=obs_yaw, obs_length=obs_length,
         obs_width=obs_width))
@@ -269,6 +275,8 @@ def tail_risk(ego_modes: jax.Array, obs_xy: jax.Array, obs_valid: jax.Array, cfg
 
     frame_valid [B, T] (optional) restricts the quantile and mean excess to valid frames; `boxes`
     are the keywords of `frame_risk_sequences` (needed by geometry "circles")."""
+    if frame_valid is not None:
+        chex.assert_shape(frame_valid, (ego_modes.shape[0], ego_modes.shape[2]))
     z = frame_risk_sequences(ego_modes, obs_xy, obs_valid, cfg, **boxes)
     if frame_valid is None:
         frame_valid = jnp.ones(z.shape[::2], bool)  # [B, T]

@@ -411,3 +411,13 @@ def test_frame_times_rejects_bad_sampling_fields():
         build_lib.frame_times(w, FCFG, _opts(min_future_steps=FCFG.future_steps + 1))
     with pytest.raises(ValueError, match="stride"):
         build_lib.frame_times(w, FCFG, _opts(stride=0))
+
+
+def test_synthetic_training_seeds_stay_below_the_evaluation_ranges():
+    from care_jax.data.synthetic import seeds
+
+    assert build_lib._synthetic_tasks({"seed": 0, "num": 3}, {}) == [0, 1, 2]
+    with pytest.raises(ValueError, match="evaluation splits"):
+        build_lib._synthetic_tasks({"seed": seeds.TRAIN_SEED_LIMIT - 2, "num": 3}, {})
+    with pytest.raises(ValueError, match="evaluation splits"):
+        build_lib._synthetic_tasks({"seed": seeds.RANDOM_SEED_RANGE[0], "num": 1}, {})

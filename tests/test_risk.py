@@ -545,3 +545,15 @@ def test_plan_tail_risk_point_equals_tail_risk_and_circles_runs_under_jit():
                                np.asarray(risk_lib.tail_risk(traj[..., :2], obs_xy, obs_valid, CFG)), rtol=1e-6)
     r = jax.jit(lambda tr, pr: risk_lib.plan_tail_risk(tr, pr, Inputs, CIRCLES))(traj, pred)
     assert r.shape == (b, m) and np.all(np.isfinite(np.asarray(r))) and np.all(np.asarray(r) >= 0)
+
+
+def test_tail_risk_names_a_wrong_shape():
+    """The public entry checks its shapes (chex, at trace time): a swapped obstacle axis is refused
+    instead of silently broadcast."""
+    cfg = risk_lib.RiskConfig()
+    ego = jnp.zeros((2, 3, 5, 2))
+    with pytest.raises(AssertionError):
+        risk_lib.tail_risk(ego, jnp.zeros((2, 4, 6, 2)), jnp.ones((2, 4, 6), bool), cfg)  # T 6 vs 5
+    with pytest.raises(AssertionError):
+        risk_lib.tail_risk(ego, jnp.zeros((2, 4, 5, 2)), jnp.ones((2, 4, 5), bool), cfg, frame_valid=jnp.ones((2, 6), bool))
+    assert risk_lib.tail_risk(ego, jnp.zeros((2, 4, 5, 2)), jnp.ones((2, 4, 5), bool), cfg).shape == (2, 3)

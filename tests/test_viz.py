@@ -33,16 +33,8 @@ def test_render_differs_between_times_and_handles_sim_log(tmp_path):
     a = viz.render_world(w, tmp_path / "a.png", t=20, radius=40)
     b = viz.render_world(w, tmp_path / "b.png", t=120, radius=40)
     assert not np.array_equal(_pixels(a), _pixels(b))
-    S_ = 151
     A = w.agents.xy.shape[0]
-    log = SimLog(
-        ego_xy=np.asarray(w.ego.xy[20:]) + np.array([0.0, 1.0]), ego_yaw=np.asarray(w.ego.yaw[20:]),
-        ego_vel=np.asarray(w.ego.vel[20:]), ego_speed=np.full(S_, 5.0, np.float32), ego_accel=np.zeros(S_, np.float32),
-        ego_steer=np.zeros(S_, np.float32), ego_yaw_rate=np.zeros(S_, np.float32),
-        agent_xy=np.asarray(w.agents.xy[:, 20:]), agent_yaw=np.asarray(w.agents.yaw[:, 20:]),
-        agent_vel=np.asarray(w.agents.vel[:, 20:]), agent_valid=np.asarray(w.agents.valid[:, 20:]),
-        valid=np.ones(S_, bool), plans=np.zeros((S_, 80, 3), np.float32),
-    )
+    log = _straight_log(w, dy=1.0)
     assert A > 0
     c = viz.render_world(w, tmp_path / "c.png", t=60, sim_log=log, radius=40)
     im = _pixels(c)
@@ -72,6 +64,7 @@ def _straight_log(w, dy=0.0):
         ego_steer=np.zeros(S_, np.float32), ego_yaw_rate=np.zeros(S_, np.float32),
         agent_xy=np.asarray(w.agents.xy[:, 20:]), agent_yaw=np.asarray(w.agents.yaw[:, 20:]),
         agent_vel=np.asarray(w.agents.vel[:, 20:]), agent_valid=np.asarray(w.agents.valid[:, 20:]),
+        agent_length=np.asarray(w.agents.length[:, 20:]), agent_width=np.asarray(w.agents.width[:, 20:]),
         valid=np.ones(S_, bool), plans=np.stack([np.linspace([0.5, 0, 0], [40.0, 0, 0], 80, dtype=np.float32)] * S_),
     )
 

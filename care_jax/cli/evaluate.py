@@ -3,7 +3,8 @@
 
   --ckpt PATH        a run directory or checkpoint (config read from the run); repeatable
   --planner NAMES    reference planners: log_replay, constant_velocity, rule_based (comma list)
-  --split NAME       test-random | test-hard | a ScenarioNet folder | nuplan:<name> (repeatable);
+  --split NAME       test-random | test-hard | synthetic:<first_seed>:<count> | a ScenarioNet folder |
+                     nuplan:<name> (repeatable);
                      default: test-random, first 4 scenarios per type
   --modes LIST       ols,nr_cls,r_cls (default all)
   --config SPEC      the config of the splits and the simulation (default: the first --ckpt's run
@@ -23,9 +24,12 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+
 from care_jax import compile_cache, presets
 from care_jax.config_util import ConfigError, load_config
 from care_jax.evaluation import plots, report, runner, splits
+from care_jax.metrics import closed_loop
 from care_jax.sim import rollout
 from care_jax.sim.planners import LearnedPlanner, make_planner
 
@@ -35,7 +39,9 @@ def parse_args(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", action="append", default=[], help="run directory or checkpoint (repeatable)")
     ap.add_argument("--planner", action="append", default=[], help="reference planner(s), comma separated")
-    ap.add_argument("--split", action="append", default=[], help="split (repeatable)")
+    ap.add_argument("--split", action="append", default=[],
+                    help="test-random | test-hard | synthetic:<first_seed>:<count> (fresh scenes, seeds >= 3,000,000) | "
+                         "a ScenarioNet folder | nuplan:<name> (repeatable)")
     ap.add_argument("--nuplan-root", default=None)
     ap.add_argument("--modes", default="ols,nr_cls,r_cls")
     ap.add_argument("--config", default=None, help="config of the splits and the simulation (default: the first "
@@ -152,6 +158,9 @@ def write_plots(results, split: str, modes, out: Path) -> dict:
     return plot_files
 
 
+_score_details = jax.jit(closed_loop.score_details, static_argnames=("reactive", "cfg"))
+
+
 def write_gifs(args, planner, results, build, split: str, modes, sim_cfg, out: Path) -> dict:
     """The worst and the best scenario of `planner` on one split, closed loop."""
     plot_files, cl_mode = {}, closed_loop_mode(modes)
@@ -162,9 +171,10 @@ def write_gifs(args, planner, results, build, split: str, modes, sim_cfg, out: P
                        ("best", max(range(len(sc)), key=sc.__getitem__))):
         w = r0["worlds"][idx]
         log = runner.simulate_one(planner, w, cl_mode, sim_cfg, build, batch_size=args.batch_size, seed=args.seed)
+        details = jax.device_get(_score_details(w, log, reactive=cl_mode == "r_cls"))  # events + running sub-scores
         f = out / "gifs" / f"{_tag(split)}_{cl_mode}_{label}.gif"
         plots.animate(w, log, f, every=args.gif_every, title=f"{planner.name} {label} {r0['per_scenario'][idx]['id']} "
-                                                             f"({sc[idx]:.2f})")
+                                                             f"({sc[idx]:.2f})", details=details)
         plot_files[f"{label} scenario ({planner.name}, {split}, {cl_mode})"] = str(f.relative_to(out))
     return plot_files
 
@@ -195,12 +205,12 @@ def main(argv=None) -> int:
             p0 = planners[0]
             plot_files.update(write_gifs(args, p0, results, builds[p0.name], split, modes, sim_cfg, out))
     extra = {"args": vars(args), "modes": list(modes), "elapsed_s": elapsed, "num_steps": sim_cfg.num_steps}
-    report.write_metrics_json(results, out / "metrics.json", extra)
+    report.write_metrics_json(results, out / "metrics.json", extra, seed=args.seed)
     report.write_clearance(results, out / "clearance.npz")
     steps_from = "--num-steps" if args.num_steps is not None else "the config's sim.num_steps"
     header = (f"Planners: {', '.join(results)}. Splits: {', '.join(split_names)}. Modes: {', '.join(modes)}. "
               f"{sim_cfg.num_steps} steps at 10 Hz ({steps_from}). Simulation + scoring took {elapsed:.1f} s.")
-    report.write_report(results, out / "report.md", header, plot_files)
+    report.write_report(results, out / "report.md", header, plot_files, seed=args.seed)
     if not args.quiet:
         print(report.table1(results))
         print(f"wrote {out / 'metrics.json'} and {out / 'report.md'}")

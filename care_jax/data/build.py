@@ -36,6 +36,7 @@ from care_jax import compile_cache, datatypes
 from care_jax.config_util import FieldChecks, as_dict, dataclass_from, is_number, load_config
 from care_jax.data import dataset as dataset_lib
 from care_jax.data import convert, nuplan, parallel, scenarionet, synthetic
+from care_jax.data.synthetic import seeds
 
 # ---------------------------------------------------------------------------------------------
 # options and config
@@ -142,8 +143,11 @@ def register_source(name: str, list_tasks, load) -> None:
 
 
 def _synthetic_tasks(args, cfg):
-    start = int(args.get("seed", 0))
-    return list(range(start, start + int(args["num"])))
+    start, num = int(args.get("seed", 0)), int(args["num"])
+    if start < 0 or start + num > seeds.TRAIN_SEED_LIMIT:
+        raise ValueError(f"synthetic training seeds {start}..{start + num - 1} must lie in [0, {seeds.TRAIN_SEED_LIMIT:,}): "
+                         "the seeds above are the evaluation splits' (care_jax/data/synthetic/seeds.py)")
+    return list(range(start, start + num))
 
 
 def _synthetic_load(seed, args, cfg):

@@ -23,17 +23,17 @@ import numpy as np
 
 from care_jax import datatypes
 from care_jax.data import synthetic
+from care_jax.data.synthetic import seeds
 
 SPLIT_DIR = Path(__file__).with_name("splits")
 BUILTIN = ("test-random", "test-hard")
 CHALLENGE_TYPES = datatypes.SCENARIO_TYPES[:-1]  # the 14 nuPlan types
 
-# Seed ranges of the synthetic generator (inclusive). Training data must use seeds below
-# TRAIN_SEED_LIMIT (care_jax/data/build.py draws seeds seed, seed + 1, ..., from data.seed = 0).
-TRAIN_SEED_LIMIT = 1_000_000
-RANDOM_SEED_RANGE = (1_000_000, 1_999_999)
-HARD_POOL_RANGE = (2_000_000, 2_999_999)
-FRESH_SEED_RANGE = (3_000_000, 2**31 - 1)  # reserved for on-the-fly `synthetic:<first_seed>:<count>` splits
+# Seed ranges of the synthetic generator: one source, care_jax/data/synthetic/seeds.py.
+TRAIN_SEED_LIMIT = seeds.TRAIN_SEED_LIMIT
+RANDOM_SEED_RANGE = seeds.RANDOM_SEED_RANGE
+HARD_POOL_RANGE = seeds.HARD_POOL_RANGE
+FRESH_SEED_RANGE = seeds.FRESH_SEED_RANGE
 
 
 class SplitError(ValueError):

@@ -15,6 +15,7 @@ import functools
 import json
 from typing import Any, Callable
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -104,6 +105,7 @@ def rollout_scenario(world: datatypes.World, planner: Planner, params, key: jax.
     """Simulate one (unbatched) scenario. `params` = planner.params (a jit argument)."""
     world = jax.tree_util.tree_map(jnp.asarray, world)
     sizes = datatypes.world_sizes(world)
+    chex.assert_rank([world.ego.xy, world.agents.xy, world.num_valid_steps], [2, 3, 0])  # one unbatched world
     t0 = sizes.now
     if t0 + cfg.num_steps > sizes.num_steps - 1:
         raise ValueError(f"rollout: {cfg.num_steps} steps from index {t0} need {t0 + cfg.num_steps + 1} world steps, "

@@ -1,0 +1,8 @@
+"""Who may use which synthetic seeds (inclusive ranges): training data stays below
+TRAIN_SEED_LIMIT (the dataset builder refuses more), so the evaluation splits drawn from the
+ranges above it are scenes no run has trained on."""
+
+TRAIN_SEED_LIMIT = 1_000_000
+RANDOM_SEED_RANGE = (1_000_000, 1_999_999)  # test-random (care_jax/evaluation/splits)
+HARD_POOL_RANGE = (2_000_000, 2_999_999)  # the candidate pool test-hard is mined from
+FRESH_SEED_RANGE = (3_000_000, 2**31 - 1)  # on-the-fly `synthetic:<first_seed>:<count>` splits
