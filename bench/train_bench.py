@@ -1,22 +1,34 @@
-"""Training-step benchmark at the paper's sizes, every number measured side by side in one run.
+"""Training-step and inference benchmark at the paper's sizes, with a machine-independent proxy.
 
-    PYTHONPATH=$PWD python bench/train_bench.py                     # all variants (~15 min on 2 cores)
-    PYTHONPATH=$PWD python bench/train_bench.py --variants base,care --steps 3
+    PYTHONPATH=$PWD python bench/train_bench.py                                  # the 3 issue-15 cases
+    PYTHONPATH=$PWD python bench/train_bench.py --cases care:136:tail --steps 5
 
-Per variant: train-step samples/s (batch 32; 33 agent tokens x 21 steps all valid; 150 polylines
-of 20 points, 130 valid), XLA cost-analysis FLOPs per step, achieved FLOP/s as a fraction of a
-2048^2 f32 matmul's FLOP/s measured in the same run, memory (XLA memory analysis), compile time.
-Also: map compaction on/off, risk+ALM overhead on the Base model, a per-module forward profile,
-inference throughput. The PlanTF PyTorch peer (8.0 samples/s at ~52% of a 68 GFLOP/s ceiling,
-143 GFLOP/step) is compared through the ceiling ratio: peer-equivalent samples/s =
-ours x 68 / our_ceiling.
+A case is `variant:map_capacity:fpn` (fpn = full | tail). Each case runs in its own process (clean
+compile time and peak RSS) and prints one JSON row:
+
+* train step (batch 32; 32 agents x 21 steps all valid; 150 polylines x 20 points, 130 valid):
+  samples/s, median step time, compile time (trace + lower, XLA compile), FLOPs actually executed
+  (XLA cost analysis of the compiled step), XLA's memory estimate and the process's peak RSS;
+* the proxy of issue 15: achieved dense-equivalent GFLOP/s (DENSE_GFLOP per step of 32, whatever
+  the step really executes, so it measures time per step) divided by a 2048^2 f32 matmul's GFLOP/s.
+  The matmul is timed right before and after every timed step and each step is divided by its own
+  neighbours' mean, which cancels most of the contention of a shared machine; the row gives the
+  median of these per-step proxies;
+* forward-only inference (eval mode) at batch 32 and batch 1: samples/s (and the same proxy-style
+  ratio against the matmul for batch 32).
+
+Peer reference (issue 15, same machine kind, measured side by side): PlanTF PyTorch 4.56 s per
+step of 32 = 7.0 samples/s, about 0.28 of torch's matmul; 1.2x PlanTF = proxy ~0.43, 2x = ~0.71.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -25,147 +37,179 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
+from care_jax import xla_setup  # noqa: E402
+from care_jax.datatypes import FeatureConfig  # noqa: E402
 from care_jax.model import build_model  # noqa: E402
-from care_jax.model.encoders import AgentHistoryEncoder, MapEncoder  # noqa: E402
 from care_jax.training.batches import random_inputs  # noqa: E402
 from care_jax.training.loop import Trainer, make_mesh  # noqa: E402
-from care_jax.datatypes import FeatureConfig  # noqa: E402
 from configs.common import variant_config  # noqa: E402
 
-PEER_SPS, PEER_CEIL, PEER_FRAC, PEER_GFLOP = 8.0, 68.0, 0.52, 143.0
+DENSE_GFLOP = 145.3  # issue 15: cost analysis of the dense base:0:full step at batch 32 (pre-change)
+PROXY_FLOOR, PROXY_GOAL = 0.43, 0.71  # 1.2x and 2x PlanTF's speed (issue 15)
+DEFAULT_CASES = "base:0:full,care:136:tail,plantf:0:full"
 
 
-def timeit(fn, reps):
-    fn()  # warm
-    ts = []
+class Matmul:
+    """2048^2 f32 matmul under jit; `gflops()` times one call."""
+
+    def __init__(self):
+        self.a = jnp.asarray(np.random.default_rng(0).normal(size=(2048, 2048)), jnp.float32)
+        self.f = jax.jit(lambda x, y: x @ y)
+        for _ in range(2):
+            self.f(self.a, self.a).block_until_ready()
+
+    def gflops(self) -> float:
+        t = time.perf_counter()
+        self.f(self.a, self.a).block_until_ready()
+        return 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+
+
+def timed_with_ceiling(fn, mm: Matmul, reps: int, gflop_per_call: float):
+    """Time `fn` reps times, each between two matmul timings -> (median s, median proxy, ceilings)."""
+    ts, proxies, ceils = [], [], []
     for _ in range(reps):
+        c0 = mm.gflops()
         t = time.perf_counter()
         fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts), min(ts)
+        dt = time.perf_counter() - t
+        c1 = mm.gflops()
+        ts.append(dt)
+        ceils.append(0.5 * (c0 + c1))
+        proxies.append(gflop_per_call / dt / ceils[-1])
+    return statistics.median(ts), statistics.median(proxies), ceils
 
 
-def matmul_ceiling(reps=5):
-    a = jnp.ones((2048, 2048), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    med, best = timeit(lambda: f(a, a).block_until_ready(), reps)
-    return 2 * 2048**3 / best / 1e9, 2 * 2048**3 / med / 1e9
+def case_config(name: str, cap: int, fpn: str, batch: int):
+    c = variant_config(name)
+    c.train.batch_size = batch
+    c.train.augment = False
+    c.model.map_capacity = cap
+    c.model.fpn_tail_only = fpn == "tail"
+    return c
 
 
-def batch_for(c, seed=0, valid=130):
+def bench_batch(c, seed=0, batch=None):
     fc = FeatureConfig.from_config(c.features)
-    return random_inputs(np.random.default_rng(seed), fc, c.train.batch_size, agent_frac=1.0,
-                         map_valid_count=valid, full_points=True)
+    return random_inputs(np.random.default_rng(seed), fc, batch or c.train.batch_size, agent_frac=1.0,
+                         map_valid_count=130, full_points=True)
 
 
-def bench_train(c, batch, steps):
-    t = time.perf_counter()
-    tr = Trainer(c, 100_000, batch, mesh=make_mesh(jax.devices()[:1]), augment=None)
-    s = tr.initial_state()
-    b = tr.put(batch)
-    comp = tr.train_step.lower(s, b).compile()
-    compile_s = time.perf_counter() - t
+def run_train(c, batch_np, steps: int, warmup: int, mm: Matmul) -> dict:
+    tr = Trainer(c, 100_000, batch_np, mesh=make_mesh(jax.devices()[:1]), augment=None)
+    state, b = tr.initial_state(), tr.put(batch_np)
+    t0 = time.perf_counter()
+    lowered = tr.train_step.lower(state, b)
+    t1 = time.perf_counter()
+    comp = lowered.compile()
+    t2 = time.perf_counter()
     cost = comp.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0))
     mem = comp.memory_analysis()
-    mem_mb = None
-    if mem is not None:
-        mem_mb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 2**20
-    holder = {"s": s}
+    holder = {"s": state}
 
     def one():
-        holder["s"], m = tr.train_step(holder["s"], b)
+        holder["s"], m = comp(holder["s"], b)
         jax.block_until_ready(m["loss"])
 
-    med, best = timeit(one, steps)
-    return dict(compile_s=compile_s, gflop=flops / 1e9, mem_mb=mem_mb, step_s=med, step_best_s=best,
-                sps=c.train.batch_size / med, gflops=flops / 1e9 / med), tr, holder["s"]
+    for _ in range(warmup):
+        one()
+    step_s, proxy, ceils = timed_with_ceiling(one, mm, steps, DENSE_GFLOP * c.train.batch_size / 32)
+    bs = c.train.batch_size
+    return dict(
+        batch=bs, steps=steps, warmup=warmup, step_s=step_s, samples_per_s=bs / step_s,
+        proxy=proxy, ceiling_gflops=statistics.median(ceils), ceiling_min=min(ceils), ceiling_max=max(ceils),
+        dense_gflop=DENSE_GFLOP * bs / 32, executed_gflop=float(cost.get("flops", 0.0)) / 1e9,
+        achieved_dense_gflops=DENSE_GFLOP * bs / 32 / step_s,
+        achieved_executed_gflops=float(cost.get("flops", 0.0)) / 1e9 / step_s,
+        trace_lower_s=t1 - t0, compile_s=t2 - t1,
+        xla_mem_mib=None if mem is None else (mem.temp_size_in_bytes + mem.argument_size_in_bytes
+                                              + mem.output_size_in_bytes - mem.alias_size_in_bytes) / 2**20,
+        peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    ), jax.device_get(holder["s"].params)
 
 
-def module_profile(c, batch, params, reps):
-    """Forward time of the agent encoder, the map encoder (dense, and compacted) and the whole model."""
-    m = c.model
-    x = jax.tree.map(jnp.asarray, batch)
-    out = {}
-    for fpn in ("full", "tail"):
-        ag = AgentHistoryEncoder(m.dim, tuple(m.nat_depths), tuple(m.nat_heads), tuple(m.nat_kernels), m.nat_mlp_ratio,
-                                 m.drop_path, fpn == "tail")
-        fa = jax.jit(lambda p, h, ag=ag: ag.apply({"params": p}, h, False))
-        out[f"agent_encoder(fpn={fpn})"] = timeit(lambda: fa(params["agent_encoder"], x.agent_hist).block_until_ready(), reps)[0]
-    for cap in (0, 136):
-        me = MapEncoder(m.dim, cap, 1)
-        fm = jax.jit(lambda p, i: me.apply({"params": p}, i)[0])
-        out[f"map_encoder(cap={cap})"] = timeit(lambda: fm(params["map_encoder"], x).block_until_ready(), reps)[0]
+def run_inference(c, params, mm: Matmul, reps: int) -> dict:
     model = build_model(c, map_groups=1)
-    ff = jax.jit(lambda p, i: model.apply({"params": p}, i, train=False).trajectory)
-    out["full_forward"] = timeit(lambda: ff(params, x).block_until_ready(), reps)[0]
+    f = jax.jit(lambda p, x: model.apply({"params": p}, x, train=False))
+    out = {}
+    for bs, r in ((c.train.batch_size, reps), (1, 4 * reps)):
+        x = jax.device_put(bench_batch(c, seed=1, batch=bs))
+        t = time.perf_counter()
+        comp = f.lower(params, x).compile()
+        cs = time.perf_counter() - t
+        cost = comp.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        fn = lambda: jax.block_until_ready(comp(params, x))  # noqa: E731
+        fn()
+        gf = float(cost.get("flops", 0.0)) / 1e9
+        med, proxy, ceils = timed_with_ceiling(fn, mm, r, gf)
+        out[f"infer_b{bs}"] = dict(samples_per_s=bs / med, step_s=med, executed_gflop=gf, compile_s=cs,
+                                   executed_over_ceiling=proxy, ceiling_gflops=statistics.median(ceils))
     return out
+
+
+def one_case(spec: str, steps: int, warmup: int, infer: bool, batch: int) -> dict:
+    name, cap, fpn = spec.split(":")
+    c = case_config(name, int(cap), fpn, batch)
+    mm = Matmul()
+    row = {"what": "case", "case": spec, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    train, params = run_train(c, bench_batch(c), steps, warmup, mm)
+    row["train"] = train
+    if infer:
+        row.update(run_inference(c, params, mm, max(3, steps)))
+    return row
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--variants", default="base,base_risk,plantf,car,care")
-    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--cases", default=DEFAULT_CASES, help="variant:map_capacity:fpn,... (fpn = full|tail)")
+    ap.add_argument("--steps", type=int, default=5, help="timed train steps per case")
+    ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--out", default="bench/results/train_bench.jsonl")
-    ap.add_argument("--cases", default="", help="override: name:map_capacity:fpn(tail|full),... e.g. base:0:full,base:136:tail")
-    ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--no-infer", action="store_true")
+    ap.add_argument("--out", default="", help="append the rows to this .jsonl")
+    ap.add_argument("--xla-setup", default="on", choices=("on", "off", "both"),
+                    help="care_jax.xla_setup.configure() in each case's process; both = off then on, per case")
+    ap.add_argument("--one", default="", help=argparse.SUPPRESS)  # internal: run one case in-process
     args = ap.parse_args()
+    if args.one:
+        xla_setup.configure()  # no-op when CARE_JAX_XLA_SETUP=0
+        print("ROW " + json.dumps(one_case(args.one, args.steps, args.warmup, not args.no_infer, args.batch)), flush=True)
+        return
     rows = []
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    outf = open(args.out, "w")
+    setups = {"on": ["1"], "off": ["0"], "both": ["0", "1"]}[args.xla_setup]
+    for spec, setup in ((s, u) for s in args.cases.split(",") for u in setups):
+        env = dict(os.environ, CARE_JAX_XLA_SETUP=setup)
+        cmd = [sys.executable, __file__, "--one", spec, "--steps", str(args.steps), "--warmup", str(args.warmup),
+               "--batch", str(args.batch)] + (["--no-infer"] if args.no_infer else [])
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+        line = [ln for ln in res.stdout.splitlines() if ln.startswith("ROW ")]
+        if res.returncode != 0 or not line:
+            raise SystemExit(f"case {spec} failed (rc {res.returncode}):\n{res.stderr[-4000:]}")
+        rows.append(dict(json.loads(line[-1][4:]), xla_setup=setup == "1"))
+        print(json.dumps(rows[-1]), flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(rows[-1]) + "\n")
+    print_table(rows)
 
-    def emit(row):
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-        outf.write(json.dumps(row) + "\n")
-        outf.flush()
 
-    ceil_best, ceil_med = matmul_ceiling()
-    emit({"what": "matmul_2048_f32", "gflops_best": ceil_best, "gflops_median": ceil_med, "devices": str(jax.devices())})
-    cases = [(v, 0, "tail") for v in args.variants.split(",")]
-    cases += [("base", 136, "tail"), ("care", 136, "tail")]  # map compaction: 136/sample buffer (130 valid)
-    cases += [("base+risk+alm", 0, "tail")]  # the Base model with the risk module and ALM switched on
-    if args.cases:
-        cases = [(a, int(b), f) for a, b, f in (x.split(":") for x in args.cases.split(","))]
-    base_tr = None
-    for name, cap, fpn in cases:
-        v = "base" if name == "base+risk+alm" else name
-        c = variant_config(v)
-        c.train.batch_size = args.batch
-        c.train.augment = False
-        c.model.map_capacity = cap
-        c.model.fpn_tail_only = fpn == "tail"
-        if name == "base+risk+alm":
-            c.loss.risk, c.loss.alm = True, True
-        batch = batch_for(c)
-        r, tr, s = bench_train(c, batch, args.steps)
-        r.update(what="train_step", variant=name, map_capacity=cap, fpn=fpn, batch=args.batch,
-                 frac_of_ceiling=r["gflops"] / ceil_best,
-                 peer_equiv_sps=r["sps"] * PEER_CEIL / ceil_best)
-        r["ratio_vs_peer"] = r["peer_equiv_sps"] / PEER_SPS
-        emit(r)
-        if name == "base" and base_tr is None:
-            base_tr = (c, batch, s)
-        ceil_best2, _ = matmul_ceiling(3)  # re-measure: the machine is shared
-        emit({"what": "matmul_2048_f32_recheck", "gflops_best": ceil_best2})
-    if base_tr is not None and not args.no_profile:
-        c, batch, s = base_tr
-        prof = module_profile(c, batch, jax.device_get(s.params), max(args.steps, 3))
-        emit({"what": "forward_profile_base", **prof})
-        model = build_model(c, map_groups=1)
-        f = jax.jit(lambda p, i: model.apply({"params": p}, i, train=False).trajectory)
-        x = jax.tree.map(jnp.asarray, batch)
-        p = jax.device_get(s.params)
-        t32 = timeit(lambda: f(p, x).block_until_ready(), 3)[0]
-        x1 = jax.tree.map(lambda a: a[:1], x)
-        t1 = timeit(lambda: f(p, x1).block_until_ready(), 5)[0]
-        emit({"what": "inference_base", "batch32_sps": args.batch / t32, "batch1_latency_ms": 1000 * t1,
-              "batch1_sps": 1 / t1})
-    outf.close()
+def print_table(rows):
+    print(f"\nproxy = {DENSE_GFLOP} GFLOP dense-equivalent / step time / 2048^2 matmul GFLOP/s "
+          f"(floor {PROXY_FLOOR}, goal {PROXY_GOAL}; PlanTF ~0.28)")
+    print("| case | xla_setup | step s | samples/s | proxy | executed GFLOP | matmul GFLOP/s | compile s | XLA mem MiB | "
+          "peak RSS MiB | infer b32 samples/s | infer b1 samples/s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        t = r["train"]
+        i32 = r.get("infer_b32", r.get(f"infer_b{t['batch']}", {})).get("samples_per_s", float("nan"))
+        i1 = r.get("infer_b1", {}).get("samples_per_s", float("nan"))
+        print(f"| {r['case']} | {'on' if r.get('xla_setup') else 'off'} | {t['step_s']:.2f} | {t['samples_per_s']:.1f} | {t['proxy']:.3f} | "
+              f"{t['executed_gflop']:.1f} | {t['ceiling_gflops']:.0f} | {t['trace_lower_s'] + t['compile_s']:.0f} | "
+              f"{t['xla_mem_mib']:.0f} | {t['peak_rss_mib']:.0f} | {i32:.1f} | {i1:.1f} |")
 
 
 if __name__ == "__main__":

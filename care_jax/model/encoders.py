@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from care_jax.model.layers import NEG, Conv1D, Dense, NATLayer, small_normal, upsample2_linear
+from care_jax.model.layers import NEG, Conv1D, Dense, DenseCF, LayerNormCF, NATLayer, small_normal, upsample2_linear
 
 
 class AgentHistoryEncoder(nn.Module):
@@ -75,7 +75,7 @@ def map_point_features(points, vectors, pose):
 
 
 class PointsEncoder(nn.Module):
-    """PointNet-style polyline encoder, masked. [P, K, C] + [P, K] -> [P, d].
+    """PointNet-style polyline encoder, masked. [P, K, C] + [P, K] -> [P, d] (any leading axes).
 
     MLP1: Dense(d) -> LayerNorm -> ReLU -> Dense(2d); invalid points zero; max over points;
     (PlanTF's 128 / 256 at d = 128; scaled with d so small models stay small)
@@ -83,24 +83,33 @@ class PointsEncoder(nn.Module):
     but the global half is computed once per polyline instead of once per point); LN; ReLU;
     Dense(d); invalid points zero; max. LayerNorm replaces PlanTF's (masked, synced) BatchNorm so
     that no statistic couples samples or devices.
+
+    Computed channel-first ([channels, points]; see `DenseCF`): the same function and parameters
+    as the channels-last layers, without XLA CPU's transposes in the backward pass.
     """
 
     dim: int = 128
 
     @nn.compact
     def __call__(self, feats, point_valid):
-        m = point_valid[..., None]
+        lead, (k, c) = feats.shape[:-2], feats.shape[-2:]
+        p = int(np.prod(lead, dtype=np.int64))
         d = self.dim
-        h = Dense(d, name="fc1")(feats)
-        h = nn.relu(nn.LayerNorm(name="norm1")(h))
-        h = Dense(2 * d, name="fc2")(h)
+        x = feats.reshape(p * k, c).T  # [C, P*K]
+        m = point_valid.reshape(1, p * k)
+        h = DenseCF(d, name="fc1")(x)
+        h = nn.relu(LayerNormCF(name="norm1")(h))
+        h = DenseCF(2 * d, name="fc2")(h)
         h = jnp.where(m, h, 0.0)
-        g = jnp.max(h, axis=-2)
-        h = Dense(2 * d, name="fc3_point")(h) + Dense(2 * d, use_bias=False, name="fc3_global")(g)[..., None, :]
-        h = nn.relu(nn.LayerNorm(name="norm2")(h))
-        h = Dense(self.dim, name="fc4")(h)
+        g = jnp.max(h.reshape(2 * d, p, k), axis=-1)  # [2d, P]
+        glob = DenseCF(2 * d, use_bias=False, name="fc3_global")(g)
+        h = DenseCF(2 * d, name="fc3_point")(h).reshape(2 * d, p, k) + glob[:, :, None]
+        h = h.reshape(2 * d, p * k)
+        h = nn.relu(LayerNormCF(name="norm2")(h))
+        h = DenseCF(d, name="fc4")(h)
         h = jnp.where(m, h, 0.0)
-        return jnp.max(h, axis=-2)
+        out = jnp.max(h.reshape(d, p, k), axis=-1)  # [d, P]
+        return out.T.reshape(lead + (d,))
 
 
 def compact_indices(valid: jax.Array, capacity: int):

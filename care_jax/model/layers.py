@@ -21,6 +21,50 @@ def Dense(features: int, use_bias: bool = True, name: Optional[str] = None) -> n
     return nn.Dense(features, use_bias=use_bias, kernel_init=dense_init, name=name)
 
 
+class DenseCF(nn.Module):
+    """Dense layer on channel-first activations: x [C, ...] -> [features, ...] (the same kernel
+    [C, features], bias and initialisation as `Dense`, so the parameters are interchangeable).
+
+    Why: XLA CPU computes a channels-last Dense's weight gradient x^T dy over many rows with a
+    physical transpose of dy fused into its producer (seconds per step on the map's 10^5 points);
+    channel-first, the gradient dy x^T contracts both operands along their minor axis and needs no
+    transpose."""
+
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", dense_init, (x.shape[0], self.features))
+        y = jax.lax.dot_general(kernel, x, (((0,), (0,)), ((), ())))
+        if self.use_bias:
+            bias = self.param("bias", nn.initializers.zeros, (self.features,))
+            y = y + bias.reshape((-1,) + (1,) * (x.ndim - 1))
+        return y
+
+
+class LayerNormCF(nn.Module):
+    """LayerNorm over axis 0 of channel-first activations [C, ...]: flax's nn.LayerNorm (same
+    parameters `scale`, `bias`; eps 1e-6; var = E[x^2] - E[x]^2 clipped at 0), with the two means
+    written as matrix products: XLA CPU runs a reduction over the major axis several times slower
+    than a (memory-bound) matmul doing the same sum."""
+
+    epsilon: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[0]
+        scale = self.param("scale", nn.initializers.ones, (c,))
+        bias = self.param("bias", nn.initializers.zeros, (c,))
+        avg = jnp.full((1, c), 1.0 / c, x.dtype)
+        dims = (((1,), (0,)), ((), ()))
+        mu = jax.lax.dot_general(avg, x, dims)
+        mu2 = jax.lax.dot_general(avg, x * x, dims)
+        var = jnp.maximum(0.0, mu2 - mu * mu)
+        shape = (c,) + (1,) * (x.ndim - 1)
+        return (x - mu) * (jax.lax.rsqrt(var + self.epsilon) * scale.reshape(shape)) + bias.reshape(shape)
+
+
 class DropPath(nn.Module):
     """Stochastic depth: drops the whole residual branch per sample with probability `rate`."""
 
