@@ -2,6 +2,7 @@
 ego encoders (simplex attention, SDE dropout)."""
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -199,3 +200,26 @@ def test_fpn_tail_only_equals_full_fpn():
     b = jax.jit(lambda p: tail.apply(p, h, False))(p)
     assert a.shape == b.shape == (2, 3, 16)
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_forward_matches_golden_outputs_from_before_the_speed_rewrite():
+    """Fixed params and inputs -> the same outputs (to float32 rounding) as the planner at commit
+    86dbed4, before issue 15's changes (channel-first map encoder, ...). The golden file holds the
+    inputs, the (perturbed) parameters and the outputs with and without map compaction."""
+    import flax
+
+    from care_jax.datatypes import ModelInputs
+
+    g = np.load(Path(__file__).parent / "data" / "planner_golden_86dbed4.npz")
+    x = ModelInputs(**{k[3:]: g[k] for k in g.files if k.startswith("in/")})
+    params = flax.traverse_util.unflatten_dict({k[6:]: jnp.asarray(g[k]) for k in g.files if k.startswith("param/")}, sep="/")
+    c = tiny_config("care")
+    c.model.nat_depths = (1, 2, 1)
+    c.model.encoder_depth = 2
+    fresh = _init(build_model(c), x)
+    assert jax.tree.map(jnp.shape, fresh) == jax.tree.map(jnp.shape, params)  # same parameter tree
+    for cap in (0, 5):
+        c.model.map_capacity = cap
+        o = build(c).apply({"params": params}, x, train=False)
+        for f in ("trajectory", "logits", "agent_pred", "ego_attention"):
+            np.testing.assert_allclose(np.asarray(getattr(o, f)), g[f"out{cap}/{f}"], rtol=1e-5, atol=1e-5, err_msg=f)
