@@ -102,9 +102,9 @@ def run_train(c, batch_np, steps: int, warmup: int, mm: Matmul) -> dict:
     state, b = tr.initial_state(), tr.put(batch_np)
     t0 = time.perf_counter()
     lowered = tr.train_step.lower(state, b)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     comp = lowered.compile()
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     cost = comp.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     mem = comp.memory_analysis()
@@ -124,7 +124,7 @@ def run_train(c, batch_np, steps: int, warmup: int, mm: Matmul) -> dict:
         dense_gflop=DENSE_GFLOP * bs / 32, executed_gflop=float(cost.get("flops", 0.0)) / 1e9,
         achieved_dense_gflops=DENSE_GFLOP * bs / 32 / step_s,
         achieved_executed_gflops=float(cost.get("flops", 0.0)) / 1e9 / step_s,
-        trace_lower_s=t1 - t0, compile_s=t2 - t1,
+        trace_lower_s=t1 - t0, compile_s=t2 - t1, compile_cpu_s=c2 - c1,
         xla_mem_mib=None if mem is None else (mem.temp_size_in_bytes + mem.argument_size_in_bytes
                                               + mem.output_size_in_bytes - mem.alias_size_in_bytes) / 2**20,
         peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
