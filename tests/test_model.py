@@ -223,3 +223,22 @@ def test_forward_matches_golden_outputs_from_before_the_speed_rewrite():
         o = build(c).apply({"params": params}, x, train=False)
         for f in ("trajectory", "logits", "agent_pred", "ego_attention"):
             np.testing.assert_allclose(np.asarray(getattr(o, f)), g[f"out{cap}/{f}"], rtol=1e-5, atol=1e-5, err_msg=f)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs():
+    """`PlanTF.dtype` (for GPU/TPU): bf16 computation, float32 parameters, gradients and outputs,
+    close to the float32 model; float32 (the default) is what the golden test above checks."""
+    c = tiny_config("care")
+    x = tiny_batch(c, batch=2)
+    m32 = build_model(c)
+    m16 = m32.clone(dtype=jnp.bfloat16)
+    params = _init(m32, x)
+    assert jax.tree.map(lambda a: a.dtype, _init(m16, x)) == jax.tree.map(lambda a: a.dtype, params)
+    o32 = _Jit(m32).apply({"params": params}, x, train=False)
+    o16 = _Jit(m16).apply({"params": params}, x, train=False)
+    for f in ("trajectory", "logits", "agent_pred", "ego_attention"):
+        a, b = np.asarray(getattr(o32, f)), np.asarray(getattr(o16, f))
+        assert b.dtype == np.float32 and np.isfinite(b).all(), f
+        np.testing.assert_allclose(b, a, atol=0.1 * (np.abs(a).max() + 1e-3), err_msg=f)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(m16.apply({"params": p}, x, train=False).trajectory)))(params)
+    assert all(v.dtype == jnp.float32 and np.isfinite(np.asarray(v)).all() for v in jax.tree.leaves(g))

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -29,40 +29,42 @@ class AgentHistoryEncoder(nn.Module):
     mlp_ratio: float = 3.0
     drop_path: float = 0.2
     fpn_tail_only: bool = True  # compute the FPN only where the output needs it (exact)
+    dtype: Any = jnp.float32  # computation dtype (parameters stay float32)
 
     @nn.compact
     def __call__(self, hist, train: bool):
+        dt = self.dtype
         lead = hist.shape[:-2]
         x = hist.reshape((-1,) + hist.shape[-2:])
         levels = len(self.depths)
         dims = [self.dim // 2 ** (levels - 1 - i) for i in range(levels)]
         dpr = np.linspace(0.0, self.drop_path, sum(self.depths)).tolist()
-        x = Conv1D(dims[0], 3, name="tokenizer")(x)
+        x = Conv1D(dims[0], 3, dtype=dt, name="tokenizer")(x)
         outs, li = [], 0
         for lvl in range(levels):
             for j in range(self.depths[lvl]):
                 x = NATLayer(dims[lvl], self.num_heads[lvl], self.kernels[lvl], self.mlp_ratio, float(dpr[li]),
-                             name=f"level{lvl}_layer{j}")(x, train)
+                             dtype=dt, name=f"level{lvl}_layer{j}")(x, train)
                 li += 1
-            outs.append(nn.LayerNorm(name=f"out_norm{lvl}")(x))
+            outs.append(nn.LayerNorm(dtype=dt, name=f"out_norm{lvl}")(x))
             if lvl < levels - 1:
-                x = Conv1D(dims[lvl + 1], 3, stride=2, use_bias=False, name=f"down{lvl}")(x)
-                x = nn.LayerNorm(name=f"down_norm{lvl}")(x)
+                x = Conv1D(dims[lvl + 1], 3, stride=2, use_bias=False, dtype=dt, name=f"down{lvl}")(x)
+                x = nn.LayerNorm(dtype=dt, name=f"down_norm{lvl}")(x)
         if not self.fpn_tail_only:
-            lat = [Conv1D(self.dim, 3, name=f"lateral{i}")(o) for i, o in enumerate(outs)]
+            lat = [Conv1D(self.dim, 3, dtype=dt, name=f"lateral{i}")(o) for i, o in enumerate(outs)]
             for i in range(levels - 1, 0, -1):
                 up = upsample2_linear(lat[i])
                 lat[i - 1] = lat[i - 1] + up[:, : lat[i - 1].shape[1]]
-            y = Conv1D(self.dim, 3, name="fpn_out")(lat[0])[:, -1]
+            y = Conv1D(self.dim, 3, dtype=dt, name="fpn_out")(lat[0])[:, -1]
         else:
             # Only the last time step of the FPN output is used, and it depends on the last two
             # positions of every level (k = 3 convs; x2 linear upsampling with half-pixel centres:
             # up(X)[2n-2] = X[n-2]/4 + 3X[n-1]/4, up(X)[2n-1] = X[n-1]). Same result, ~1/3 fewer
             # FLOPs in the agent encoder.
-            lat = [Conv1D(self.dim, 3, name=f"lateral{i}")(o, tail=2) for i, o in enumerate(outs)]
+            lat = [Conv1D(self.dim, 3, dtype=dt, name=f"lateral{i}")(o, tail=2) for i, o in enumerate(outs)]
             for i in range(levels - 1, 0, -1):
                 lat[i - 1] = lat[i - 1] + upsample2_linear(lat[i])[:, 2:4]
-            y = Conv1D(self.dim, 3, name="fpn_out")(lat[0], tail=1)[:, 0]
+            y = Conv1D(self.dim, 3, dtype=dt, name="fpn_out")(lat[0], tail=1)[:, 0]
         return y.reshape(lead + (self.dim,))
 
 
@@ -89,24 +91,26 @@ class PointsEncoder(nn.Module):
     """
 
     dim: int = 128
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, feats, point_valid):
+        dt = self.dtype
         lead, (k, c) = feats.shape[:-2], feats.shape[-2:]
         p = int(np.prod(lead, dtype=np.int64))
         d = self.dim
         x = feats.reshape(p * k, c).T  # [C, P*K]
         m = point_valid.reshape(1, p * k)
-        h = DenseCF(d, name="fc1")(x)
-        h = nn.relu(LayerNormCF(name="norm1")(h))
-        h = DenseCF(2 * d, name="fc2")(h)
+        h = DenseCF(d, dtype=dt, name="fc1")(x)
+        h = nn.relu(LayerNormCF(dtype=dt, name="norm1")(h))
+        h = DenseCF(2 * d, dtype=dt, name="fc2")(h)
         h = jnp.where(m, h, 0.0)
         g = jnp.max(h.reshape(2 * d, p, k), axis=-1)  # [2d, P]
-        glob = DenseCF(2 * d, use_bias=False, name="fc3_global")(g)
-        h = DenseCF(2 * d, name="fc3_point")(h).reshape(2 * d, p, k) + glob[:, :, None]
+        glob = DenseCF(2 * d, use_bias=False, dtype=dt, name="fc3_global")(g)
+        h = DenseCF(2 * d, dtype=dt, name="fc3_point")(h).reshape(2 * d, p, k) + glob[:, :, None]
         h = h.reshape(2 * d, p * k)
-        h = nn.relu(LayerNormCF(name="norm2")(h))
-        h = DenseCF(d, name="fc4")(h)
+        h = nn.relu(LayerNormCF(dtype=dt, name="norm2")(h))
+        h = DenseCF(d, dtype=dt, name="fc4")(h)
         h = jnp.where(m, h, 0.0)
         out = jnp.max(h.reshape(d, p, k), axis=-1)  # [d, P]
         return out.T.reshape(lead + (d,))
@@ -133,6 +137,7 @@ class MapEncoder(nn.Module):
     dim: int = 128
     capacity_per_sample: int = 0
     groups: int = 1
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, inputs):
@@ -140,7 +145,7 @@ class MapEncoder(nn.Module):
         pv = inputs.map_point_valid
         valid = inputs.map_valid & jnp.any(pv, axis=-1)
         b, m, k, c = feats.shape
-        enc = PointsEncoder(self.dim, name="points")
+        enc = PointsEncoder(self.dim, dtype=self.dtype, name="points")
         if self.capacity_per_sample > 0 and self.capacity_per_sample < m:
             g = self.groups if b % self.groups == 0 else 1
             per = (b // g) * m
@@ -163,9 +168,9 @@ class MapEncoder(nn.Module):
         x = x + nn.Embed(2, self.dim, embedding_init=small_normal, name="route_emb")(inputs.map_on_route.astype(jnp.int32))
         x = x + nn.Embed(4, self.dim, embedding_init=small_normal, name="tl_emb")(jnp.clip(inputs.map_tl, 0, 3))
         sl = inputs.map_speed_limit[..., None]
-        speed = Dense(self.dim, name="speed_fc2")(nn.relu(Dense(self.dim, name="speed_fc1")(sl)))
+        speed = Dense(self.dim, name="speed_fc2", dtype=self.dtype)(nn.relu(Dense(self.dim, name="speed_fc1", dtype=self.dtype)(sl)))
         unknown = self.param("speed_unknown", small_normal, (self.dim,))
-        x = x + jnp.where(inputs.map_has_speed_limit[..., None], speed, unknown)
+        x = x + jnp.where(inputs.map_has_speed_limit[..., None], speed, unknown.astype(self.dtype))
         x = jnp.where(valid[..., None], x, 0.0)
         return x, valid, overflow
 
@@ -174,10 +179,11 @@ class EgoMLP(nn.Module):
     """Base: small MLP on the 6 ego channels. Returns (token [B, d], zeros [B, 6])."""
 
     dim: int = 128
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, ego_state, train: bool):
-        x = Dense(self.dim, name="fc2")(nn.relu(Dense(self.dim, name="fc1")(ego_state)))
+        x = Dense(self.dim, name="fc2", dtype=self.dtype)(nn.relu(Dense(self.dim, name="fc1", dtype=self.dtype)(ego_state)))
         return x, jnp.zeros(ego_state.shape[:-1] + (ego_state.shape[-1],), x.dtype)
 
 
@@ -192,6 +198,7 @@ class EgoStateAttention(nn.Module):
     dim: int = 128
     num_heads: int = 4
     state_dropout: float = 0.0
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, ego_state, train: bool):
@@ -203,9 +210,10 @@ class EgoStateAttention(nn.Module):
         pos = self.param("pos_embed", small_normal, (c, d))
         query = self.param("query", small_normal, (d,))
         tokens = ego_state[..., None] * w + bias + pos  # [B, C, d]
-        q = Dense(d, name="q")(query).reshape(h, dh)
-        k = Dense(d, name="k")(tokens).reshape(b, c, h, dh)
-        v = Dense(d, name="v")(tokens).reshape(b, c, h, dh)
+        dense = lambda name: Dense(d, name=name, dtype=self.dtype)  # noqa: E731
+        q = dense("q")(query).reshape(h, dh)
+        k = dense("k")(tokens).reshape(b, c, h, dh)
+        v = dense("v")(tokens).reshape(b, c, h, dh)
         logits = jnp.einsum("hd,bchd->bhc", q * dh ** -0.5, k)
         if train and self.state_dropout > 0.0:
             rng = self.make_rng("dropout")
@@ -214,4 +222,4 @@ class EgoStateAttention(nn.Module):
             logits = jnp.where(drop[:, None, :], NEG, logits)
         attn = jax.nn.softmax(logits, axis=-1)  # [B, H, C]
         out = jnp.einsum("bhc,bchd->bhd", attn, v).reshape(b, d)
-        return Dense(d, name="out")(out), jnp.mean(attn, axis=1)
+        return dense("out")(out), jnp.mean(attn.astype(jnp.float32), axis=1)

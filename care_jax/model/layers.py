@@ -6,7 +6,7 @@ Everything here is shape-static and mask-aware. Randomness (drop-path, state dro
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import flax.linen as nn
 import jax
@@ -17,8 +17,9 @@ dense_init = nn.initializers.xavier_uniform()
 small_normal = nn.initializers.normal(stddev=0.02)
 
 
-def Dense(features: int, use_bias: bool = True, name: Optional[str] = None) -> nn.Dense:
-    return nn.Dense(features, use_bias=use_bias, kernel_init=dense_init, name=name)
+def Dense(features: int, use_bias: bool = True, name: Optional[str] = None, dtype: Any = jnp.float32) -> nn.Dense:
+    """`dtype` is the computation dtype; parameters stay float32 (f32 master weights)."""
+    return nn.Dense(features, use_bias=use_bias, kernel_init=dense_init, name=name, dtype=dtype)
 
 
 class DenseCF(nn.Module):
@@ -32,14 +33,15 @@ class DenseCF(nn.Module):
 
     features: int
     use_bias: bool = True
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         kernel = self.param("kernel", dense_init, (x.shape[0], self.features))
-        y = jax.lax.dot_general(kernel, x, (((0,), (0,)), ((), ())))
+        y = jax.lax.dot_general(kernel.astype(self.dtype), x.astype(self.dtype), (((0,), (0,)), ((), ())))
         if self.use_bias:
             bias = self.param("bias", nn.initializers.zeros, (self.features,))
-            y = y + bias.reshape((-1,) + (1,) * (x.ndim - 1))
+            y = y + bias.astype(self.dtype).reshape((-1,) + (1,) * (x.ndim - 1))
         return y
 
 
@@ -50,9 +52,11 @@ class LayerNormCF(nn.Module):
     than a (memory-bound) matmul doing the same sum."""
 
     epsilon: float = 1e-6
+    dtype: Any = jnp.float32  # output dtype; statistics always in float32 (as flax's LayerNorm)
 
     @nn.compact
     def __call__(self, x):
+        x = x.astype(jnp.promote_types(x.dtype, jnp.float32))
         c = x.shape[0]
         scale = self.param("scale", nn.initializers.ones, (c,))
         bias = self.param("bias", nn.initializers.zeros, (c,))
@@ -62,7 +66,8 @@ class LayerNormCF(nn.Module):
         mu2 = jax.lax.dot_general(avg, x * x, dims)
         var = jnp.maximum(0.0, mu2 - mu * mu)
         shape = (c,) + (1,) * (x.ndim - 1)
-        return (x - mu) * (jax.lax.rsqrt(var + self.epsilon) * scale.reshape(shape)) + bias.reshape(shape)
+        y = (x - mu) * (jax.lax.rsqrt(var + self.epsilon) * scale.reshape(shape)) + bias.reshape(shape)
+        return y.astype(self.dtype)
 
 
 class DropPath(nn.Module):
@@ -85,10 +90,11 @@ class Mlp(nn.Module):
     hidden: int
     out: int
     act: Callable = nn.gelu
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        return Dense(self.out, name="fc2")(self.act(Dense(self.hidden, name="fc1")(x)))
+        return Dense(self.out, name="fc2", dtype=self.dtype)(self.act(Dense(self.hidden, name="fc1", dtype=self.dtype)(x)))
 
 
 def masked_softmax_attention(q, k, v, bias):
@@ -110,6 +116,7 @@ class MultiHeadAttention(nn.Module):
 
     num_heads: int
     dim: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, xq, xkv, key_mask=None):
@@ -117,7 +124,7 @@ class MultiHeadAttention(nn.Module):
         dh = d // h
 
         def proj(x, name):
-            y = Dense(d, name=name)(x)
+            y = Dense(d, name=name, dtype=self.dtype)(x)
             return jnp.swapaxes(y.reshape(y.shape[:-1] + (h, dh)), -2, -3)  # [..., H, L, dh]
 
         q, k, v = proj(xq, "q"), proj(xkv, "k"), proj(xkv, "v")
@@ -127,7 +134,7 @@ class MultiHeadAttention(nn.Module):
             bias = jnp.where(key_mask, 0.0, NEG)[..., None, None, :].astype(q.dtype)
         out, w = masked_softmax_attention(q, k, v, bias)
         out = jnp.swapaxes(out, -2, -3).reshape(xq.shape[:-1] + (d,))
-        return Dense(d, name="out")(out), w
+        return Dense(d, name="out", dtype=self.dtype)(out), w
 
 
 def na1d_window_mask(length: int, kernel: int) -> jax.Array:
@@ -149,25 +156,26 @@ class NeighborhoodAttention1D(nn.Module):
     dim: int
     num_heads: int
     kernel: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):  # x [N, L, d]
         n, length, d = x.shape
         h, dh = self.num_heads, d // self.num_heads
         k_eff = min(self.kernel, length)
-        qkv = Dense(3 * d, name="qkv")(x).reshape(n, length, 3, h, dh)
+        qkv = Dense(3 * d, name="qkv", dtype=self.dtype)(x).reshape(n, length, 3, h, dh)
         q, k, v = (jnp.transpose(qkv[:, :, i], (0, 2, 1, 3)) for i in range(3))  # [N, H, L, dh]
         rpb = self.param("rpb", nn.initializers.truncated_normal(0.02), (h, 2 * self.kernel - 1))
         import numpy as np
 
         rel = np.arange(length)[None, :] - np.arange(length)[:, None] + (self.kernel - 1)
         rel = np.clip(rel, 0, 2 * self.kernel - 2)
-        bias = rpb[:, rel]  # [H, L, L]
+        bias = rpb.astype(self.dtype)[:, rel]  # [H, L, L]
         mask = na1d_window_mask(length, k_eff)
         bias = jnp.where(mask[None], bias, NEG)[None]
         out, _ = masked_softmax_attention(q, k, v, bias)
         out = jnp.transpose(out, (0, 2, 1, 3)).reshape(n, length, d)
-        return Dense(d, name="proj")(out)
+        return Dense(d, name="proj", dtype=self.dtype)(out)
 
 
 class NATLayer(nn.Module):
@@ -176,12 +184,14 @@ class NATLayer(nn.Module):
     kernel: int
     mlp_ratio: float
     drop_path: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, train: bool):
-        dp = DropPath(self.drop_path)
-        x = x + dp(NeighborhoodAttention1D(self.dim, self.num_heads, self.kernel, name="attn")(nn.LayerNorm(name="norm1")(x)), train)
-        x = x + dp(Mlp(int(self.dim * self.mlp_ratio), self.dim, name="mlp")(nn.LayerNorm(name="norm2")(x)), train)
+        dp, dt = DropPath(self.drop_path), self.dtype
+        attn = NeighborhoodAttention1D(self.dim, self.num_heads, self.kernel, dtype=dt, name="attn")
+        x = x + dp(attn(nn.LayerNorm(name="norm1", dtype=dt)(x)), train)
+        x = x + dp(Mlp(int(self.dim * self.mlp_ratio), self.dim, dtype=dt, name="mlp")(nn.LayerNorm(name="norm2", dtype=dt)(x)), train)
         return x
 
 
@@ -192,6 +202,7 @@ class Conv1D(nn.Module):
     kernel: int = 3
     stride: int = 1
     use_bias: bool = True
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, tail: int | None = None):
@@ -199,7 +210,7 @@ class Conv1D(nn.Module):
         (identical to the full convolution's last w outputs)."""
         pad = self.kernel // 2
         conv = nn.Conv(self.features, (self.kernel,), strides=(self.stride,), padding=[(pad, pad)] if tail is None
-                       else [(0, pad)], use_bias=self.use_bias, name="conv")
+                       else [(0, pad)], use_bias=self.use_bias, dtype=self.dtype, name="conv")
         if tail is None:
             return conv(x)
         assert self.stride == 1 and x.shape[1] >= tail + pad, (x.shape, tail)
@@ -223,12 +234,13 @@ class TransformerEncoderLayer(nn.Module):
     num_heads: int
     mlp_ratio: float
     drop_path: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, key_mask, train: bool):
-        dp = DropPath(self.drop_path)
-        y = nn.LayerNorm(name="norm1")(x)
-        y, _ = MultiHeadAttention(self.num_heads, self.dim, name="attn")(y, y, key_mask)
+        dp, dt = DropPath(self.drop_path), self.dtype
+        y = nn.LayerNorm(name="norm1", dtype=dt)(x)
+        y, _ = MultiHeadAttention(self.num_heads, self.dim, dtype=dt, name="attn")(y, y, key_mask)
         x = x + dp(y, train)
-        x = x + dp(Mlp(int(self.dim * self.mlp_ratio), self.dim, name="mlp")(nn.LayerNorm(name="norm2")(x)), train)
+        x = x + dp(Mlp(int(self.dim * self.mlp_ratio), self.dim, dtype=dt, name="mlp")(nn.LayerNorm(name="norm2", dtype=dt)(x)), train)
         return x

@@ -43,57 +43,63 @@ class PlanTF(nn.Module):
     map_capacity: int = 0  # polylines per sample in the compacted map buffer; 0 = no compaction
     map_groups: int = 1  # compaction groups (= data-parallel shards, so no cross-device gather)
     fpn_tail_only: bool = True  # agent-encoder FPN only where its last step needs it (exact)
+    # Computation dtype (e.g. jnp.bfloat16 on GPU/TPU). Parameters stay float32 (f32 master
+    # weights: gradients arrive in float32); layer-norm statistics and the outputs are float32.
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, inputs: ModelInputs, train: bool = False) -> PlannerOutput:
-        d = self.dim
+        d, dt = self.dim, self.dtype
         b, n = inputs.agent_type.shape
         # --- agents -----------------------------------------------------------------------
         agent_valid = inputs.agent_valid[:, :, -1] & jnp.any(inputs.agent_valid, axis=-1)
         x_agent = AgentHistoryEncoder(d, self.nat_depths, self.nat_heads, self.nat_kernels, self.nat_mlp_ratio,
-                                      self.drop_path, self.fpn_tail_only, name="agent_encoder")(inputs.agent_hist, train)
+                                      self.drop_path, self.fpn_tail_only, dtype=dt, name="agent_encoder")(inputs.agent_hist, train)
         x_agent = jnp.where(agent_valid[..., None], x_agent, 0.0)
         # --- ego ----------------------------------------------------------------------------
         if self.ego_encoder == "mlp":
-            x_ego, attn = EgoMLP(d, name="ego_encoder")(inputs.ego_state, train)
+            x_ego, attn = EgoMLP(d, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
         elif self.ego_encoder in ("sde", "mdca"):
             p = self.state_dropout if self.ego_encoder == "sde" else 0.0
-            x_ego, attn = EgoStateAttention(d, self.ego_heads, p, name="ego_encoder")(inputs.ego_state, train)
+            x_ego, attn = EgoStateAttention(d, self.ego_heads, p, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
         else:
             raise ValueError(f"model.ego_encoder must be one of {EGO_ENCODERS}, got {self.ego_encoder!r}")
         type_emb = nn.Embed(len(AGENT_TYPES) + 1, d, embedding_init=small_normal, name="agent_type_emb")
         x_ego = x_ego + type_emb(jnp.full((b,), len(AGENT_TYPES), jnp.int32))
         x_agent = x_agent + type_emb(jnp.clip(inputs.agent_type, 0, len(AGENT_TYPES) - 1))
         # --- map ----------------------------------------------------------------------------
-        x_map, map_valid, overflow = MapEncoder(d, self.map_capacity, self.map_groups, name="map_encoder")(inputs)
+        x_map, map_valid, overflow = MapEncoder(d, self.map_capacity, self.map_groups, dtype=dt, name="map_encoder")(inputs)
         # --- positions ----------------------------------------------------------------------
         ego_pose = inputs.ego_state[:, :3]
         a_pose = jnp.concatenate([inputs.agent_xy[:, :, -1], inputs.agent_yaw[:, :, -1:]], axis=-1)
         pose = jnp.concatenate([ego_pose[:, None], a_pose, inputs.map_pose], axis=1)
         pos_in = jnp.concatenate([pose[..., :2], jnp.cos(pose[..., 2:]), jnp.sin(pose[..., 2:])], axis=-1)
-        pos = Dense(d, name="pos_fc2")(nn.relu(Dense(d, name="pos_fc1")(pos_in)))
+        pos = Dense(d, name="pos_fc2", dtype=dt)(nn.relu(Dense(d, name="pos_fc1", dtype=dt)(pos_in)))
         x = jnp.concatenate([x_ego[:, None], x_agent, x_map], axis=1) + pos
         mask = jnp.concatenate([jnp.ones((b, 1), bool), agent_valid, map_valid], axis=1)
-        x = jnp.where(mask[..., None], x, 0.0)
+        x = jnp.where(mask[..., None], x, 0.0).astype(dt)
         # --- scene encoder ------------------------------------------------------------------
         dpr = np.linspace(0.0, self.drop_path, self.encoder_depth).tolist()
         for i in range(self.encoder_depth):
-            x = TransformerEncoderLayer(d, self.num_heads, self.mlp_ratio, float(dpr[i]), name=f"encoder{i}")(x, mask, train)
-        x = nn.LayerNorm(name="encoder_norm")(x)
+            x = TransformerEncoderLayer(d, self.num_heads, self.mlp_ratio, float(dpr[i]), dtype=dt, name=f"encoder{i}")(x, mask, train)
+        x = nn.LayerNorm(dtype=dt, name="encoder_norm")(x)
         # --- heads --------------------------------------------------------------------------
         ego = x[:, 0]
-        modes = Dense(self.num_modes * d, name="mode_proj")(ego).reshape(b, self.num_modes, d)
+        dense = lambda f, name, use_bias=True: Dense(f, use_bias=use_bias, name=name, dtype=dt)  # noqa: E731
+        norm = lambda name: nn.LayerNorm(dtype=dt, name=name)  # noqa: E731
+        modes = dense(self.num_modes * d, "mode_proj")(ego).reshape(b, self.num_modes, d)
         t = self.future_steps
-        reg = Dense(256, name="reg_fc1")(modes)
-        reg = Dense(t * 4, name="reg_fc2")(nn.relu(nn.LayerNorm(name="reg_norm")(reg)))
-        score = Dense(256, name="score_fc1")(modes)
-        score = Dense(1, name="score_fc2")(nn.relu(nn.LayerNorm(name="score_norm")(score)))
-        ag = Dense(256, use_bias=False, name="agent_fc1")(x[:, 1 : 1 + n])
-        ag = Dense(t * 2, name="agent_fc2")(nn.relu(nn.LayerNorm(name="agent_norm")(ag)))
+        reg = dense(256, "reg_fc1")(modes)
+        reg = dense(t * 4, "reg_fc2")(nn.relu(norm("reg_norm")(reg)))
+        score = dense(256, "score_fc1")(modes)
+        score = dense(1, "score_fc2")(nn.relu(norm("score_norm")(score)))
+        ag = dense(256, "agent_fc1", use_bias=False)(x[:, 1 : 1 + n])
+        ag = dense(t * 2, "agent_fc2")(nn.relu(norm("agent_norm")(ag)))
+        f32 = jnp.float32
         return PlannerOutput(
-            trajectory=reg.reshape(b, self.num_modes, t, 4),
-            logits=score[..., 0],
-            agent_pred=ag.reshape(b, n, t, 2),
+            trajectory=reg.reshape(b, self.num_modes, t, 4).astype(f32),
+            logits=score[..., 0].astype(f32),
+            agent_pred=ag.reshape(b, n, t, 2).astype(f32),
             ego_attention=attn,
             map_overflow=jnp.asarray(overflow, jnp.int32),
         )
