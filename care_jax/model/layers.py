@@ -47,9 +47,10 @@ class DenseCF(nn.Module):
 
 class LayerNormCF(nn.Module):
     """LayerNorm over axis 0 of channel-first activations [C, ...]: flax's nn.LayerNorm (same
-    parameters `scale`, `bias`; eps 1e-6; var = E[x^2] - E[x]^2 clipped at 0), with the two means
-    written as matrix products: XLA CPU runs a reduction over the major axis several times slower
-    than a (memory-bound) matmul doing the same sum."""
+    parameters `scale`, `bias`; eps 1e-6; var = E[x^2] - E[x]^2 clipped at 0). The two means are
+    written as products with a [1, C] averaging row; XLA's simplifier turns them back into
+    reductions over the major axis, which are fast only with `care_jax.xla_setup`'s flag (YNNPACK
+    reduce fusions off; bench/results/model.md)."""
 
     epsilon: float = 1e-6
     dtype: Any = jnp.float32  # output dtype; statistics always in float32 (as flax's LayerNorm)
