@@ -4,6 +4,7 @@ ways to name a preset give the same config, check_config names the bad fields, -
 import dataclasses
 from pathlib import Path
 
+import jax.numpy as jnp
 import pytest
 
 from care_jax import compile_cache, presets
@@ -30,7 +31,9 @@ def test_every_section_is_its_dataclass_defaults():
 def test_planner_defaults_equal_model_config():
     """PlanTF keeps attribute defaults of its own (care_jax/model/planner.py): they must not drift."""
     plantf = {f.name: f.default for f in dataclasses.fields(PlanTF) if f.name in ModelConfig.__dataclass_fields__}
-    assert plantf == dataclasses.asdict(ModelConfig())
+    want = dataclasses.asdict(ModelConfig())
+    assert jnp.dtype(plantf.pop("dtype")) == jnp.dtype(want.pop("dtype"))  # a jnp dtype there, its name here
+    assert plantf == want
     m = build_model(presets.get_config(), map_groups=2)
     assert m.map_groups == 2 and m.future_steps == 80 and m.nat_depths == (2, 2, 2)
 

@@ -117,6 +117,22 @@ def test_workdir_with_a_different_config_is_refused(tmp_path):
         ckpt.write_or_check_config(tmp_path, c2)
 
 
+def test_run_saved_before_a_new_config_field_still_resumes(tmp_path):
+    """A field added to a dataclass after the run was written (here data.min_future_steps) is no
+    difference while it holds its default; set to anything else, it is."""
+    import json
+
+    c = _cfg()
+    ckpt.write_or_check_config(tmp_path, c)
+    saved = json.loads((tmp_path / ckpt.CONFIG_FILE).read_text())
+    del saved["data"]["min_future_steps"]
+    (tmp_path / ckpt.CONFIG_FILE).write_text(json.dumps(saved))
+    ckpt.write_or_check_config(tmp_path, c)
+    c.data.min_future_steps = 10
+    with pytest.raises(ValueError, match="data.min_future_steps: saved '<missing>' vs now 10"):
+        ckpt.write_or_check_config(tmp_path, c)
+
+
 def test_lr_schedule_and_decay_mask(trainer):
     c = _cfg()
     c.train.num_steps, c.train.warmup_steps, c.train.lr, c.train.min_lr = 100, 10, 1e-3, 1e-6

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import jax
 
-from care_jax import compile_cache, presets
+from care_jax import compile_cache, presets, xla_setup
 from care_jax.config_util import ConfigError, load_config
 from care_jax.evaluation import plots, report, runner, splits
 from care_jax.metrics import closed_loop
@@ -181,6 +181,7 @@ def write_gifs(args, planner, results, build, split: str, modes, sim_cfg, out: P
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    xla_setup.configure()  # before the first computation: XLA reads its flags once
     compile_cache.enable(not args.no_compile_cache)
     modes = tuple(m.strip() for m in args.modes.split(",") if m.strip())
     bad = [m for m in modes if m not in runner.MODES]

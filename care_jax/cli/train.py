@@ -27,7 +27,7 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
-from care_jax import compile_cache
+from care_jax import compile_cache, xla_setup
 from care_jax.config_util import ConfigError, load_config
 from care_jax.presets import check_config
 from care_jax.training import checkpoint as ckpt
@@ -87,6 +87,7 @@ def _train(spec: str, argv) -> None:
     del argv
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every save at INFO
     logging.getLogger("care_jax").setLevel(logging.INFO)
+    xla_setup.configure()  # before the first computation: XLA reads its flags once
     compile_cache.enable(FLAGS.compile_cache)
     config = FLAGS.config
     try:

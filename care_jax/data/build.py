@@ -32,7 +32,7 @@ from typing import Any, Callable, Iterable
 import ml_collections
 import numpy as np
 
-from care_jax import compile_cache, datatypes
+from care_jax import compile_cache, datatypes, xla_setup
 from care_jax.config_util import FieldChecks, as_dict, dataclass_from, is_number, load_config
 from care_jax.data import dataset as dataset_lib
 from care_jax.data import convert, nuplan, parallel, scenarionet, synthetic
@@ -449,6 +449,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     backend = "ray" if a.ray or os.environ.get("RAY_ADDRESS") else a.backend
     args = _source_args(p, a)
+    xla_setup.configure()  # before the first computation: XLA reads its flags once
     compile_cache.enable(not a.no_compile_cache)
     try:
         cfg = load_config(a.config) if a.config else None

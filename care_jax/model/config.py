@@ -36,6 +36,7 @@ class ModelConfig:
     map_capacity: int = 0
     map_groups: int = 1
     fpn_tail_only: bool = True  # agent FPN computed only where the output needs it (exact; False = full)
+    dtype: str = "float32"  # computation dtype (bfloat16 on GPU/TPU); parameters stay float32
 
     def __post_init__(self):
         checks = FieldChecks("model", self)
@@ -51,6 +52,7 @@ class ModelConfig:
         checks.need(self.map_capacity >= 0, "map_capacity", ">= 0 (0 = off)")
         checks.need(self.map_groups >= 1, "map_groups", ">= 1")
         checks.need(self.ego_encoder in EGO_ENCODERS, "ego_encoder", f"one of {EGO_ENCODERS}")
+        checks.need(self.dtype in ("float32", "bfloat16", "float16"), "dtype", "float32 | bfloat16 | float16")
         checks.done()
 
     @classmethod

@@ -111,7 +111,8 @@ def build_model(config: Any, map_groups: int | None = None) -> PlanTF:
     model_cfg = ModelConfig.from_config(config.model)
     if map_groups is not None:
         model_cfg = dataclasses.replace(model_cfg, map_groups=map_groups)
-    return PlanTF(**dataclasses.asdict(model_cfg), future_steps=config.features.future_steps)
+    fields = dataclasses.asdict(model_cfg) | {"dtype": jnp.dtype(model_cfg.dtype)}
+    return PlanTF(**fields, future_steps=config.features.future_steps)
 
 
 def best_plan(output: PlannerOutput) -> jax.Array:

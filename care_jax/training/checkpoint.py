@@ -23,6 +23,7 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from care_jax import presets
 from care_jax.inference import BEST, COMMIT_FILE, CONFIG_FILE, PERIODIC  # noqa: F401  (the run layout)
 
 
@@ -100,12 +101,20 @@ def config_to_json(config: ml_collections.ConfigDict) -> str:
     return json.dumps(json.loads(config.to_json_best_effort()), sort_keys=True, indent=1)
 
 
-def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+MISSING = "<missing>"
+
+
+def _diff(a: Any, b: Any, prefix: str = "", defaults: Any = None) -> list[str]:
+    """Fields that differ between a saved config `a` and today's `b`. A field the saved config
+    predates (added to a dataclass since) is no difference while it holds its default value."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
+        d = defaults if isinstance(defaults, dict) else {}
         for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}{k}.")
+            out += _diff(a.get(k, MISSING), b.get(k, MISSING), f"{prefix}{k}.", d.get(k, MISSING))
         return out
+    if a == MISSING and defaults != MISSING and b == defaults:
+        return []
     return [] if a == b else [f"{prefix[:-1]}: saved {a!r} vs now {b!r}"]
 
 
@@ -116,7 +125,7 @@ def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict) -> N
     text = config_to_json(config)
     if path.exists():
         saved = json.loads(path.read_text())
-        diffs = _diff(saved, json.loads(text))
+        diffs = _diff(saved, json.loads(text), defaults=json.loads(config_to_json(presets.default_config())))
         if diffs:
             raise ValueError(
                 f"workdir {workdir} holds a run with a different config ({len(diffs)} field(s) differ: "
