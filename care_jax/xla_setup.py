@@ -32,6 +32,6 @@ def configure(flags: tuple[str, ...] = CPU_FLAGS) -> str:
     extra = [f for f in flags if f.split("=")[0] not in names]
     if extra:
         os.environ["XLA_FLAGS"] = " ".join([current] + extra).strip()
-        log.info("XLA_FLAGS=%s", os.environ["XLA_FLAGS"])
+        log.debug("XLA_FLAGS=%s", os.environ["XLA_FLAGS"])
     return os.environ.get("XLA_FLAGS", "")
 

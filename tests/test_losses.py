@@ -138,6 +138,7 @@ def test_risk_changes_the_chosen_mode_and_gives_no_gradient_to_risk_inputs():
 
 def test_nll_score_without_risk_weight_picks_the_most_likely_mode():
     c = tiny_config("care")
+    c.loss.mode_score = "nll"  # the paper-literal option (the default is expert_ade)
     c.risk.lambda_cvar = 0.0
     x = tiny_batch(c, batch=5)
     out = fake_output(c, x)
