@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from care_jax import inference
+from care_jax import inference, presets
 
 from care_jax.training import checkpoint as ckpt
 from care_jax.training.batches import RandomBatchSource
@@ -127,10 +127,15 @@ def test_run_saved_before_a_new_config_field_still_resumes(tmp_path):
     saved = json.loads((tmp_path / ckpt.CONFIG_FILE).read_text())
     del saved["data"]["min_future_steps"]
     (tmp_path / ckpt.CONFIG_FILE).write_text(json.dumps(saved))
-    ckpt.write_or_check_config(tmp_path, c)
+    with pytest.raises(ValueError, match="data.min_future_steps"):  # without the defaults: a difference
+        ckpt.write_or_check_config(tmp_path, c)
     c.data.min_future_steps = 10
     with pytest.raises(ValueError, match="data.min_future_steps: saved '<missing>' vs now 10"):
-        ckpt.write_or_check_config(tmp_path, c)
+        ckpt.write_or_check_config(tmp_path, c, defaults=presets.default_config())
+    c.data.min_future_steps = 0
+    ckpt.write_or_check_config(tmp_path, c, defaults=presets.default_config())  # accepted, config.json upgraded
+    assert json.loads((tmp_path / ckpt.CONFIG_FILE).read_text())["data"]["min_future_steps"] == 0
+    ckpt.write_or_check_config(tmp_path, c)  # the loop's own check now sees the same config
 
 
 def test_lr_schedule_and_decay_mask(trainer):

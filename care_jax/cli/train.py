@@ -27,7 +27,7 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
-from care_jax import compile_cache, xla_setup
+from care_jax import compile_cache, presets, xla_setup
 from care_jax.config_util import ConfigError, load_config
 from care_jax.presets import check_config
 from care_jax.training import checkpoint as ckpt
@@ -101,7 +101,7 @@ def _train(spec: str, argv) -> None:
             raise SystemExit(f"--resume: no checkpoint found in {workdir}/{ckpt.PERIODIC}")
     if jax.process_index() == 0:
         try:  # before any data or compilation: a refused or unwritable workdir fails in a second
-            ckpt.write_or_check_config(Path(workdir), config)
+            ckpt.write_or_check_config(Path(workdir), config, defaults=presets.default_config())
         except (ValueError, OSError) as e:
             raise SystemExit(f"error: {e}") from None
     log.info("devices: %s (process %d of %d); workdir %s", jax.devices(), jax.process_index(), jax.process_count(),

@@ -23,7 +23,6 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
-from care_jax import presets
 from care_jax.inference import BEST, COMMIT_FILE, CONFIG_FILE, PERIODIC  # noqa: F401  (the run layout)
 
 
@@ -118,23 +117,31 @@ def _diff(a: Any, b: Any, prefix: str = "", defaults: Any = None) -> list[str]:
     return [] if a == b else [f"{prefix[:-1]}: saved {a!r} vs now {b!r}"]
 
 
-def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict) -> None:
+def write_or_check_config(workdir: Path, config: ml_collections.ConfigDict,
+                          defaults: ml_collections.ConfigDict | None = None) -> None:
     """Write the resolved config, or refuse a workdir that holds a different one. Then check the
-    workdir can be written (a probe file): an unwritable or full disk fails here, before step 1."""
+    workdir can be written (a probe file): an unwritable or full disk fails here, before step 1.
+
+    `defaults` (care_jax.presets.default_config()): a field the saved config predates (added to a
+    dataclass since) is no difference while it holds its default; config.json is then rewritten
+    with it, so the run resumes under the full config."""
     path = Path(workdir) / CONFIG_FILE
     text = config_to_json(config)
+    upgrade = False
     if path.exists():
         saved = json.loads(path.read_text())
-        diffs = _diff(saved, json.loads(text), defaults=json.loads(config_to_json(presets.default_config())))
+        now = json.loads(text)
+        diffs = _diff(saved, now, defaults=json.loads(config_to_json(defaults)) if defaults is not None else None)
         if diffs:
             raise ValueError(
                 f"workdir {workdir} holds a run with a different config ({len(diffs)} field(s) differ: "
                 + "; ".join(diffs[:8]) + "). Use another --workdir, or the same config to resume.")
+        upgrade = saved != now
     tmp = path.with_suffix(".json.tmp")
     probe = Path(workdir) / ".write_probe"
     try:
         Path(workdir).mkdir(parents=True, exist_ok=True)
-        if not path.exists():
+        if upgrade or not path.exists():
             tmp.write_text(text)
             tmp.replace(path)
         with open(probe, "wb") as f:  # a checkpoint-sized write would be slow; 64 KiB finds a full disk
