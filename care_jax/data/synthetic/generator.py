@@ -226,22 +226,34 @@ def _route_lanes(scene, res):
 
 
 def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
-    T, P = sizes.num_steps, sizes.lane_points
-    if opts.random_transform:
-        th = rng.uniform(-np.pi, np.pi)
-        off = rng.uniform(-400, 400, 2)
-    else:
-        th, off = 0.0, np.zeros(2)
+    th, off = (rng.uniform(-np.pi, np.pi), rng.uniform(-400, 400, 2)) if opts.random_transform else (0.0, np.zeros(2))
     R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     tf = lambda p: np.asarray(p) @ R.T + off  # noqa: E731
-    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
     w = datatypes.empty_world(sizes)
-    m = scene.map
+    exy, eyaw = _pack_ego(w.ego, res, tf, th)
+    _pack_agents(w.agents, tr, tf, th, ego_center(exy, eyaw), sizes)
+    ego_pts = res.xy[0][::5]
+    r = _pack_lanes(w, scene, res, tf, ego_pts, sizes)
+    _pack_polygons(w, scene.map, tf, ego_pts, sizes)
+    goal = np.array([exy[-1, 0], exy[-1, 1], eyaw[-1]], np.float32)
+    w = w.replace(
+        route=r.replace(goal=goal, has_goal=np.bool_(True)),
+        scenario_id=datatypes.encode_id(f"synthetic-{seed:08d}"),
+        scenario_type=np.int32(datatypes.SCENARIO_TYPES.index(stype)),
+        source=np.int32(datatypes.SOURCES.index("synthetic")),
+        num_valid_steps=np.int32(sizes.num_steps),
+    )
+    return _cast(w)
 
-    # ego
-    e = w.ego
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _pack_ego(e, res, tf, th):
+    """Fill the ego track in place (rotated by th via tf); returns its poses (xy [T, 2], yaw [T])."""
     exy = tf(res.xy[0])
-    eyaw = wrap(res.yaw[0] + th)
+    eyaw = _wrap(res.yaw[0] + th)
     e.xy[:] = exy
     e.yaw[:] = eyaw
     e.vel[:] = np.gradient(exy, DT, axis=0)
@@ -250,21 +262,22 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     speed = res.speed[0]
     e.steer[:] = np.where(speed > 0.2, np.arctan(datatypes.PACIFICA_WHEEL_BASE * yaw_rate / np.maximum(speed, 0.2)), 0.0)
     e.valid[:] = True
-    ec = ego_center(exy, eyaw)
+    return exy, eyaw
 
-    # agents: nearest to the ego first, at most max_agents
+
+def _pack_agents(a, tr, tf, th, ec, sizes):
+    """Fill the agents in place: nearest to the ego centre ec [T, 2] first, at most max_agents."""
     A = len(tr["type"])
-    axy = tf(tr["xy"]) if A else np.zeros((0, T, 2))
+    axy = tf(tr["xy"]) if A else np.zeros((0, sizes.num_steps, 2))
     if A:
         dist = np.where(tr["valid"], np.linalg.norm(axy - ec[None], axis=-1), np.inf).min(1)
         order = np.argsort(dist, kind="stable")[: sizes.max_agents]
     else:
         order = np.zeros(0, np.int64)
-    a = w.agents
     for slot, i in enumerate(order):
         val = tr["valid"][i]
         a.xy[slot] = np.where(val[:, None], axy[i], 0.0)
-        a.yaw[slot] = np.where(val, wrap(tr["yaw"][i] + th), 0.0)
+        a.yaw[slot] = np.where(val, _wrap(tr["yaw"][i] + th), 0.0)
         vel = np.gradient(axy[i], DT, axis=0)
         a.vel[slot] = np.where(val[:, None], vel, 0.0)
         a.length[slot] = np.where(val, tr["length"][i], 0.0)
@@ -273,9 +286,13 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
         a.valid[slot] = val
         a.track_id[slot] = int(i) + 1
 
-    # lanes: route lanes first, then the nearest to the ego's path
+
+def _pack_lanes(w, scene, res, tf, ego_pts, sizes):
+    """Fill the lanes in place (route lanes first, then the nearest to the ego's path ego_pts) and
+    the route's lane list; returns the route (goal not yet set)."""
+    m = scene.map
+    T, P = sizes.num_steps, sizes.lane_points
     route = _route_lanes(scene, res)
-    ego_pts = res.xy[0][::5]
     far = np.array([np.min(np.linalg.norm(ln.pts[::4, None] - ego_pts[None], axis=-1)) for ln in m.lanes])
     rank = np.argsort(far, kind="stable")
     chosen = list(dict.fromkeys([l for l in route if l < len(m.lanes)] + rank.tolist()))[: sizes.max_lanes]
@@ -304,11 +321,14 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     rl = [new_idx[l] for l in route if l in new_idx][: sizes.max_route]
     r.lanes[: len(rl)] = rl
     r.valid[: len(rl)] = True
+    return r
 
-    # crosswalks and drivable polygons
+
+def _pack_polygons(w, m, tf, ego_pts, sizes):
+    """Fill the crosswalks and drivable polygons in place, nearest to the ego's path first."""
     cw = w.crosswalks
     cw_far = [np.min(np.linalg.norm(np.asarray(p).mean(0) - ego_pts, axis=-1)) for p in m.crosswalks]
-    crosswalks = [m.crosswalks[i] for i in np.argsort(cw_far, kind="stable")]  # nearest first
+    crosswalks = [m.crosswalks[i] for i in np.argsort(cw_far, kind="stable")]
     for k, poly in enumerate(crosswalks[: sizes.max_crosswalks]):
         q = min(len(poly), sizes.crosswalk_points)
         cw.polygon[k, :q] = tf(poly[:q])
@@ -323,16 +343,6 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
         dv.polygon[k, :q] = tf(poly)
         dv.point_valid[k, :q] = True
         dv.valid[k] = True
-
-    goal = np.array([exy[-1, 0], exy[-1, 1], eyaw[-1]], np.float32)
-    w = w.replace(
-        route=r.replace(goal=goal, has_goal=np.bool_(True)),
-        scenario_id=datatypes.encode_id(f"synthetic-{seed:08d}"),
-        scenario_type=np.int32(datatypes.SCENARIO_TYPES.index(stype)),
-        source=np.int32(datatypes.SOURCES.index("synthetic")),
-        num_valid_steps=np.int32(T),
-    )
-    return _cast(w)
 
 
 def _cast(w):

@@ -38,11 +38,44 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
     conn = [c for c in m.lanes[in_chain[-1]].succ if m.lanes[c].turn == turn][0]
     ego_lanes = extend_route(m, rng, in_chain + [conn], 1e9)
     line = chain_len(m, in_chain)
-    g_ego = ego_arm % 2
     ego_kw = {}
     if stype == "low_magnitude_speed":
         ego_kw["v_factor"] = (0.3, 0.4)
-    # light schedule and ego start
+    tl, queue_pos, ego_front, ego_v = _lights_and_start(rng, T, mode, line, ego_arm % 2, limit)
+    queue = []  # (centre s, dims) of vehicles waiting ahead of the ego at the line
+    if queue_pos > 0:
+        s_q = line - rng.uniform(1.0, 2.0)
+        for _ in range(queue_pos):
+            dims = car_dims(rng)
+            queue.append((s_q - dims[0] / 2, dims))
+            s_q -= dims[0] + rng.uniform(2.0, 3.0)
+        if mode != "stop_lead":
+            ego_front = s_q + 2.5 - rng.uniform(0.0, 0.5)
+        else:
+            ego_front = min(ego_front, s_q - 10.0)
+    ego_s = ego_front - datatypes.PACIFICA_LENGTH / 2 - datatypes.PACIFICA_REAR_TO_CENTER
+    ego = ego_spec(rng, ego_lanes, ego_s, ego_v, limit, **ego_kw)
+    ego.alat *= TURN_ALAT_FACTOR
+    vehicles = [ego]
+    dens = opts.traffic_gap * (0.6 if stype == "near_multiple_vehicles" else 1.0)
+    vehicles += _junction_traffic(rng, m, arms, n_in, n_out, tl, ego_arm, k, ego_front, queue, limit, dens)
+    if mode == "stop_lead":  # make sure there is a lead just ahead of the ego
+        lane_specs = [sp for sp in vehicles[1:] if sp.lanes[:len(in_chain)] == in_chain and sp.s > ego_front]
+        if not lane_specs:
+            dims = car_dims(rng)
+            s_l = ego_front + rng.uniform(15, 25) + dims[0] / 2
+            lead = agent_spec(rng, extend_route(m, rng, in_chain, line + 250), s_l, ego_v, limit, dims)
+            vehicles.append(lead)
+    if turn == "L" and rng.random() < opts.p_risk:  # oncoming platoon to turn across
+        _oncoming_platoon(rng, m, arms, tl, ego_arm, limit, vehicles)
+    consistent_speeds(vehicles)
+    peds = intersection_peds(rng, m, opts, stype, ego_arm, turn)
+    statics = intersection_statics(rng, m)
+    return Scene(m, vehicles, peds, statics, tl, {})
+
+
+def _lights_and_start(rng, T, mode, line, g_ego, limit):
+    """The light schedule and the ego's start for a mode: (tl, queue_pos, ego_front, ego_v)."""
     if mode == "start_red":
         t_sw = rng.uniform(2.5, 6.0)
         tl = road_map.traffic_light_schedule(rng, T, 0.1, g_ego, t_sw)
@@ -68,22 +101,11 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
         queue_pos = 0
         ego_v = limit * rng.uniform(0.3, 0.6)
         ego_front = line - rng.uniform(25, 45)
-    queue = []  # (centre s, dims) of vehicles waiting ahead of the ego at the line
-    if queue_pos > 0:
-        s_q = line - rng.uniform(1.0, 2.0)
-        for _ in range(queue_pos):
-            dims = car_dims(rng)
-            queue.append((s_q - dims[0] / 2, dims))
-            s_q -= dims[0] + rng.uniform(2.0, 3.0)
-        if mode != "stop_lead":
-            ego_front = s_q + 2.5 - rng.uniform(0.0, 0.5)
-        else:
-            ego_front = min(ego_front, s_q - 10.0)
-    ego_s = ego_front - datatypes.PACIFICA_LENGTH / 2 - datatypes.PACIFICA_REAR_TO_CENTER
-    ego = ego_spec(rng, ego_lanes, ego_s, ego_v, limit, **ego_kw)
-    ego.alat *= TURN_ALAT_FACTOR
-    vehicles = [ego]
-    dens = opts.traffic_gap * (0.6 if stype == "near_multiple_vehicles" else 1.0)
+    return tl, queue_pos, ego_front, ego_v
+
+
+def _junction_traffic(rng, m, arms, n_in, n_out, tl, ego_arm, k, ego_front, queue, limit, dens):
+    """Traffic on every incoming lane (with the queue ahead of the ego) and leaving the junction."""
 
     def incoming(a, kk, red_at0, queue_first=None):
         chain = m.info["arm_ids"][a]["bwd"][kk]
@@ -105,12 +127,13 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
                 sp.v = min(sp.v, math.sqrt(max(2 * 2.0 * (dist - 3.0), 0.0)))
         return specs
 
+    vehicles = []
     for a in arms:
         red0 = tl[a % 2, 0] != 0
         for kk in range(n_in):
             q = None
-            if a == ego_arm and kk == k and queue_pos > 0:
-                q = queue_pos
+            if a == ego_arm and kk == k and queue:
+                q = len(queue)
             vehicles += incoming(a, kk, red0, q)
         for kk in range(n_out):  # traffic leaving the junction
             chain = m.info["arm_ids"][a]["fwd"][kk]
@@ -119,30 +142,23 @@ def intersection_scene(rng, T, opts, turn: str, mode: str, stype: str) -> Scene:
             for sp in out:
                 sp.lanes = list(chain)
             vehicles += out
-    if mode == "stop_lead":  # make sure there is a lead just ahead of the ego
-        lane_specs = [sp for sp in vehicles[1:] if sp.lanes[:len(in_chain)] == in_chain and sp.s > ego_front]
-        if not lane_specs:
-            dims = car_dims(rng)
-            s_l = ego_front + rng.uniform(15, 25) + dims[0] / 2
-            lead = agent_spec(rng, extend_route(m, rng, in_chain, line + 250), s_l, ego_v, limit, dims)
-            vehicles.append(lead)
-    if turn == "L" and rng.random() < opts.p_risk:  # oncoming platoon to turn across
-        opp = (ego_arm + 2) % 4
-        if opp in arms:
-            chain = m.info["arm_ids"][opp]["bwd"][0]
-            ln_line = chain_len(m, chain)
-            existing = [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0]]
-            if not existing:
-                for j in range(int(rng.integers(1, 4))):
-                    dims = car_dims(rng)
-                    s_o = ln_line - rng.uniform(30, 50) - j * rng.uniform(12, 20)
-                    sp = agent_spec(rng, extend_route(m, rng, chain, ln_line + 250, "S"), s_o, limit * 0.8, limit, dims)
-                    sp.v = min(sp.v, math.sqrt(max(2 * 2.0 * (ln_line - s_o - 5), 0.0))) if tl[opp % 2, 0] else sp.v
-                    vehicles.append(sp)
-    consistent_speeds(vehicles)
-    peds = intersection_peds(rng, m, opts, stype, ego_arm, turn)
-    statics = intersection_statics(rng, m)
-    return Scene(m, vehicles, peds, statics, tl, {})
+    return vehicles
+
+
+def _oncoming_platoon(rng, m, arms, tl, ego_arm, limit, vehicles):
+    """Append 1-3 oncoming vehicles for a left turn to cross (if that lane is empty)."""
+    opp = (ego_arm + 2) % 4
+    if opp in arms:
+        chain = m.info["arm_ids"][opp]["bwd"][0]
+        ln_line = chain_len(m, chain)
+        existing = [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0]]
+        if not existing:
+            for j in range(int(rng.integers(1, 4))):
+                dims = car_dims(rng)
+                s_o = ln_line - rng.uniform(30, 50) - j * rng.uniform(12, 20)
+                sp = agent_spec(rng, extend_route(m, rng, chain, ln_line + 250, "S"), s_o, limit * 0.8, limit, dims)
+                sp.v = min(sp.v, math.sqrt(max(2 * 2.0 * (ln_line - s_o - 5), 0.0))) if tl[opp % 2, 0] else sp.v
+                vehicles.append(sp)
 
 
 def crosswalk_line(m, arm, rng, side_sign=None):

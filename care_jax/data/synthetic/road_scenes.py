@@ -57,55 +57,80 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     ego = ego_spec(rng, ego_lanes, ego_start, ego_v, limit, **ego_kw)
     vehicles.append(ego)
     ego_c = ego_start + datatypes.PACIFICA_REAR_TO_CENTER
-    dens = opts.traffic_gap * (0.45 if stype == "near_multiple_vehicles" else 1.0)
-    total = chain_len(m, ego_lanes)
-    slow = stype in ("near_multiple_vehicles", "stationary_in_traffic")
     # the lead of the ego
-    lead = None
     want_lead = stype in ("following_lane_with_lead", "behind_long_vehicle", "stopping_with_lead",
                           "stationary_in_traffic", "low_magnitude_speed") or rng.random() < 0.5
     if stype == "changing_lane":
         want_lead = rng.random() < 0.7
     taken_ego = [(ego_c, datatypes.PACIFICA_LENGTH / 2)]
-    if want_lead:
-        dims = truck_dims(rng) if stype == "behind_long_vehicle" else car_dims(rng)
-        if stype == "stationary_in_traffic":
-            gap, lv = rng.uniform(2.5, 5.0), 0.0
-            ego.v = 0.0
-        elif low:
-            gap, lv = rng.uniform(4.0, 10.0), rng.uniform(0.5, 3.0)
-        else:
-            lv = ego_v * rng.uniform(0.8, 1.1)
-            gap = ego.gap0 + ego.headway * ego_v * rng.uniform(0.9, 2.0) + rng.uniform(0, 10)
-        s_l = ego_c + datatypes.PACIFICA_LENGTH / 2 + gap + dims[0] / 2
-        lead = agent_spec(rng, ego_lanes, s_l, lv, limit, dims)
-        lead.v_des = max(2.0, min(lead.v_des, ego.v_des * rng.uniform(0.6, 0.95)))
-        if low:
-            lead.v_des = rng.uniform(1.5, 4.0)
-        fast = stype in ("high_magnitude_speed", "high_lateral_acceleration")
-        if fast:  # keep the ego near its desired speed: a lead that is about as fast
-            lead.v_des = min(limit * 1.02, ego.v_des * rng.uniform(0.92, 1.02))
-        if stype == "stopping_with_lead":
-            lead.stop_t, lead.stop_b, lead.stop_hold = rng.uniform(2.5, 6.0), rng.uniform(1.5, 3.5), 60.0
-        elif stype == "stationary_in_traffic":
-            lead.stop_t, lead.stop_b, lead.stop_hold = 0.0, 3.0, rng.uniform(5.0, 12.0)
-        elif not fast and rng.random() < opts.p_risk:  # lead braking hard
-            lead.stop_t, lead.stop_b, lead.stop_hold = rng.uniform(2.5, 9.0), rng.uniform(3.0, 4.5), rng.uniform(0.5, 4.0)
-        vehicles.append(lead)
-        taken_ego.append((s_l, dims[0] / 2))
-        if stype == "stationary_in_traffic":  # a jam ahead of the lead
-            s_q = s_l - dims[0] / 2
-            for _ in range(int(rng.integers(2, 6))):
-                d2 = car_dims(rng)
-                s_q += rng.uniform(7.0, 9.0) + d2[0] / 2
-                q = agent_spec(rng, ego_lanes, s_q, 0.0, limit, d2)
-                q.stop_t, q.stop_b, q.stop_hold = 0.0, 3.0, lead.stop_hold - rng.uniform(0.5, 2.0)
-                vehicles.append(q)
-                taken_ego.append((s_q, d2[0] / 2))
-                s_q += d2[0] / 2
-    # traffic on every lane
+    lead = _road_lead(rng, opts, stype, ego, ego_lanes, ego_c, ego_v, limit, vehicles, taken_ego) if want_lead else None
+    vehicles += _road_traffic(rng, m, opts, stype, ego, k, ego_c, limit, lead, want_lead, taken_ego)
+    if stype == "changing_lane":  # leave a gap in the target lane around the ego
+        tchain = ids["fwd"][k - 1 if lc_to > 0 else k + 1]
+        half = rng.uniform(25.0, 40.0)
+        vehicles = [sp for sp in vehicles if sp.lanes[0] != tchain[0] or abs(sp.s - ego_c) > half]
+    # cyclists riding near the right edge of the outer lanes (cars queue behind them)
+    if stype not in ("high_magnitude_speed", "high_lateral_acceleration") and rng.random() < opts.p_bicycle:
+        _road_cyclists(rng, m, k, ego_c, limit, vehicles)
+    # a cut-in from the neighbour lane just ahead of the ego
+    if n_fwd >= 2 and rng.random() < (0.9 if stype in ("near_multiple_vehicles",) else opts.p_risk):
+        _road_cut_in(rng, m, stype, ego, k, lc_to, ego_c, limit, vehicles)
+    consistent_speeds(vehicles)
+    peds, statics = road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles)
+    return Scene(m, vehicles, peds, statics, None, {})
+
+
+def _road_lead(rng, opts, stype, ego, ego_lanes, ego_c, ego_v, limit, vehicles, taken_ego):
+    """Append the ego's lead (and, stationary in traffic, the jam ahead of it) to vehicles and
+    their extents to taken_ego; returns the lead."""
+    low = stype == "low_magnitude_speed"
+    dims = truck_dims(rng) if stype == "behind_long_vehicle" else car_dims(rng)
+    if stype == "stationary_in_traffic":
+        gap, lv = rng.uniform(2.5, 5.0), 0.0
+        ego.v = 0.0
+    elif low:
+        gap, lv = rng.uniform(4.0, 10.0), rng.uniform(0.5, 3.0)
+    else:
+        lv = ego_v * rng.uniform(0.8, 1.1)
+        gap = ego.gap0 + ego.headway * ego_v * rng.uniform(0.9, 2.0) + rng.uniform(0, 10)
+    s_l = ego_c + datatypes.PACIFICA_LENGTH / 2 + gap + dims[0] / 2
+    lead = agent_spec(rng, ego_lanes, s_l, lv, limit, dims)
+    lead.v_des = max(2.0, min(lead.v_des, ego.v_des * rng.uniform(0.6, 0.95)))
+    if low:
+        lead.v_des = rng.uniform(1.5, 4.0)
+    fast = stype in ("high_magnitude_speed", "high_lateral_acceleration")
+    if fast:  # keep the ego near its desired speed: a lead that is about as fast
+        lead.v_des = min(limit * 1.02, ego.v_des * rng.uniform(0.92, 1.02))
+    if stype == "stopping_with_lead":
+        lead.stop_t, lead.stop_b, lead.stop_hold = rng.uniform(2.5, 6.0), rng.uniform(1.5, 3.5), 60.0
+    elif stype == "stationary_in_traffic":
+        lead.stop_t, lead.stop_b, lead.stop_hold = 0.0, 3.0, rng.uniform(5.0, 12.0)
+    elif not fast and rng.random() < opts.p_risk:  # lead braking hard
+        lead.stop_t, lead.stop_b, lead.stop_hold = rng.uniform(2.5, 9.0), rng.uniform(3.0, 4.5), rng.uniform(0.5, 4.0)
+    vehicles.append(lead)
+    taken_ego.append((s_l, dims[0] / 2))
+    if stype == "stationary_in_traffic":  # a jam ahead of the lead
+        s_q = s_l - dims[0] / 2
+        for _ in range(int(rng.integers(2, 6))):
+            d2 = car_dims(rng)
+            s_q += rng.uniform(7.0, 9.0) + d2[0] / 2
+            q = agent_spec(rng, ego_lanes, s_q, 0.0, limit, d2)
+            q.stop_t, q.stop_b, q.stop_hold = 0.0, 3.0, lead.stop_hold - rng.uniform(0.5, 2.0)
+            vehicles.append(q)
+            taken_ego.append((s_q, d2[0] / 2))
+            s_q += d2[0] / 2
+    return lead
+
+
+def _road_traffic(rng, m, opts, stype, ego, k, ego_c, limit, lead, want_lead, taken_ego):
+    """Traffic on every lane of both directions (followers behind the ego on its own lane)."""
+    low = stype == "low_magnitude_speed"
+    slow = stype in ("near_multiple_vehicles", "stationary_in_traffic")
+    dens = opts.traffic_gap * (0.45 if stype == "near_multiple_vehicles" else 1.0)
+    total = chain_len(m, m.info["ids"]["fwd"][k])
+    vehicles = []
     for direction in ("fwd", "bwd"):
-        for kk, chain in enumerate(ids[direction]):
+        for kk, chain in enumerate(m.info["ids"][direction]):
             taken = list(taken_ego) if (direction == "fwd" and kk == k) else []
             sp_v = rng.uniform(2.0, 6.0) if slow else (rng.uniform(0.5, 3.0) if low else None)
             # only where traffic can meet the ego within the scenario (keeps the simulation small)
@@ -126,48 +151,48 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
                 for o in out:
                     o.v_des = min(o.v_des, rng.uniform(2.0, 7.0))
             vehicles += out
-    if stype == "changing_lane":  # leave a gap in the target lane around the ego
-        tchain = ids["fwd"][k - 1 if lc_to > 0 else k + 1]
-        half = rng.uniform(25.0, 40.0)
-        vehicles = [sp for sp in vehicles if sp.lanes[0] != tchain[0] or abs(sp.s - ego_c) > half]
-    # cyclists riding near the right edge of the outer lanes (cars queue behind them)
-    if stype not in ("high_magnitude_speed", "high_lateral_acceleration") and rng.random() < opts.p_bicycle:
-        for direction, kk in (("fwd", n_fwd - 1), ("bwd", n_bwd - 1)):
-            if rng.random() < 0.5:
-                continue
-            chain = ids[direction][kk]
-            occupied = [sp.s for sp in vehicles if sp.lanes[0] == chain[0]]
-            for _ in range(8):
-                s_b = rng.uniform(max(5.0, ego_c - 60.0) if direction == "fwd" else 5.0, total - 60.0)
-                if direction == "fwd" and kk == k and s_b < ego_c + 20.0:
-                    continue  # never right in front of / under the ego
-                if all(abs(s_b - o) > 15.0 for o in occupied):
-                    bike = agent_spec(rng, chain, s_b, rng.uniform(3.0, 5.5), limit, (rng.uniform(1.6, 1.9), rng.uniform(0.6, 0.8)),
-                                      agent_type=datatypes.BICYCLE, lat0=-(width / 2 - 0.7))
-                    bike.v_des = rng.uniform(4.0, 6.5)
-                    vehicles.append(bike)
-                    break
-    # a cut-in from the neighbour lane just ahead of the ego
-    if n_fwd >= 2 and rng.random() < (0.9 if stype in ("near_multiple_vehicles",) else opts.p_risk):
-        nb = k - 1 if k > 0 else k + 1
-        if stype == "changing_lane" and lc_to is not None:  # the cutter comes from the other side
-            nb = k + 1 if lc_to > 0 else k - 1
-        side = 1 if nb < k else -1  # slot seen from the cutter: moving toward the ego lane
-        chain = ids["fwd"][nb] if 0 <= nb < n_fwd else None
-        dims = car_dims(rng)
-        s_c = ego_c + rng.uniform(0.0, 12.0)
-        clash = chain is None or [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0] and abs(sp.s - s_c) < dims[0] / 2 + sp.length / 2 + 6]
-        if not clash:
-            cut = agent_spec(rng, chain, s_c, max(ego.v, 1.0) * rng.uniform(0.95, 1.15), limit, dims)
-            cut.v_des = min(limit * 1.05, max(ego.v_des, 2.0) * rng.uniform(0.95, 1.1))  # stays near the ego
-            cut.lc_to, cut.lc_slot = -side * width, -side
-            cut.lc_tmin, cut.lc_dur = rng.uniform(0.5, 6.0), rng.uniform(2.5, 4.0)
-            cut.lc_rear_gap, cut.lc_rear_time, cut.lc_front_gap = rng.uniform(3.0, 6.0), 0.5, 5.0
-            cut.lc_need_ego_behind = True
-            vehicles.append(cut)
-    consistent_speeds(vehicles)
-    peds, statics = road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles)
-    return Scene(m, vehicles, peds, statics, None, {})
+    return vehicles
+
+
+def _road_cyclists(rng, m, k, ego_c, limit, vehicles):
+    """Append up to one cyclist per outer lane, near its right edge, to vehicles."""
+    ids, width = m.info["ids"], m.info["width"]
+    total = chain_len(m, ids["fwd"][k])
+    for direction, kk in (("fwd", m.info["n_fwd"] - 1), ("bwd", m.info["n_bwd"] - 1)):
+        if rng.random() < 0.5:
+            continue
+        chain = ids[direction][kk]
+        occupied = [sp.s for sp in vehicles if sp.lanes[0] == chain[0]]
+        for _ in range(8):
+            s_b = rng.uniform(max(5.0, ego_c - 60.0) if direction == "fwd" else 5.0, total - 60.0)
+            if direction == "fwd" and kk == k and s_b < ego_c + 20.0:
+                continue  # never right in front of / under the ego
+            if all(abs(s_b - o) > 15.0 for o in occupied):
+                bike = agent_spec(rng, chain, s_b, rng.uniform(3.0, 5.5), limit, (rng.uniform(1.6, 1.9), rng.uniform(0.6, 0.8)),
+                                  agent_type=datatypes.BICYCLE, lat0=-(width / 2 - 0.7))
+                bike.v_des = rng.uniform(4.0, 6.5)
+                vehicles.append(bike)
+                break
+
+
+def _road_cut_in(rng, m, stype, ego, k, lc_to, ego_c, limit, vehicles):
+    """Append a vehicle that cuts in from the neighbour lane just ahead of the ego (if there is room)."""
+    nb = k - 1 if k > 0 else k + 1
+    if stype == "changing_lane" and lc_to is not None:  # the cutter comes from the other side
+        nb = k + 1 if lc_to > 0 else k - 1
+    side = 1 if nb < k else -1  # slot seen from the cutter: moving toward the ego lane
+    chain = m.info["ids"]["fwd"][nb] if 0 <= nb < m.info["n_fwd"] else None
+    dims = car_dims(rng)
+    s_c = ego_c + rng.uniform(0.0, 12.0)
+    clash = chain is None or [sp for sp in vehicles[1:] if sp.lanes[0] == chain[0] and abs(sp.s - s_c) < dims[0] / 2 + sp.length / 2 + 6]
+    if not clash:
+        cut = agent_spec(rng, chain, s_c, max(ego.v, 1.0) * rng.uniform(0.95, 1.15), limit, dims)
+        cut.v_des = min(limit * 1.05, max(ego.v_des, 2.0) * rng.uniform(0.95, 1.1))  # stays near the ego
+        cut.lc_to, cut.lc_slot = -side * m.info["width"], -side
+        cut.lc_tmin, cut.lc_dur = rng.uniform(0.5, 6.0), rng.uniform(2.5, 4.0)
+        cut.lc_rear_gap, cut.lc_rear_time, cut.lc_front_gap = rng.uniform(3.0, 6.0), 0.5, 5.0
+        cut.lc_need_ego_behind = True
+        vehicles.append(cut)
 
 
 def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
