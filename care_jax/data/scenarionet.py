@@ -4,7 +4,8 @@ Reading is safe: a restricted unpickler admits only numpy array/scalar reconstru
 numpy.dtype, collections.defaultdict, builtins.int and the plain containers that pickle builds
 natively; anything else (e.g. os.system) raises ScenarioNetError naming the file and the global.
 
-Conversion choices (documented in docs/data.md; format notes in research/scenarionet_format.md):
+Conversion choices (documented in docs/data.md; the format is MetaDrive's ScenarioDescription, see
+metadrive/scenario/scenario_description.py and the ScenarioNet documentation):
 * Frame: world coordinates are re-centred on the ego position at "now" (float32 precision; WOMD
   coordinates reach 1e4 m). The removed offset is returned by `load_with_origin`.
 * Time: world index `sizes.now` (20) = the scene's `metadata.current_time_index` when it is > 0;
@@ -45,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 
 MPH = 0.44704
 DEFAULT_HALF_WIDTH = 1.75
@@ -100,28 +101,11 @@ def read_raw(path) -> dict:
     return obj
 
 
-# ---------------------------------------------------------------------------------------------
-# small geometry helpers (NumPy, float64)
-# ---------------------------------------------------------------------------------------------
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _xy(a) -> np.ndarray:
     arr = np.asarray(a, np.float64)
     if arr.ndim != 2 or arr.shape[0] == 0:
         return np.zeros((0, 2))
     return arr[:, :2]
-
-
-def _resample_spacing(pts: np.ndarray, spacing: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(math.ceil(s[-1] / spacing)) + 1, 2)
-    q = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(q, s, pts[:, 0]), np.interp(q, s, pts[:, 1])], -1), q, s
 
 
 def _nearest_on_polyline(p: np.ndarray, line: np.ndarray):
@@ -149,10 +133,6 @@ def _min_rect(poly: np.ndarray) -> np.ndarray:
     return np.asarray(r.exterior.coords)[:4] if r.geom_type == "Polygon" else poly[:4]
 
 
-# ---------------------------------------------------------------------------------------------
-# conversion
-# ---------------------------------------------------------------------------------------------
-
 _AGENT_TYPES = {"VEHICLE": datatypes.VEHICLE, "PEDESTRIAN": datatypes.PEDESTRIAN, "CYCLIST": datatypes.BICYCLE, "OTHER": datatypes.STATIC,
                 "TRAFFIC_CONE": datatypes.STATIC, "TRAFFIC_BARRIER": datatypes.STATIC, "TRAFFIC_OBJECT": datatypes.STATIC}
 _LIGHT_STR = {"LANE_STATE_STOP": datatypes.TL_RED, "LANE_STATE_ARROW_STOP": datatypes.TL_RED,
@@ -169,7 +149,7 @@ def _track_arrays(tr: dict, T: int, name: str, tid: str):
     if not isinstance(st, dict) or "position" not in st or "heading" not in st:
         raise ScenarioNetError(f"{name}: track {tid!r} lacks state.position / state.heading")
     pos = np.asarray(st["position"], np.float64).reshape(T, -1)[:, :2]
-    yaw = _wrap(np.asarray(st["heading"], np.float64).reshape(T))
+    yaw = np_geometry.wrap_angle(np.asarray(st["heading"], np.float64).reshape(T))
     vel = np.asarray(st["velocity"], np.float64).reshape(T, 2) if "velocity" in st else np.zeros((T, 2))
     if "size" in st:
         size = np.asarray(st["size"], np.float64).reshape(T, -1)
@@ -287,12 +267,10 @@ def _convert(raw: dict, sizes: datatypes.WorldSizes, name: str, spacing: float):
     r2c, wb = datatypes.PACIFICA_REAR_TO_CENTER, datatypes.PACIFICA_WHEEL_BASE
     heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
     # WOMD (and most converters) give the ego BOX CENTRE; nuScenes' ego pose is already the rear axle
-    rear = pos - origin - (0.0 if dataset == "nuscenes" else r2c) * heading
+    rear = np_geometry.box_center(pos - origin, yaw, -(0.0 if dataset == "nuscenes" else r2c))
     speed = np.sum(vel * heading, -1)
     accel = np.where(valid, np.gradient(speed) / 0.1, 0.0) if Ts > 1 else np.zeros(Ts)
-    yaw_rate = np.gradient(np.unwrap(yaw)) / 0.1 if Ts > 1 else np.zeros(Ts)
-    steer = np.where(np.abs(speed) > 0.2, np.arctan(yaw_rate * wb / np.maximum(np.abs(speed), 0.2)), 0.0)
-    steer = np.clip(steer, -2 * np.pi / 3, 2 * np.pi / 3)
+    steer = np_geometry.steer_angle(np_geometry.yaw_rate(yaw, 0.1), speed, wb)
     e_valid = _window(valid, offset, Tw, False)
     m = lambda x: np.where(e_valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0).astype(np.float32)  # noqa: E731
     w = w.replace(ego=w.ego.replace(
@@ -363,7 +341,9 @@ def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, off
     chunks = []  # one dict per chunk: key, c (chunk index), pts, left, right, ...
     for key, (f, pts_world) in lanes.items():
         pts_src = pts_world - origin
-        pts, q, s_src = _resample_spacing(pts_src, spacing)
+        s_src = np_geometry.arc_length(pts_src)
+        pts = np_geometry.resample_spacing(pts_src, spacing)
+        q = np.linspace(0.0, s_src[-1], len(pts))  # arc length of each resampled point
         src_index = np.clip(np.searchsorted(s_src, q), 0, len(pts_src) - 1)
         polygon = f.get("polygon")
         half = DEFAULT_HALF_WIDTH
@@ -499,7 +479,7 @@ def _fill_route(w, sizes):
         proj = a[None] + t[..., None] * ab[None]
         d = np.linalg.norm(proj - p[:, None, None], axis=-1)
         head = np.arctan2(ab[..., 1], ab[..., 0])
-        aligned = np.abs(_wrap(head[None] - e.yaw[steps][:, None, None])) < math.pi / 4
+        aligned = np.abs(np_geometry.wrap_angle(head[None] - e.yaw[steps][:, None, None])) < math.pi / 4
         d = np.where(seg_ok[None] & aligned, d, np.inf).min(-1)  # [S, L]
         best = d.argmin(1)
         for si, b in enumerate(best):
