@@ -10,7 +10,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from care_jax import geometry
+from care_jax import geometry, np_geometry
 from care_jax import datatypes
 from care_jax.data.synthetic import checks
 from care_jax.data.synthetic import road_map
@@ -170,7 +170,7 @@ def test_light_schedule_never_greens_both_groups():
 
 
 def test_quintic_connector_has_zero_end_curvature():
-    pts = road_map.resample_uniform(road_map.quintic_bezier((0, 0), 0.0, (15, 15), np.pi / 2, 400), 0.25)
+    pts = np_geometry.resample_spacing(road_map.quintic_bezier((0, 0), 0.0, (15, 15), np.pi / 2, 400), 0.25)
     hd = np.unwrap(np.arctan2(*np.diff(pts, axis=0).T[::-1]))
     kappa = np.diff(hd) / 0.25
     assert abs(kappa[0]) < 0.01 and abs(kappa[-1]) < 0.01

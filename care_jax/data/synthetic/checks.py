@@ -8,14 +8,14 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import savgol_filter
 
-from care_jax import datatypes
-from care_jax.data.synthetic.generator import boxes_overlap, ego_center
+from care_jax import datatypes, np_geometry
+from care_jax.data.synthetic.generator import boxes_overlap
 
 DT = 0.1
 
 
 def ego_box_corners(w):
-    c = ego_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float), float(w.ego.rear_to_center))
+    c = np_geometry.box_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float), float(w.ego.rear_to_center))
     return _corners(c, np.asarray(w.ego.yaw, float), float(w.ego.length), float(w.ego.width))
 
 
@@ -51,7 +51,7 @@ def box_distances(w):
         return d.min((-1, -2))
 
     d = np.minimum(one_way(ek, ak), one_way(ak, ek))
-    c = ego_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float), float(w.ego.rear_to_center))
+    c = np_geometry.box_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float), float(w.ego.rear_to_center))
     ov = boxes_overlap(c[None], np.asarray(w.ego.yaw)[None], float(w.ego.length), float(w.ego.width),
                        np.asarray(a.xy), np.asarray(a.yaw), np.asarray(a.length), np.asarray(a.width))
     d = np.where(ov, 0.0, d)

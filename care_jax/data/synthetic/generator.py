@@ -5,7 +5,7 @@
 
 Each call builds a procedural map (multi-lane roads with curves, or a signalised 3/4-way
 intersection with crosswalks), simulates the expert ego together with IDM-driven traffic and
-pedestrians (synth_sim.py), checks the result and packs it into a NumPy `World` that passes
+pedestrians (simulation.py), checks the result and packs it into a NumPy `World` that passes
 `validate_world`. Deterministic per seed: all randomness comes from np.random.default_rng(seed).
 
 Checks before a world is returned: the ego box never overlaps an agent box (if an attempt
@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 from care_jax.config_util import dataclass_from
 from care_jax.data.synthetic import road_map
 from care_jax.data.synthetic.scenarios import make_scene
@@ -125,10 +125,6 @@ def boxes_overlap(c1, y1, l1, w1, c2, y2, l2, w2):
     return ~sep
 
 
-def ego_center(xy, yaw, r2c=datatypes.PACIFICA_REAR_TO_CENTER):
-    return xy + r2c * np.stack([np.cos(yaw), np.sin(yaw)], -1)
-
-
 def _agent_tracks(scene, res, T):
     """All non-ego agents as arrays [A, T] (vehicles, then parked/static objects, then pedestrians)."""
     veh = scene.vehicles[1:]
@@ -162,7 +158,7 @@ def _ego_collisions(res, tr):
     """[A] bool: agent overlaps the ego box at some valid step."""
     if len(tr["type"]) == 0:
         return np.zeros(0, bool)
-    c = ego_center(res.xy[0], res.yaw[0])
+    c = np_geometry.box_center(res.xy[0], res.yaw[0], datatypes.PACIFICA_REAR_TO_CENTER)
     ov = boxes_overlap(c[None], res.yaw[0][None], datatypes.PACIFICA_LENGTH, datatypes.PACIFICA_WIDTH,
                        tr["xy"], tr["yaw"], tr["length"][:, None], tr["width"][:, None])
     return np.any(ov & tr["valid"], axis=1)
@@ -191,13 +187,6 @@ def _initial_overlaps(res, tr):
 # ---------------------------------------------------------------------------------------------
 # packing into a World
 # ---------------------------------------------------------------------------------------------
-
-
-def _resample(pts, num):
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    s = np.linspace(0, cum[-1], num)
-    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
 
 
 def _route_lanes(scene, res):
@@ -231,7 +220,7 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     tf = lambda p: np.asarray(p) @ R.T + off  # noqa: E731
     w = datatypes.empty_world(sizes)
     exy, eyaw = _pack_ego(w.ego, res, tf, th)
-    _pack_agents(w.agents, tr, tf, th, ego_center(exy, eyaw), sizes)
+    _pack_agents(w.agents, tr, tf, th, np_geometry.box_center(exy, eyaw, datatypes.PACIFICA_REAR_TO_CENTER), sizes)
     ego_pts = res.xy[0][::5]
     r = _pack_lanes(w, scene, res, tf, ego_pts, sizes)
     _pack_polygons(w, scene.map, tf, ego_pts, sizes)
@@ -246,21 +235,15 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     return _cast(w)
 
 
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _pack_ego(e, res, tf, th):
     """Fill the ego track in place (rotated by th via tf); returns its poses (xy [T, 2], yaw [T])."""
     exy = tf(res.xy[0])
-    eyaw = _wrap(res.yaw[0] + th)
+    eyaw = np_geometry.wrap_angle(res.yaw[0] + th)
     e.xy[:] = exy
     e.yaw[:] = eyaw
     e.vel[:] = np.gradient(exy, DT, axis=0)
     e.accel[:] = res.accel[0]
-    yaw_rate = np.gradient(np.unwrap(eyaw), DT)
-    speed = res.speed[0]
-    e.steer[:] = np.where(speed > 0.2, np.arctan(datatypes.PACIFICA_WHEEL_BASE * yaw_rate / np.maximum(speed, 0.2)), 0.0)
+    e.steer[:] = np_geometry.steer_angle(np_geometry.yaw_rate(eyaw, DT), res.speed[0], datatypes.PACIFICA_WHEEL_BASE)
     e.valid[:] = True
     return exy, eyaw
 
@@ -277,7 +260,7 @@ def _pack_agents(a, tr, tf, th, ec, sizes):
     for slot, i in enumerate(order):
         val = tr["valid"][i]
         a.xy[slot] = np.where(val[:, None], axy[i], 0.0)
-        a.yaw[slot] = np.where(val, _wrap(tr["yaw"][i] + th), 0.0)
+        a.yaw[slot] = np.where(val, np_geometry.wrap_angle(tr["yaw"][i] + th), 0.0)
         vel = np.gradient(axy[i], DT, axis=0)
         a.vel[slot] = np.where(val[:, None], vel, 0.0)
         a.length[slot] = np.where(val, tr["length"][i], 0.0)
@@ -301,7 +284,7 @@ def _pack_lanes(w, scene, res, tf, ego_pts, sizes):
     ln_w = w.lanes
     for k, old in enumerate(chosen):
         lane = m.lanes[old]
-        c = _resample(lane.pts, P)
+        c = np_geometry.resample(lane.pts, P)
         nrm = road_map.left_normals(c)
         ln_w.centerline[k] = tf(c)
         ln_w.left[k] = tf(c + lane.width / 2 * nrm)

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from care_jax import np_geometry
 from care_jax.data.synthetic.road_map import RoadMap
 
 DS_PATH = 0.5
@@ -140,7 +141,7 @@ def connector_conflicts(m: RoadMap):
             p, q = np.unravel_index(np.argmin(d), d.shape)
             ha = np.arctan2(*np.diff(la.pts[max(p - 1, 0):p + 2], axis=0).mean(0)[::-1])
             hb = np.arctan2(*np.diff(lb.pts[max(q - 1, 0):q + 2], axis=0).mean(0)[::-1])
-            aligned = abs((ha - hb + np.pi) % (2 * np.pi) - np.pi) < math.radians(35)
+            aligned = abs(np_geometry.wrap_angle(ha - hb)) < math.radians(35)
             diverge = np.linalg.norm(la.pts[0] - lb.pts[0]) < 0.5
             a_first = (rank[la.turn], a) < (rank[lb.turn], b)  # right of way: S > R > L, then index
             out[(a, b)] = (la.cum[ia[0]], la.cum[ia[-1]], lb.cum[ib[0]], lb.cum[ib[-1]], aligned, diverge, a_first)

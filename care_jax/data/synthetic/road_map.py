@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from care_jax import np_geometry
+
 DS = 1.0  # dense spacing of reference lines, m
 # Junction box radius beyond the half-width of the arms, m. 6 m (was 2 m) widens every junction
 # turn by 4 m of radius (crosswalks and stop lines move out with the box): nuPlan's LQR tracker
@@ -156,14 +158,6 @@ def quintic_bezier(p0, h0, p5, h1, num: int = 40) -> np.ndarray:
     return sum(coef[i] * u ** i * (1 - u) ** (5 - i) * ctrl[i] for i in range(6))
 
 
-def resample_uniform(pts: np.ndarray, ds: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(2, int(math.ceil(cum[-1] / ds)) + 1)
-    s = np.linspace(0, cum[-1], n)
-    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
-
-
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """Monotone-chain convex hull, counter-clockwise."""
     pts = sorted(map(tuple, np.asarray(points, float)))
@@ -263,7 +257,7 @@ def build_intersection(rng: np.random.Generator, n_arms: int, n_in: int, n_out: 
                 p0, p1 = m.lanes[src].pts[-1], m.lanes[dst].pts[0]
                 h0 = angles[a] + math.pi
                 h1 = angles[b]
-                pts = resample_uniform(quintic_bezier(p0, h0, p1, h1, 60), 0.5)
+                pts = np_geometry.resample_spacing(quintic_bezier(p0, h0, p1, h1, 60), 0.5)
                 cid = m.add(Lane(pts, width, limit, connector=True, tl_group=a % 2, arm_in=a, arm_out=b,
                                  turn=turn, succ=[dst], group=("conn", a, b)))
                 m.lanes[src].succ.append(cid)

@@ -26,6 +26,7 @@ import types
 
 import numpy as np
 
+from care_jax import np_geometry
 from care_jax.data.synthetic import constraints
 from care_jax.data.synthetic.paths import (DS_PATH, build_paths, connector_conflicts, lane_frames, path_lookup,
                                            ped_entries, speed_profile, zone_entries)
@@ -291,7 +292,7 @@ def _trajectories(paths, S_h, V_h, A_h, D_h, DD_h, c_off, L, lane_w, pa, pb, ple
     nrm = np.stack([-np.sin(hd), np.cos(hd)], -1)
     xy = xy + D_h[..., None] * nrm
     yaw = hd + np.arctan2(DD_h, np.maximum(V_h * (1 - kap * D_h), 0.5))
-    yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+    yaw = np_geometry.wrap_angle(yaw)
     sc = S_h + c_off[:, None]
     valid = sc < paths["length"][:, None] + 5.0
     rows = np.arange(S_h.shape[0])[:, None]
