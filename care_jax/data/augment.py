@@ -1,4 +1,5 @@
-"""PlanTF's state-perturbation augmentation on ModelInputs (research/plantf.md §6).
+"""PlanTF's state-perturbation augmentation on ModelInputs (github.com/jchengai/planTF,
+`src/data_augmentation/state_perturbation.py`).
 
 With probability `prob`, uniform noise is added to the ego pose (x, y, yaw, in the ego frame) and
 state (v, a, steer); v is clipped at >= 0. The sample is kept unchanged if the perturbed ego box

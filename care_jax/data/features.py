@@ -2,7 +2,8 @@
 
 One pure jnp function, `build(world, t)`, serves the training samples AND the closed-loop
 simulator (which calls it inside `lax.scan` with a traced `t`), so the two cannot drift.
-Semantics follow PlanTF's feature builder (research/plantf.md §1) with static shapes:
+Semantics follow PlanTF's feature builder (github.com/jchengai/planTF,
+`src/feature_builders/nuplan_feature_builder.py`) with static shapes:
 
 * frame: origin = ego rear axle at t, x along the ego heading; headings are wrapped to [-pi, pi).
 * ego_state = (0, 0, 0, v, a, steer): v = ego.vel[t] rotated into the ego frame (x component).

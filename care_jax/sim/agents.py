@@ -1,10 +1,11 @@
 """Other road users in the closed-loop simulation.
 
 * Non-reactive (NR-CLS): every track is replayed from the log (`log_replay`).
-* Reactive (R-CLS), after nuPlan's `IDMAgents` (research/nuplan.md §4.3): the VEHICLES present at the
-  simulation start are driven by the Intelligent Driver Model along their own logged path;
-  pedestrians and static objects are replayed open-loop; bicycles are removed (as nuPlan's
-  reactive scene has none); vehicles that appear later in the log never appear (as in nuPlan).
+* Reactive (R-CLS), after nuPlan's `IDMAgents` (nuplan-devkit `nuplan/planning/simulation/observation/idm/`,
+  config `idm_agents_observation.yaml`): the VEHICLES present at the simulation start are driven by
+  the Intelligent Driver Model along their own logged path; pedestrians and static objects are
+  replayed open-loop; bicycles are removed (as nuPlan's reactive scene has none); vehicles that
+  appear later in the log never appear (as in nuPlan).
   Red lane connectors stop IDM agents at their entry (nuPlan's IDM agent manager puts red
   connectors into the agents' occupancy map): `red_stop_gap`.
 
