@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 
 AGENT_COLORS = {datatypes.VEHICLE: "#1f77b4", datatypes.PEDESTRIAN: "#d62728", datatypes.BICYCLE: "#2ca02c", datatypes.STATIC: "#7f7f7f"}
 TL_COLORS = {datatypes.TL_GREEN: "#2ca02c", datatypes.TL_YELLOW: "#ffbf00", datatypes.TL_RED: "#d62728"}
@@ -100,7 +100,7 @@ def draw_world(ax, world, t=None, sim_log=None, highlight_ego=True, radius=None)
     ev = e.valid
     ax.plot(e.xy[ev, 0], e.xy[ev, 1], color="#ff7f0e", lw=1.2, zorder=3, label="ego log")
     if bool(ev[t]):
-        ctr = e.xy[t] + float(e.rear_to_center) * np.array([np.cos(e.yaw[t]), np.sin(e.yaw[t])])
+        ctr = np_geometry.box_center(e.xy[t], e.yaw[t], float(e.rear_to_center))
         ax.add_patch(Polygon(_box(ctr, e.yaw[t], float(e.length), float(e.width)), closed=True,
                              fc="#ff7f0e" if highlight_ego else "#1f77b4", ec="k", lw=0.8, alpha=0.9, zorder=6))
     if bool(wd.route.has_goal):
@@ -112,7 +112,7 @@ def draw_world(ax, world, t=None, sim_log=None, highlight_ego=True, radius=None)
         k = int(np.clip(t - now, 0, sl.ego_xy.shape[0] - 1))
         sv = np.asarray(sl.valid, bool)
         ax.plot(sl.ego_xy[sv, 0], sl.ego_xy[sv, 1], color="#9467bd", lw=1.2, zorder=3, label="ego sim")
-        ctr = sl.ego_xy[k] + float(e.rear_to_center) * np.array([np.cos(sl.ego_yaw[k]), np.sin(sl.ego_yaw[k])])
+        ctr = np_geometry.box_center(sl.ego_xy[k], sl.ego_yaw[k], float(e.rear_to_center))
         ax.add_patch(Polygon(_box(ctr, sl.ego_yaw[k], float(e.length), float(e.width)), closed=True,
                              fc="#9467bd", ec="k", lw=0.8, alpha=0.8, zorder=7))
         for i in np.nonzero(np.asarray(sl.agent_valid)[:, k])[0]:
@@ -216,7 +216,7 @@ def running_subscores(events: dict, k: int) -> str:
 
 def _ego_center(log, k, e):
     yaw = float(log.ego_yaw[k])
-    return log.ego_xy[k] + float(e.rear_to_center) * np.array([np.cos(yaw), np.sin(yaw)]), yaw
+    return np_geometry.box_center(log.ego_xy[k], yaw, float(e.rear_to_center)), yaw
 
 
 def draw_frame(ax, world, log, k: int, events: dict | None = None, window: float = 70.0) -> tuple[float, float]:
@@ -239,7 +239,7 @@ def draw_frame(ax, world, log, k: int, events: dict | None = None, window: float
     ev_ok = e.valid & (np.arange(T) < int(wd.num_valid_steps))
     ax.plot(e.xy[ev_ok, 0], e.xy[ev_ok, 1], "--", color="k", lw=1.0, zorder=3)
     if ev_ok[t]:
-        ectr = e.xy[t] + float(e.rear_to_center) * np.array([np.cos(e.yaw[t]), np.sin(e.yaw[t])])
+        ectr = np_geometry.box_center(e.xy[t], e.yaw[t], float(e.rear_to_center))
         ax.add_patch(Polygon(_box(ectr, e.yaw[t], float(e.length), float(e.width)), closed=True, fc="none", ec="k",
                              ls="--", lw=0.9, zorder=5))
     sv = np.asarray(lg.valid, bool)[: k + 1]

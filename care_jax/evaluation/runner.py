@@ -84,7 +84,7 @@ def clearance(world: datatypes.World, log: SimLog) -> jax.Array:
     """Per-step clearance [S] (m): min over valid agents of centre distance minus both boxes'
     half diagonals (a conservative gap; 50 m where no agent)."""
     e = world.ego
-    c = log.ego_xy + e.rear_to_center * jnp.stack([jnp.cos(log.ego_yaw), jnp.sin(log.ego_yaw)], -1)  # [S, 2]
+    c = geometry.box_center(log.ego_xy, log.ego_yaw, e.rear_to_center)  # [S, 2]
     r_e = 0.5 * jnp.hypot(e.length, e.width)
     r_a = 0.5 * jnp.hypot(log.agent_length, log.agent_width)  # the simulated boxes
     d = jnp.linalg.norm(log.agent_xy - c[None], axis=-1) - r_a - r_e  # [A, S]

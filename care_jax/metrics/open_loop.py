@@ -107,7 +107,7 @@ def rear_to_center_poses(poses: jax.Array, rear_to_center) -> jax.Array:
     poses = jnp.asarray(poses, jnp.float32)
     yaw = poses[..., 2]
     d = jnp.asarray(rear_to_center, jnp.float32)
-    xy = poses[..., :2] + d[..., None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+    xy = geometry.box_center(poses[..., :2], yaw, d[..., None])
     return jnp.concatenate([xy, yaw[..., None]], -1)
 
 

@@ -122,7 +122,7 @@ def build_scene(world: datatypes.World, log: datatypes.SimLog, reactive=False, c
 
     yaw, rear = log.ego_yaw, log.ego_xy
     heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
-    center = rear + world.ego.rear_to_center * heading
+    center = geometry.box_center(rear, yaw, world.ego.rear_to_center)
     corners = geometry.box_corners(center, yaw, world.ego.length, world.ego.width)  # [S, 4, 2] FL, RL, RR, FR
 
     a_type = world.agents.type

@@ -168,7 +168,7 @@ def expert_route_progress(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult
     n_ex = jnp.maximum(prefix_len(ex_ok), 1)
     last_ex = jnp.clip(n_ex - 1, 0, S - 1)
     ex_yaw = e.yaw[sc.t_idx]
-    ex_c = e.xy[sc.t_idx] + e.rear_to_center * jnp.stack([jnp.cos(ex_yaw), jnp.sin(ex_yaw)], -1)
+    ex_c = geometry.box_center(e.xy[sc.t_idx], ex_yaw, e.rear_to_center)
     ex_c = jnp.where((jnp.arange(S) < n_ex)[:, None], ex_c, ex_c[last_ex])
     d0 = jnp.stack([jnp.cos(ex_yaw[0]), jnp.sin(ex_yaw[0])])
     d1 = jnp.stack([jnp.cos(ex_yaw[last_ex]), jnp.sin(ex_yaw[last_ex])])

@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from care_jax import geometry
+from care_jax import datatypes, geometry
 from care_jax import risk as risk_lib
 
 
@@ -41,12 +41,12 @@ def _point(xy, yaw, rear_to_center, ego_point):
     if ego_point == "rear":
         return xy
     if ego_point == "center":
-        return xy + rear_to_center * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+        return geometry.box_center(xy, yaw, rear_to_center)
     raise ValueError(f"ego_point must be 'rear' or 'center', got {ego_point!r}")
 
 
-def plan_risk(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear",
-              min_frames: int = 1) -> dict[str, jax.Array]:
+def plan_risk(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_center=datatypes.PACIFICA_REAR_TO_CENTER,
+              ego_point: str = "rear", min_frames: int = 1) -> dict[str, jax.Array]:
     """VaR / mean excess / CVaR of each step's chosen plan against the agents' actual futures.
 
     Returns var, mean_excess, cvar, max_risk [S] and valid [S] bool, n_frames [S]."""
@@ -74,7 +74,8 @@ def plan_risk(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_cen
     return dict(var=z0(var), mean_excess=z0(me), cvar=z0(cv), max_risk=z0(mx), valid=valid, n_frames=n)
 
 
-def tail_risk_report(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(), rear_to_center=1.461, ego_point: str = "rear"):
+def tail_risk_report(log, cfg: risk_lib.RiskConfig = risk_lib.RiskConfig(),
+                     rear_to_center=datatypes.PACIFICA_REAR_TO_CENTER, ego_point: str = "rear"):
     """The plan-risk series (`plan_var`, `plan_cvar`, `plan_mean_excess`, `plan_max_risk`,
     `plan_valid`, `plan_n_frames`, [S] each) and per-scenario scalars over the valid steps
     (`plan_var_mean`, `plan_cvar_max`, ...), for experiments/make_results.py's showcase plots."""

@@ -19,7 +19,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from care_jax import datatypes
+from care_jax import datatypes, geometry
 from care_jax.config_util import as_dict, dataclass_from
 from care_jax.data import features
 from care_jax.sim import agents as agents_lib
@@ -140,7 +140,7 @@ def rollout_scenario(world: datatypes.World, planner: Planner, params, key: jax.
         if cfg.open_loop:
             ego_next = ego_state_from_world(world, jnp.minimum(t + 1, sizes.num_steps - 1))
         if cfg.reactive:
-            c = ego.xy + e_center * jnp.stack([jnp.cos(ego.yaw), jnp.sin(ego.yaw)])
+            c = geometry.box_center(ego.xy, ego.yaw, e_center)
             idm_next = agents_lib.idm_step(paths, idm, frame, sz[0], sz[1], c, ego.yaw, ego.vel, world.ego.length,
                                            world.ego.width, cfg.idm, world.lanes, t)
         else:
