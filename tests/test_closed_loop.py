@@ -11,6 +11,7 @@ from hypothesis import given, settings, strategies as st
 from care_jax import geometry as geometry_lib
 from care_jax import testing
 from care_jax import datatypes
+from care_jax.data import scenarionet
 from care_jax.metrics import aggregate, closed_loop, registry, scene, submetrics
 from care_jax.sim import expert_log
 from care_jax.metrics import geom
@@ -26,14 +27,10 @@ NOW = 20
 _batched = jax.jit(jax.vmap(closed_loop.score_details, in_axes=(0, 0, None)))
 
 
-def _stack(xs):
-    return jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *xs)
-
-
 def details_batch(worlds, logs, reactive=False):
     n = len(worlds)
     pad = lambda xs: list(xs) + [xs[-1]] * (3 - n)  # noqa: E731
-    out = _batched(_stack(pad(worlds)), _stack(pad(logs)), jnp.asarray(reactive))
+    out = _batched(datatypes.stack_worlds(pad(worlds)), datatypes.stack_worlds(pad(logs)), jnp.asarray(reactive))
     return [{k: np.asarray(v[i]) for k, v in out.items()} for i in range(n)]
 
 
@@ -396,7 +393,8 @@ def test_score_scenario_jit_vmap_matches_single():
             np.testing.assert_allclose(float(v[i]), float(permuted[j][k]), atol=1e-6, err_msg=k)
     assert set(out) >= set(closed_loop.MULTIPLIERS + closed_loop.WEIGHTED + ("score", "min_ttc", "num_at_fault"))
     # the public per-scenario function traces under jit(vmap) to exactly these 0-d float32 outputs
-    shapes = jax.eval_shape(jax.jit(jax.vmap(closed_loop.score_scenario)), _stack(ws), _stack(logs))
+    shapes = jax.eval_shape(jax.jit(jax.vmap(closed_loop.score_scenario)), datatypes.stack_worlds(ws),
+                            datatypes.stack_worlds(logs))
     assert set(shapes) == set(out)
     assert all(v.shape == (3,) and v.dtype == jnp.float32 for v in shapes.values())
     assert out["score"][0] == 0.0 and 0.0 < out["score"][1] < 1.0
@@ -503,16 +501,13 @@ def test_drivable_area_property(offsets, yaw):
 @pytest.mark.slow
 @pytest.mark.realdata
 def test_log_replay_on_real_scenes(shared_data):
-    SN = pytest.importorskip("care_jax.data.scenarionet")
-    if not hasattr(SN, "load"):
-        pytest.skip("care_jax.data.scenarionet.load not available")
     paths = sorted(shared_data.glob("*_scenarionet/*.pkl"))
     if not paths:
         pytest.skip("no ScenarioNet pickles")
     f = jax.jit(closed_loop.score_scenario)
     lfw = jax.jit(expert_log.log_from_world)
     for p in paths:
-        w = SN.load(p)
+        w = scenarionet.load(p)
         r = {k: float(v) for k, v in f(w, lfw(w)).items()}
         assert all(np.isfinite(v) for v in r.values()), p.name
         for k in closed_loop.MULTIPLIERS + closed_loop.WEIGHTED + ("score",):

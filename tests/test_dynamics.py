@@ -2,6 +2,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from care_jax import np_geometry
 from care_jax.sim import dynamics
 L = 3.089
 
@@ -13,7 +14,7 @@ def np_step(s, a_cmd, sr_cmd, dt=0.1, tau_a=0.2, tau_d=0.05, max_steer=np.pi / 3
     d_lag = d + dt / (dt + tau_d) * (d_ideal - d)
     x2 = x + dt * v * np.cos(yaw)
     y2 = y + dt * v * np.sin(yaw)
-    yaw2 = (yaw + dt * v * np.tan(d) / L + np.pi) % (2 * np.pi) - np.pi
+    yaw2 = np_geometry.wrap_angle(yaw + dt * v * np.tan(d) / L)
     v2 = v + dt * a_new
     d2 = np.clip(d_lag, -max_steer, max_steer)
     return np.array([x2, y2, yaw2, v2, a_new, d2])

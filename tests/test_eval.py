@@ -38,7 +38,6 @@ FNS = runner.MetricFns(cls=standin_cls, ols=standin_ols)
 
 
 def test_default_metrics_are_the_project_metrics():
-    pytest.importorskip("care_jax.metrics.closed_loop")
     fns = runner.default_metric_fns()
     assert fns.ols is runner.nuplan_ols
 

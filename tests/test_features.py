@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from shapely.geometry import MultiPoint
 
-from care_jax import testing
+from care_jax import np_geometry, testing
 from care_jax import datatypes
 from care_jax.data import features as features_lib
 SIZES = datatypes.WorldSizes(num_steps=48, history_steps=21, max_agents=10, max_lanes=7, lane_points=9, max_successors=2,
@@ -82,10 +82,6 @@ def random_world(seed: int, sizes=SIZES) -> datatypes.World:
 # ---------------------------------------------------------------------------------------------
 
 
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _local(p, o, a):
     c, s = math.cos(a), math.sin(a)
     d = np.asarray(p, np.float64) - o
@@ -151,7 +147,7 @@ def reference(w: datatypes.World, t: int, cfg: datatypes.FeatureConfig):
             if 0 <= i < T and w.agents.valid[j, i]:
                 av[slot, h] = True
                 ax[slot, h] = _local(w.agents.xy[j, i], o, a)
-                ayaw[slot, h] = _wrap(w.agents.yaw[j, i] - a)
+                ayaw[slot, h] = np_geometry.wrap_angle(w.agents.yaw[j, i] - a)
                 avel[slot, h] = _rot(w.agents.vel[j, i], -a)
                 ashape[slot, h] = [w.agents.width[j, i], w.agents.length[j, i]]
         for h in range(1, H):

@@ -249,7 +249,7 @@ def test_ego_kinematics_consistent():
         yaw = np.asarray(e.yaw, float)
         moving = speed > 1.0
         heading_v = np.arctan2(vel[:, 1], vel[:, 0])
-        err = np.abs((heading_v - yaw + np.pi) % (2 * np.pi) - np.pi)
+        err = np.abs(np_geometry.wrap_angle(heading_v - yaw))
         assert err[moving].max() < 0.1, seed
         yaw_rate = np.gradient(np.unwrap(yaw), 0.1)
         st = np.asarray(e.steer)
@@ -269,7 +269,7 @@ def test_agent_headings_follow_motion():
         speed = np.linalg.norm(vel, axis=-1)
         vel_ok = val & np.roll(val, 1, 1) & np.roll(val, -1, 1)
         moving = (speed > 1.0) & vel_ok
-        err = np.abs((np.arctan2(vel[..., 1], vel[..., 0]) - yaw + np.pi) % (2 * np.pi) - np.pi)
+        err = np.abs(np_geometry.wrap_angle(np.arctan2(vel[..., 1], vel[..., 0]) - yaw))
         assert err[moving].max() < 0.15, seed
 
 

@@ -114,7 +114,7 @@ def test_tail_risk_rigid_invariance(tx, ty, rot):
 
 def test_vmap_over_scenarios():
     logs = [random_log(np.random.default_rng(i), S=20, F=10) for i in range(3)]
-    batched = jax.tree_util.tree_map(lambda *x: np.stack(x), *logs)
+    batched = datatypes.stack_worlds(logs)  # any pytree of equal shapes
     out = jax.jit(jax.vmap(tail_risk.plan_risk))(batched)
     for i in range(3):
         np.testing.assert_allclose(np.asarray(out["cvar"][i]), np.asarray(_plan(logs[i])["cvar"]), atol=1e-6)
