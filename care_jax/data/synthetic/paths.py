@@ -40,8 +40,7 @@ def build_paths(m: RoadMap, specs: list, extra: float = 80.0):
     length = np.zeros(n)
     starts = []
     for i, (pts, lane_of, u_of, st, total) in enumerate(raw):
-        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        cum = np_geometry.arc_length(pts)
         s = np.arange(m_max) * DS_PATH
         inside = s <= cum[-1]
         xy[i, :, 0] = np.interp(s, cum, pts[:, 0])

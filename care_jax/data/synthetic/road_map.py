@@ -46,8 +46,7 @@ class Lane:
 
     def __post_init__(self):
         self.pts = np.asarray(self.pts, np.float64)
-        seg = np.linalg.norm(np.diff(self.pts, axis=0), axis=1)
-        self.cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self.cum = np_geometry.arc_length(self.pts)
         self.length = float(self.cum[-1])
 
 
