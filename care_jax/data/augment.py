@@ -73,8 +73,7 @@ def recenter(inputs: datatypes.ModelInputs, pose: jax.Array) -> datatypes.ModelI
 def collides(inputs: datatypes.ModelInputs, pose: jax.Array, cfg: AugmentConfig) -> jax.Array:
     """Does the ego box at `pose` (rear axle, ego frame) overlap a checked agent at the present step?"""
     k = min(cfg.num_check_agents, inputs.agent_xy.shape[0])
-    heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
-    centre = pose[:2] + cfg.rear_to_center * heading
+    centre = geometry.box_center(pose[:2], pose[2], cfg.rear_to_center)
     width, length = inputs.ego_shape[0], inputs.ego_shape[1]
     a_xy = inputs.agent_xy[:k, -1]
     a_yaw = inputs.agent_yaw[:k, -1]
