@@ -215,7 +215,11 @@ def _route_lanes(scene, res):
 
 
 def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
-    th, off = (rng.uniform(-np.pi, np.pi), rng.uniform(-400, 400, 2)) if opts.random_transform else (0.0, np.zeros(2))
+    if opts.random_transform:  # drawn after the scene: keep this order (it fixes every world)
+        th = rng.uniform(-np.pi, np.pi)
+        off = rng.uniform(-400, 400, 2)
+    else:
+        th, off = 0.0, np.zeros(2)
     R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     tf = lambda p: np.asarray(p) @ R.T + off  # noqa: E731
     w = datatypes.empty_world(sizes)
