@@ -1,4 +1,5 @@
-"""PlanTF's state-perturbation augmentation on ModelInputs (research/plantf.md §6).
+"""PlanTF's state-perturbation augmentation on ModelInputs (github.com/jchengai/planTF,
+`src/data_augmentation/state_perturbation.py`).
 
 With probability `prob`, uniform noise is added to the ego pose (x, y, yaw, in the ego frame) and
 state (v, a, steer); v is clipped at >= 0. The sample is kept unchanged if the perturbed ego box
@@ -72,8 +73,7 @@ def recenter(inputs: datatypes.ModelInputs, pose: jax.Array) -> datatypes.ModelI
 def collides(inputs: datatypes.ModelInputs, pose: jax.Array, cfg: AugmentConfig) -> jax.Array:
     """Does the ego box at `pose` (rear axle, ego frame) overlap a checked agent at the present step?"""
     k = min(cfg.num_check_agents, inputs.agent_xy.shape[0])
-    heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
-    centre = pose[:2] + cfg.rear_to_center * heading
+    centre = geometry.box_center(pose[:2], pose[2], cfg.rear_to_center)
     width, length = inputs.ego_shape[0], inputs.ego_shape[1]
     a_xy = inputs.agent_xy[:k, -1]
     a_yaw = inputs.agent_yaw[:k, -1]

@@ -5,7 +5,7 @@
 
 Each call builds a procedural map (multi-lane roads with curves, or a signalised 3/4-way
 intersection with crosswalks), simulates the expert ego together with IDM-driven traffic and
-pedestrians (synth_sim.py), checks the result and packs it into a NumPy `World` that passes
+pedestrians (simulation.py), checks the result and packs it into a NumPy `World` that passes
 `validate_world`. Deterministic per seed: all randomness comes from np.random.default_rng(seed).
 
 Checks before a world is returned: the ego box never overlaps an agent box (if an attempt
@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from care_jax import datatypes
+from care_jax import datatypes, np_geometry
 from care_jax.config_util import dataclass_from
 from care_jax.data.synthetic import road_map
 from care_jax.data.synthetic.scenarios import make_scene
@@ -125,10 +125,6 @@ def boxes_overlap(c1, y1, l1, w1, c2, y2, l2, w2):
     return ~sep
 
 
-def ego_center(xy, yaw, r2c=datatypes.PACIFICA_REAR_TO_CENTER):
-    return xy + r2c * np.stack([np.cos(yaw), np.sin(yaw)], -1)
-
-
 def _agent_tracks(scene, res, T):
     """All non-ego agents as arrays [A, T] (vehicles, then parked/static objects, then pedestrians)."""
     veh = scene.vehicles[1:]
@@ -162,7 +158,7 @@ def _ego_collisions(res, tr):
     """[A] bool: agent overlaps the ego box at some valid step."""
     if len(tr["type"]) == 0:
         return np.zeros(0, bool)
-    c = ego_center(res.xy[0], res.yaw[0])
+    c = np_geometry.box_center(res.xy[0], res.yaw[0], datatypes.PACIFICA_REAR_TO_CENTER)
     ov = boxes_overlap(c[None], res.yaw[0][None], datatypes.PACIFICA_LENGTH, datatypes.PACIFICA_WIDTH,
                        tr["xy"], tr["yaw"], tr["length"][:, None], tr["width"][:, None])
     return np.any(ov & tr["valid"], axis=1)
@@ -193,13 +189,6 @@ def _initial_overlaps(res, tr):
 # ---------------------------------------------------------------------------------------------
 
 
-def _resample(pts, num):
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    s = np.linspace(0, cum[-1], num)
-    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], 1)
-
-
 def _route_lanes(scene, res):
     """The ego's lanes in driving order: those its centre visits, then the rest of its path."""
     m = scene.map
@@ -226,45 +215,56 @@ def _route_lanes(scene, res):
 
 
 def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
-    T, P = sizes.num_steps, sizes.lane_points
-    if opts.random_transform:
+    if opts.random_transform:  # drawn after the scene: keep this order (it fixes every world)
         th = rng.uniform(-np.pi, np.pi)
         off = rng.uniform(-400, 400, 2)
     else:
         th, off = 0.0, np.zeros(2)
     R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     tf = lambda p: np.asarray(p) @ R.T + off  # noqa: E731
-    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
     w = datatypes.empty_world(sizes)
-    m = scene.map
+    exy, eyaw = _pack_ego(w.ego, res, tf, th)
+    _pack_agents(w.agents, tr, tf, th, np_geometry.box_center(exy, eyaw, datatypes.PACIFICA_REAR_TO_CENTER), sizes)
+    ego_pts = res.xy[0][::5]
+    r = _pack_lanes(w, scene, res, tf, ego_pts, sizes)
+    _pack_polygons(w, scene.map, tf, ego_pts, sizes)
+    goal = np.array([exy[-1, 0], exy[-1, 1], eyaw[-1]], np.float32)
+    w = w.replace(
+        route=r.replace(goal=goal, has_goal=np.bool_(True)),
+        scenario_id=datatypes.encode_id(f"synthetic-{seed:08d}"),
+        scenario_type=np.int32(datatypes.SCENARIO_TYPES.index(stype)),
+        source=np.int32(datatypes.SOURCES.index("synthetic")),
+        num_valid_steps=np.int32(sizes.num_steps),
+    )
+    return _cast(w)
 
-    # ego
-    e = w.ego
+
+def _pack_ego(e, res, tf, th):
+    """Fill the ego track in place (rotated by th via tf); returns its poses (xy [T, 2], yaw [T])."""
     exy = tf(res.xy[0])
-    eyaw = wrap(res.yaw[0] + th)
+    eyaw = np_geometry.wrap_angle(res.yaw[0] + th)
     e.xy[:] = exy
     e.yaw[:] = eyaw
     e.vel[:] = np.gradient(exy, DT, axis=0)
     e.accel[:] = res.accel[0]
-    yaw_rate = np.gradient(np.unwrap(eyaw), DT)
-    speed = res.speed[0]
-    e.steer[:] = np.where(speed > 0.2, np.arctan(datatypes.PACIFICA_WHEEL_BASE * yaw_rate / np.maximum(speed, 0.2)), 0.0)
+    e.steer[:] = np_geometry.steer_angle(np_geometry.yaw_rate(eyaw, DT), res.speed[0], datatypes.PACIFICA_WHEEL_BASE)
     e.valid[:] = True
-    ec = ego_center(exy, eyaw)
+    return exy, eyaw
 
-    # agents: nearest to the ego first, at most max_agents
+
+def _pack_agents(a, tr, tf, th, ec, sizes):
+    """Fill the agents in place: nearest to the ego centre ec [T, 2] first, at most max_agents."""
     A = len(tr["type"])
-    axy = tf(tr["xy"]) if A else np.zeros((0, T, 2))
+    axy = tf(tr["xy"]) if A else np.zeros((0, sizes.num_steps, 2))
     if A:
         dist = np.where(tr["valid"], np.linalg.norm(axy - ec[None], axis=-1), np.inf).min(1)
         order = np.argsort(dist, kind="stable")[: sizes.max_agents]
     else:
         order = np.zeros(0, np.int64)
-    a = w.agents
     for slot, i in enumerate(order):
         val = tr["valid"][i]
         a.xy[slot] = np.where(val[:, None], axy[i], 0.0)
-        a.yaw[slot] = np.where(val, wrap(tr["yaw"][i] + th), 0.0)
+        a.yaw[slot] = np.where(val, np_geometry.wrap_angle(tr["yaw"][i] + th), 0.0)
         vel = np.gradient(axy[i], DT, axis=0)
         a.vel[slot] = np.where(val[:, None], vel, 0.0)
         a.length[slot] = np.where(val, tr["length"][i], 0.0)
@@ -273,9 +273,13 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
         a.valid[slot] = val
         a.track_id[slot] = int(i) + 1
 
-    # lanes: route lanes first, then the nearest to the ego's path
+
+def _pack_lanes(w, scene, res, tf, ego_pts, sizes):
+    """Fill the lanes in place (route lanes first, then the nearest to the ego's path ego_pts) and
+    the route's lane list; returns the route (goal not yet set)."""
+    m = scene.map
+    T, P = sizes.num_steps, sizes.lane_points
     route = _route_lanes(scene, res)
-    ego_pts = res.xy[0][::5]
     far = np.array([np.min(np.linalg.norm(ln.pts[::4, None] - ego_pts[None], axis=-1)) for ln in m.lanes])
     rank = np.argsort(far, kind="stable")
     chosen = list(dict.fromkeys([l for l in route if l < len(m.lanes)] + rank.tolist()))[: sizes.max_lanes]
@@ -284,7 +288,7 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     ln_w = w.lanes
     for k, old in enumerate(chosen):
         lane = m.lanes[old]
-        c = _resample(lane.pts, P)
+        c = np_geometry.resample(lane.pts, P)
         nrm = road_map.left_normals(c)
         ln_w.centerline[k] = tf(c)
         ln_w.left[k] = tf(c + lane.width / 2 * nrm)
@@ -304,11 +308,14 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
     rl = [new_idx[l] for l in route if l in new_idx][: sizes.max_route]
     r.lanes[: len(rl)] = rl
     r.valid[: len(rl)] = True
+    return r
 
-    # crosswalks and drivable polygons
+
+def _pack_polygons(w, m, tf, ego_pts, sizes):
+    """Fill the crosswalks and drivable polygons in place, nearest to the ego's path first."""
     cw = w.crosswalks
     cw_far = [np.min(np.linalg.norm(np.asarray(p).mean(0) - ego_pts, axis=-1)) for p in m.crosswalks]
-    crosswalks = [m.crosswalks[i] for i in np.argsort(cw_far, kind="stable")]  # nearest first
+    crosswalks = [m.crosswalks[i] for i in np.argsort(cw_far, kind="stable")]
     for k, poly in enumerate(crosswalks[: sizes.max_crosswalks]):
         q = min(len(poly), sizes.crosswalk_points)
         cw.polygon[k, :q] = tf(poly[:q])
@@ -323,16 +330,6 @@ def _pack(seed, stype, scene, res, tr, sizes, rng, opts):
         dv.polygon[k, :q] = tf(poly)
         dv.point_valid[k, :q] = True
         dv.valid[k] = True
-
-    goal = np.array([exy[-1, 0], exy[-1, 1], eyaw[-1]], np.float32)
-    w = w.replace(
-        route=r.replace(goal=goal, has_goal=np.bool_(True)),
-        scenario_id=datatypes.encode_id(f"synthetic-{seed:08d}"),
-        scenario_type=np.int32(datatypes.SCENARIO_TYPES.index(stype)),
-        source=np.int32(datatypes.SOURCES.index("synthetic")),
-        num_valid_steps=np.int32(T),
-    )
-    return _cast(w)
 
 
 def _cast(w):
