@@ -26,7 +26,7 @@ from collections import defaultdict  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from care_jax import datatypes  # noqa: E402
+from care_jax import datatypes, np_geometry  # noqa: E402
 from care_jax.data.synthetic import checks as checks_lib  # noqa: E402
 from care_jax.data import synthetic  # noqa: E402
 
@@ -51,7 +51,7 @@ def main():
         d = checks_lib.box_distances(w)[:, 20:]
         veh = np.asarray(w.agents.type) == datatypes.VEHICLE
         ok = checks_lib.comfort_ok(w)
-        ctr = checks_lib.ego_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float))
+        ctr = np_geometry.box_center(np.asarray(w.ego.xy, float), np.asarray(w.ego.yaw, float), float(w.ego.rear_to_center))
         row = dict(
             scenes=1, collide=float(checks_lib.ego_collisions(w).any()), redraw=float(info.attempts > 1),
             dropped=info.dropped_agents, near5=float(np.mean(d.min(0) < 5.0)),
