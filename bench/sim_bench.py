@@ -118,12 +118,12 @@ def main(argv=None):
                   f"{r['steps_per_s']:.0f} | {r['steps_per_s'] / sim['steps_per_s']:.2f} |", flush=True)
 
     if args.learned:
-        from configs.plantf import get_config
+        from care_jax.presets import variant_config
         from care_jax.model.planner import build_model
         from care_jax.sim.planners import LearnedPlanner
         from care_jax import datatypes
 
-        cfg = get_config()
+        cfg = variant_config("plantf")
         model = build_model(cfg, map_groups=1)
         n = args.learned_scenarios
         worlds = make_worlds(n)

@@ -45,7 +45,7 @@ from care_jax.datatypes import FeatureConfig  # noqa: E402
 from care_jax.model import build_model  # noqa: E402
 from care_jax.training.batches import random_inputs  # noqa: E402
 from care_jax.training.loop import Trainer, make_mesh  # noqa: E402
-from configs.common import variant_config  # noqa: E402
+from care_jax.presets import variant_config  # noqa: E402
 
 DENSE_GFLOP = 145.3  # issue 15: cost analysis of the dense base:0:full step at batch 32 (pre-change)
 PROXY_FLOOR, PROXY_GOAL = 0.43, 0.71  # 1.2x and 2x PlanTF's speed (issue 15)

@@ -117,7 +117,7 @@ def collect_showcase(training: dict) -> dict:
     from care_jax.metrics.tail_risk import tail_risk_report
     from care_jax.sim.planners import LearnedPlanner, make_planner
     from care_jax.sim.rollout import SimConfig, default_build_fn
-    from configs.common import variant_config
+    from care_jax.presets import variant_config
 
     cfg = variant_config("care", "study")
     sim_cfg = SimConfig.from_config(cfg.sim)
@@ -482,7 +482,7 @@ def render(summary) -> None:
         "`python experiments/run_study.py` produces (the exact runs are listed in `experiments/study.py`). "
         "Do not edit the tables by hand; the discussion comes from `experiments/discussion.md`.\n",
         "## What was run\n",
-        f"- **Reduced budget** (the `study` preset, `configs/common.py:apply_study`): PlanTF at dim 32, 3 encoder "
+        f"- **Reduced budget** (the `study` preset, `care_jax/presets.py:apply_study`): PlanTF at dim 32, 3 encoder "
         "layers, 16 agents, 64 map polylines, 6 modes; 800 steps of batch 32 (25.6k samples, about 6 epochs) "
         "on 1,200 synthetic scenes x 4 frames (4,320 training samples), cosine schedule, PlanTF's augmentation. "
         "This is **about 1/16 of the paper's model width and well under 1 % of its training samples** "

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, default=-1)
     p.add_argument("--every", type=int, default=3)
     a = p.parse_args(argv)
-    from configs.common import get_config
+    from care_jax.presets import get_config
 
     cfg = get_config()
     planner = make_planner(a.planner)

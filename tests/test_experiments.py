@@ -8,7 +8,7 @@ from experiments import make_results
 from experiments import run_study
 from experiments import study as study_lib
 def test_study_runs_are_unique_and_their_overrides_exist():
-    from configs.common import variant_config
+    from care_jax.presets import variant_config
 
     runs = study_lib.all_runs()
     assert len({r.name for r in runs}) == len(runs)

@@ -368,9 +368,9 @@ def test_ego_at_map_edge_and_end_of_data():
 
 
 def test_config_forms():
-    from configs import common
+    from care_jax import presets
 
-    cfg = common.get_config()
+    cfg = presets.get_config()
     assert features_lib.feature_config(cfg) == datatypes.FeatureConfig()
     assert features_lib.feature_config(cfg.features) == datatypes.FeatureConfig()
     assert features_lib.feature_config(None) == datatypes.FeatureConfig()

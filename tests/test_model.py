@@ -179,7 +179,7 @@ def test_sde_dropout_masks_only_dynamic_channels_in_training():
 @pytest.mark.slow
 def test_full_size_parameter_count():
     c = tiny_config("plantf")
-    from configs.common import variant_config
+    from care_jax.presets import variant_config
 
     c = variant_config("plantf")
     x = tiny_batch(c, batch=1)

@@ -119,9 +119,9 @@ def test_sizes_from_config_and_cropping(shared_data):
     d_small = np.nanmin(np.where(w.agents.valid, np.linalg.norm(w.agents.xy - w.ego.xy[None, :60], axis=-1), np.inf), 1)
     d_big = np.nanmin(np.where(big.agents.valid[:, :60], np.linalg.norm(big.agents.xy[:, :60] - big.ego.xy[None, :60], axis=-1), np.inf), 1)
     assert d_small.max() <= np.sort(d_big)[5] + 1e-3
-    from configs import common
+    from care_jax import presets
 
-    datatypes.validate_world(scenarionet_lib.load(f, common.get_config()), datatypes.WorldSizes())
+    datatypes.validate_world(scenarionet_lib.load(f, presets.get_config()), datatypes.WorldSizes())
 
 
 class _Evil:
