@@ -128,3 +128,12 @@ def test_log_replay_on_real_scenarionet_scenes(shared_data):
         m = np.asarray(log.valid[0]) & w.ego.valid[NOW:NOW + log.ego_xy.shape[1]]
         err = np.linalg.norm(np.asarray(log.ego_xy[0]) - w.ego.xy[NOW:NOW + log.ego_xy.shape[1]], axis=-1)[m]
         assert np.median(err) < 0.5 and err.max() < 3.0, (f.name, np.median(err), err.max())
+
+
+def test_rollout_scenario_refuses_a_batched_world():
+    """rollout_scenario simulates ONE world (make_rollout vmaps it): a batch passed by mistake is a
+    chex shape error at trace time, before any simulation."""
+    worlds = datatypes.stack_worlds([curved_world(), curved_world()])
+    with pytest.raises(AssertionError, match="rank"):
+        rollout_lib.rollout_scenario(worlds, planners.LogReplayPlanner(), None, jax.random.PRNGKey(0),
+                                     rollout_lib.SimConfig(num_steps=5), BUILD)
