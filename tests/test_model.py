@@ -185,7 +185,7 @@ def test_full_size_parameter_count():
     x = tiny_batch(c, batch=1)
     params = jax.eval_shape(lambda: build_model(c).init({"params": jax.random.key(0)}, x, train=False))["params"]
     n = sum(int(np.prod(p.shape)) for p in jax.tree.leaves(params))
-    # PlanTF's 2,023,277 (plantf.md 3.9) + one 128-d ego type embedding row
+    # PlanTF's released model has 2,023,277 parameters; ours adds one 128-d ego type embedding row
     assert n == 2_023_277 + 128
 
 
