@@ -91,6 +91,10 @@ class DataConfig:
         return cls.from_config(config["data"] if config is not None and "data" in config else None)
 
 
+# DataConfig fields that change the built data (hashed into the dataset's fingerprint); the
+# others choose the source and its size (in the source args), the cache, the loader or the speed.
+BUILD_FIELDS = ("stride", "frames_per_scene", "min_future_steps", "val_fraction", "test_fraction", "split_seed",
+                "tasks_per_job")
 
 
 def options_from_manifest(manifest: dict) -> DataConfig:
@@ -98,10 +102,6 @@ def options_from_manifest(manifest: dict) -> DataConfig:
     reads; fields a manifest predates keep their defaults)."""
     return DataConfig(**{k: v for k, v in manifest["options"].items() if k in BUILD_FIELDS})
 
-# DataConfig fields that change the built data (hashed into the dataset's fingerprint); the
-# others choose the source and its size (in the source args), the cache, the loader or the speed.
-BUILD_FIELDS = ("stride", "frames_per_scene", "min_future_steps", "val_fraction", "test_fraction", "split_seed",
-                "tasks_per_job")
 
 SOURCE_SECTIONS = ("synthetic", "nuplan", "scenarionet")
 

@@ -16,7 +16,7 @@ import dataclasses
 import functools
 import sys
 import time
-from typing import Any, Callable, Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import jax
 import jax.numpy as jnp

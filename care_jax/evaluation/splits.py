@@ -23,17 +23,11 @@ import numpy as np
 
 from care_jax import datatypes
 from care_jax.data import synthetic
-from care_jax.data.synthetic import seeds as seed_ranges
+from care_jax.data.synthetic.seeds import FRESH_SEED_RANGE, HARD_POOL_RANGE, RANDOM_SEED_RANGE, TRAIN_SEED_LIMIT
 
 SPLIT_DIR = Path(__file__).with_name("splits")
 BUILTIN = ("test-random", "test-hard")
 CHALLENGE_TYPES = datatypes.SCENARIO_TYPES[:-1]  # the 14 nuPlan types
-
-# Seed ranges of the synthetic generator: one source, care_jax/data/synthetic/seeds.py.
-TRAIN_SEED_LIMIT = seed_ranges.TRAIN_SEED_LIMIT
-RANDOM_SEED_RANGE = seed_ranges.RANDOM_SEED_RANGE
-HARD_POOL_RANGE = seed_ranges.HARD_POOL_RANGE
-FRESH_SEED_RANGE = seed_ranges.FRESH_SEED_RANGE
 
 
 class SplitError(ValueError):

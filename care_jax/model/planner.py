@@ -17,7 +17,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from care_jax.model.config import EGO_ENCODERS, ModelConfig
 from care_jax.model.encoders import AgentHistoryEncoder, EgoMLP, EgoStateAttention, MapEncoder

@@ -302,7 +302,6 @@ def find_leads(paths: AgentPaths, state: IDMState, frame: AgentFrame, agent_len,
     tt = jnp.clip(jnp.sum(r * ab[:, None], -1) / ab2[:, None], 0.0, 1.0)
     d2 = jnp.sum((r - tt[..., None] * ab[:, None]) ** 2, -1)
     oh = _first_min_onehot(d2)  # [A, M, K-1] (no argmin / gathers: slow on XLA:CPU)
-    t_k = jnp.sum(tt * oh, -1)
     s_k = jnp.sum((seg_s[:, None] + tt * seg_len[:, None]) * oh, -1)
     h_k = jnp.sum(seg_h[:, None] * oh, -1)
     lat = jnp.sqrt(jnp.sum(d2 * oh, -1))
