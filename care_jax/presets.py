@@ -76,7 +76,7 @@ def get_config(spec: str | None = None) -> ml_collections.ConfigDict:
 
 
 def variant_config(variant: str, arg: str | None = None) -> ml_collections.ConfigDict:
-    """The config of one paper variant; `arg` = None/'' (full run), 'smoke' (tiny, < 3 min on 2 CPU
+    """The config of one paper variant; `arg` = None/'' (full run), 'smoke' (tiny, a few minutes on 2 CPU
     cores) or 'study' (the reduced budget of experiments/, a few minutes on one CPU core)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
@@ -94,7 +94,7 @@ def variant_config(variant: str, arg: str | None = None) -> ml_collections.Confi
 
 def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """Small model, small inputs, few steps: a whole run (dataset build included) that learns in
-    well under 3 minutes on 2 CPU cores and leaves a checkpoint eval can score."""
+    a few minutes on 2 CPU cores (BENCHMARKS.md, start-up) and leaves a checkpoint eval can score."""
     c.features.num_agents = 8
     c.features.max_polylines = 48
     c.model.dim = 32

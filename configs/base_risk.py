@@ -1,5 +1,5 @@
 """The base_risk variant (care_jax.presets.VARIANTS): `--config configs/base_risk.py` (paper sizes),
-`configs/base_risk.py:smoke` (a tiny run, < 3 min on 2 CPU cores) or `configs/base_risk.py:study` (the study's
+`configs/base_risk.py:smoke` (a tiny run, a few minutes on 2 CPU cores; BENCHMARKS.md, start-up) or `configs/base_risk.py:study` (the study's
 reduced budget). Outside the repository the preset name `base_risk[:smoke]` does the same."""
 
 from care_jax.presets import variant_config
