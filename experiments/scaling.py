@@ -121,6 +121,22 @@ def points(curve: Curve) -> list[Point]:
     return [Point(w, s, curve) for s in sorted(curve.steps) for w in curve.widths]
 
 
+def train_cost(p: Point) -> float:
+    """Relative cost of training a point: steps x width^1.25 (width 64 measured ~2.4x width 32 per
+    step, see the module docstring)."""
+    return p.steps * (p.width / 32) ** 1.25
+
+
+def schedule(runs: Path, todo: list, jobs: int) -> list:
+    """Start order. One slot keeps the order of `todo`; with several slots the longest training
+    starts first (longest-processing-time order), so that the largest point does not start last and
+    run alone at the end; evaluation-only jobs and the reference planners go last."""
+    if jobs <= 1:
+        return list(todo)
+    cost = lambda p: 0.0 if p is None or train_done(runs, p) else train_cost(p)  # noqa: E731
+    return sorted(todo, key=lambda p: -cost(p))  # stable: equal costs keep their order
+
+
 # ---------------------------------------------------------------------------------------------
 # commands and what is done
 # ---------------------------------------------------------------------------------------------
@@ -380,7 +396,7 @@ def main(argv=None) -> int:
     env = subprocess_env()
     old = [signal.signal(s, stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
     try:
-        failed = run_jobs(runs, curve, todo, env, args.jobs, args.dry_run)
+        failed = run_jobs(runs, curve, schedule(runs, todo, args.jobs), env, args.jobs, args.dry_run)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old[0])

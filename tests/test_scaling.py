@@ -244,3 +244,16 @@ def test_stop_passes_sigterm_to_the_running_command(tmp_path):
             assert scaling.run_child([sys.executable, "-c", "pass"], log, {}) == 143  # nothing new starts
         finally:
             scaling.STOPPING.clear()
+
+
+def test_schedule_starts_the_longest_training_first_on_several_slots(tmp_path):
+    curve = scaling.Curve(widths=(32, 64), steps=(250, 4000))
+    pts = scaling.points(curve)
+    todo = pts + [None]
+    assert scaling.schedule(tmp_path, todo, 1) == todo  # one slot: smallest first, as listed
+    order = scaling.schedule(tmp_path, todo, 2)
+    assert [p.name if p else None for p in order] == ["w64-s4000", "w32-s4000", "w64-s250", "w32-s250", None]
+    done = scaling.workdir(tmp_path, pts[-1])  # w64-s4000 trained: only its evaluation is left
+    done.mkdir(parents=True)
+    (done / "SCALING_DONE").write_text("1 s\n")
+    assert scaling.schedule(tmp_path, todo, 2)[0].name == "w32-s4000"
