@@ -54,7 +54,7 @@ VARIANTS = {
     "car": ("mdca", False, True),
     "care": ("mdca", True, True),
 }
-PRESETS = ("", "smoke", "study")
+PRESETS = ("", "smoke", "study", "cpu")
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -89,7 +89,9 @@ def variant_config(variant: str, arg: str | None = None) -> ml_collections.Confi
         return apply_smoke(c)
     if arg == "study":
         return apply_study(c)
-    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '', 'smoke' or 'study'")
+    if arg == "cpu":
+        return apply_cpu(c)
+    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '', 'smoke', 'study' or 'cpu'")
 
 
 def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -133,6 +135,26 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.train.eval_batches = 8
     c.data.num_scenes = 1200
     c.data.loader_workers = 1
+    return c
+
+
+def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The recipe of the shipped checkpoint (checkpoints/care/, issue 13): the study's 3-layer model
+    at width 64, 6,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
+    1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), and the body-circle
+    risk geometry. It is the largest point of the scaling curve (experiments/scaling.py, point
+    w64-s6000; tests/test_config_presets.py checks the two configs are equal): about 1.5 h on one
+    idle CPU core, see docs/scaling.md for the measured wall time."""
+    c = apply_study(c)
+    c.model.dim = 64
+    c.train.num_steps = 6000
+    c.train.warmup_steps = 50
+    c.train.eval_every = 750
+    c.train.log_every = 50
+    c.data.num_scenes = 8000
+    c.data.frames_per_scene = 0
+    c.data.min_future_steps = 10
+    c.risk.geometry = "circles"
     return c
 
 

@@ -257,3 +257,15 @@ def test_schedule_starts_the_longest_training_first_on_several_slots(tmp_path):
     done.mkdir(parents=True)
     (done / "SCALING_DONE").write_text("1 s\n")
     assert scaling.schedule(tmp_path, todo, 2)[0].name == "w32-s4000"
+
+
+def test_the_cpu_preset_is_the_curves_largest_point():
+    """checkpoints/care/ is the curve's point w64-s6000 (`--set risk.geometry=circles --set
+    data.min_future_steps=10`); `configs/care.py:cpu` must train exactly that run."""
+    from care_jax.presets import variant_config
+
+    curve = scaling.Curve(overrides=("risk.geometry=circles", "data.min_future_steps=10"))
+    point = scaling.Point(64, 6000, curve)
+    cfg = variant_config("care", "study")
+    scaling.apply_overrides(cfg, ("seed=0", "data.shuffle_seed=0") + point.overrides())
+    assert cfg.to_dict() == variant_config("care", "cpu").to_dict()
