@@ -180,3 +180,23 @@ def test_smoke_preset_learns_end_to_end(tmp_path):
     assert val[-1]["task"] < 0.75 * val[0]["task"], (val[0]["task"], val[-1]["task"])
     config, model, params = inference.load_planner(tmp_path / "run")
     assert config.variant == "care"
+
+
+def test_ship_checkpoint_copies_the_best_checkpoint_and_reads_back(trainer, tmp_path):
+    from experiments import ship_checkpoint
+
+    c = _cfg()
+    _run(c, tmp_path / "run", trainer)
+    dest = tmp_path / "shipped"
+    with pytest.raises(SystemExit, match="over the"):
+        ship_checkpoint.ship(tmp_path / "run", dest, max_mb=1e-4)
+    assert not dest.exists() and [p.name for p in tmp_path.iterdir()] == ["run"]  # nothing half-written
+    info = ship_checkpoint.ship(tmp_path / "run", dest)
+    assert not (dest / ckpt.PERIODIC).exists() and (dest / "metrics.jsonl").is_file()
+    assert info["files"] == ship_checkpoint.manifest(dest)
+    _, _, want = inference.load_planner(tmp_path / "run")
+    _, _, got = inference.load_planner(dest)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(SystemExit, match="exists"):
+        ship_checkpoint.ship(tmp_path / "run", dest)
