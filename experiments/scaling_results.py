@@ -45,30 +45,16 @@ BOOTSTRAP = 2000
 
 
 def _pair(v):
-    if isinstance(v, dict):
-        for lo, hi in (("lo", "hi"), ("low", "high"), ("lower", "upper")):
-            if lo in v and hi in v:
-                return [float(v[lo]), float(v[hi])]
-        return None
     if isinstance(v, (list, tuple)) and len(v) == 2:
         return [float(v[0]), float(v[1])]
     return None
 
 
 def metric_interval(entry: dict, mode: str, key: str = "score") -> list | None:
-    """The 95% interval of overall[mode][key] that eval.py wrote, if any. The one place that knows
-    where metrics.json keeps intervals: entry['intervals' | 'ci' | 'bootstrap'][mode][key], or
-    overall[mode][key + '_ci'] / [key + '_lo', key + '_hi']."""
-    for name in ("intervals", "ci", "bootstrap"):
-        v = entry.get(name, {}).get(mode, {})
-        if isinstance(v, dict) and key in v and _pair(v[key]) is not None:
-            return _pair(v[key])
-    ov = entry.get("overall", {}).get(mode, {})
-    if _pair(ov.get(f"{key}_ci")) is not None:
-        return _pair(ov[f"{key}_ci"])
-    if f"{key}_lo" in ov and f"{key}_hi" in ov:
-        return [float(ov[f"{key}_lo"]), float(ov[f"{key}_hi"])]
-    return None
+    """The 95% interval of overall[mode][key] that eval.py wrote (metrics.json's
+    `overall_ci95[mode][key]` = [lo, hi], a bootstrap over scenarios; care_jax/evaluation/runner.py),
+    or None when that run wrote none."""
+    return _pair(entry.get("overall_ci95", {}).get(mode, {}).get(key))
 
 
 def bootstrap_interval(values, n: int = BOOTSTRAP, seed: int = 0) -> list | None:

@@ -143,7 +143,7 @@ def _fabricate(runs: Path, with_intervals: bool = False):
     for j, p in enumerate(scaling.points(curve)[:-1]):  # the last point not evaluated yet
         entry = _entry(rng, 0.2 + 0.05 * j, fail_every=3)
         if with_intervals:
-            entry["intervals"] = {m: {"score": [0.01, 0.99]} for m in scaling.MODES}
+            entry["overall_ci95"] = {m: {"score": [0.01, 0.99]} for m in scaling.MODES}
         out = scaling.eval_out(runs, p.name)
         out.mkdir(parents=True)
         (out / "metrics.json").write_text(json.dumps({"planners": {p.name: {scaling.SPLIT: entry}}}))
@@ -203,10 +203,8 @@ def test_bootstrap_interval_matches_the_normal_approximation():
 
 
 @pytest.mark.parametrize("entry, want", [
-    ({"intervals": {"nr_cls": {"score": {"lo": 0.1, "hi": 0.2}}}}, [0.1, 0.2]),
-    ({"ci": {"nr_cls": {"score": [0.3, 0.4]}}}, [0.3, 0.4]),
-    ({"overall": {"nr_cls": {"score_ci": [0.5, 0.6]}}}, [0.5, 0.6]),
-    ({"overall": {"nr_cls": {"score_lo": 0.7, "score_hi": 0.8}}}, [0.7, 0.8]),
+    ({"overall_ci95": {"nr_cls": {"score": [0.5, 0.6]}}}, [0.5, 0.6]),  # eval.py's layout
+    ({"overall_ci95": {"r_cls": {"score": [0.5, 0.6]}}}, None),
     ({"overall": {"nr_cls": {"score": 0.5}}}, None),
 ])
 def test_metric_interval_reads_the_known_layouts(entry, want):
