@@ -47,9 +47,9 @@ from typing import Any
 import numpy as np
 
 from care_jax import datatypes, np_geometry
+from care_jax.data import scenarionet_map
 
 MPH = 0.44704
-DEFAULT_HALF_WIDTH = 1.75
 
 
 class ScenarioNetError(ValueError):
@@ -99,31 +99,6 @@ def read_raw(path) -> dict:
         if key not in obj:
             raise ScenarioNetError(f"{path}: missing top-level key {key!r}")
     return obj
-
-
-def _xy(a) -> np.ndarray:
-    arr = np.asarray(a, np.float64)
-    if arr.ndim != 2 or arr.shape[0] == 0:
-        return np.zeros((0, 2))
-    return arr[:, :2]
-
-
-def _nearest_on_polyline(p: np.ndarray, line: np.ndarray):
-    """Nearest points [N, 2] on polyline line [K, 2] to points p [N, 2]."""
-    if len(line) == 1:
-        return np.broadcast_to(line[0], p.shape).copy()
-    a, b = line[:-1], line[1:]
-    ab = b - a
-    t = np.clip(np.einsum("nkd,kd->nk", p[:, None] - a[None], ab) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)
-    proj = a[None] + t[..., None] * ab[None]
-    d = np.linalg.norm(p[:, None] - proj, axis=-1)
-    return proj[np.arange(len(p)), d.argmin(1)]
-
-
-def _normals(pts: np.ndarray) -> np.ndarray:
-    d = np.gradient(pts, axis=0) if len(pts) > 2 else np.repeat(pts[1:2] - pts[:1], len(pts), 0)
-    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-    return np.stack([-d[:, 1], d[:, 0]], -1)  # left normal
 
 
 def _min_rect(poly: np.ndarray) -> np.ndarray:
@@ -182,39 +157,6 @@ def _lane_speed(feat: dict, dataset: str):
     if "speed_limit_mph" not in feat and dataset != "nuscenes" and float(feat.get("speed_limit_kmh", 0) or 0) > 0:
         return float(feat["speed_limit_kmh"]) / 3.6, True
     return 0.0, False
-
-
-def _boundary(refs, sign, pts, src_index, lines, half):
-    """Boundary points (sign +1 left, -1 right) for resampled centreline pts; src_index = nearest
-    source-polyline index per point (boundary references index the source polyline)."""
-    out = pts + sign * half * _normals(pts)
-    for ref in refs or []:
-        try:
-            a, b = int(ref["lane_start_index"]), int(ref["lane_end_index"])
-            line = lines[str(ref["boundary_feature_id"])]["polyline"]
-        except (KeyError, ValueError, TypeError):
-            continue
-        if len(line) == 0:
-            continue
-        m = (src_index >= a) & (src_index <= b)
-        if not m.any():
-            continue
-        near = _nearest_on_polyline(pts[m], line)
-        d = np.linalg.norm(near - pts[m], axis=1)
-        good = (d > 0.3) & (d < 4.0)
-        idx = np.flatnonzero(m)[good]
-        out[idx] = near[good]
-    return out
-
-
-def _polygon_half_width(pts: np.ndarray, polygon) -> float:
-    ring = np.asarray(polygon, np.float64)
-    if len(ring) < 3:
-        return DEFAULT_HALF_WIDTH
-    closed = np.concatenate([ring, ring[:1]])
-    d = np.linalg.norm(_nearest_on_polyline(pts, closed) - pts, axis=1)
-    h = float(np.median(d))
-    return h if 0.5 < h < 4.0 else DEFAULT_HALF_WIDTH
 
 
 def load_with_origin(path, cfg: Any = None, point_spacing: float = 2.0):
@@ -326,18 +268,16 @@ def _lane_features(feats: dict):
         typ = str(f.get("type", ""))
         if not typ.startswith("LANE_") or typ == "LANE_BIKE_LANE":
             continue
-        pts = _xy(f.get("polyline", np.zeros((0, 3))))
+        pts = scenarionet_map.xy_array(f.get("polyline", np.zeros((0, 3))))
         if len(pts) < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < 1e-3:
             continue  # 1-point / zero-length lanes (MetaDrive skips them too)
         lanes[k] = (f, pts)
     return lanes
 
 
-def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, offset, Ts, name):
-    P, L, S = sizes.lane_points, sizes.max_lanes, sizes.max_successors
-    lanes = _lane_features(feats)
-    has_links = any("exit_lanes" in f for f, _ in lanes.values())
-    lines = _road_lines(feats, origin)
+def _lane_chunks(lanes, feats, origin, P, dataset, spacing):
+    """Resampled lanes split into chunks of P points, each with its own-width boundaries."""
+    lines = scenarionet_map.road_lines(feats, origin)
     chunks = []  # one dict per chunk: key, c (chunk index), pts, left, right, ...
     for key, (f, pts_world) in lanes.items():
         pts_src = pts_world - origin
@@ -346,11 +286,11 @@ def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, off
         q = np.linspace(0.0, s_src[-1], len(pts))  # arc length of each resampled point
         src_index = np.clip(np.searchsorted(s_src, q), 0, len(pts_src) - 1)
         polygon = f.get("polygon")
-        half = DEFAULT_HALF_WIDTH
+        half = scenarionet_map.DEFAULT_HALF_WIDTH
         if polygon is not None and len(polygon) >= 3:
-            half = _polygon_half_width(pts, _xy(polygon) - origin)
-        left = _boundary(f.get("left_boundaries"), 1.0, pts, src_index, lines, half)
-        right = _boundary(f.get("right_boundaries"), -1.0, pts, src_index, lines, half)
+            half = scenarionet_map.polygon_half_width(pts, scenarionet_map.xy_array(polygon) - origin)
+        left = scenarionet_map.reference_boundary(f.get("left_boundaries"), 1.0, pts, src_index, lines, half)
+        right = scenarionet_map.reference_boundary(f.get("right_boundaries"), -1.0, pts, src_index, lines, half)
         typ = str(f.get("type"))
         connector = bool(f.get("interpolating", False)) or typ == "LANE_SURFACE_UNSTRUCTURE" or (
             dataset == "nuscenes" and f.get("polygon") is None)
@@ -362,28 +302,50 @@ def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, off
                 continue
             chunks.append(dict(key=key, c=c, last=c == n_chunks - 1, pts=pts[sl], left=left[sl], right=right[sl],
                                connector=connector, speed=speed, has_speed=has_speed))
-    # keep the chunks nearest to the ego path
-    if len(ego_path):
-        for ch in chunks:
-            ch["dist"] = float(np.min(np.linalg.norm(ch["pts"][:, None] - ego_path[None, ::5], axis=-1)))
-    else:
-        for ch in chunks:
-            ch["dist"] = float(np.min(np.linalg.norm(ch["pts"], axis=-1)))
-    chunks.sort(key=lambda ch: (ch["dist"], ch["key"], ch["c"]))
-    kept = chunks[:L]
-    index = {(ch["key"], ch["c"]): i for i, ch in enumerate(kept)}
+    return chunks
 
-    # successor links
+
+def _nearest_chunks(chunks, ego_path, L):
+    """The L chunks nearest to the logged ego path (to the origin without one)."""
+    ref = ego_path[::5] if len(ego_path) else np.zeros((1, 2))
+    for ch in chunks:
+        ch["dist"] = float(np.min(np.linalg.norm(ch["pts"][:, None] - ref[None], axis=-1)))
+    chunks.sort(key=lambda ch: (ch["dist"], ch["key"], ch["c"]))
+    return chunks[:L]
+
+
+def _widen_to_road(kept, lanes, feats, origin):
+    """Replace each kept chunk's boundaries by the road-edge / line rule of scenarionet_map."""
+    edges, lines = scenarionet_map.map_edges_and_lines(feats, origin)
+    ctx = scenarionet_map.LaneContext(edges, lines, {k: p - origin for k, (_, p) in lanes.items()})
+    for ch in kept:
+        pts = ch["pts"]
+        base_l = np.linalg.norm(ch["left"] - pts, axis=1)
+        base_r = np.linalg.norm(ch["right"] - pts, axis=1)
+        ch["left"], ch["right"] = scenarionet_map.lane_boundaries(ctx, pts, ch["key"], base_l, base_r)
+
+
+def _exit_lanes(lanes, has_links):
+    """Successor lane keys per lane: `exit_lanes`, or lanes starting within 0.5 m of its end."""
     if has_links:
-        exits = {k: [str(e) for e in (f.get("exit_lanes") or [])] for k, (f, _) in lanes.items()}
-    else:  # infer by endpoint coincidence
-        firsts = {k: p[0] for k, (_, p) in lanes.items()}
-        keys = list(firsts)
-        fa = np.array([firsts[k] for k in keys]) if keys else np.zeros((0, 2))
-        exits = {}
-        for k, (_, p) in lanes.items():
-            d = np.linalg.norm(fa - p[-1], axis=1) if len(keys) else np.zeros(0)
-            exits[k] = [keys[j] for j in np.argsort(d) if d[j] < 0.5 and keys[j] != k]
+        return {k: [str(e) for e in (f.get("exit_lanes") or [])] for k, (f, _) in lanes.items()}
+    keys = list(lanes)
+    fa = np.array([lanes[k][1][0] for k in keys]) if keys else np.zeros((0, 2))
+    exits = {}
+    for k, (_, p) in lanes.items():
+        d = np.linalg.norm(fa - p[-1], axis=1) if len(keys) else np.zeros(0)
+        exits[k] = [keys[j] for j in np.argsort(d) if d[j] < 0.5 and keys[j] != k]
+    return exits
+
+
+def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, offset, Ts, name):
+    P, L, S = sizes.lane_points, sizes.max_lanes, sizes.max_successors
+    lanes = _lane_features(feats)
+    has_links = any("exit_lanes" in f for f, _ in lanes.values())
+    kept = _nearest_chunks(_lane_chunks(lanes, feats, origin, P, dataset, spacing), ego_path, L)
+    _widen_to_road(kept, lanes, feats, origin)
+    index = {(ch["key"], ch["c"]): i for i, ch in enumerate(kept)}
+    exits = _exit_lanes(lanes, has_links)
 
     ln = w.lanes
     T = sizes.num_steps
@@ -404,12 +366,6 @@ def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, off
         ln.lane_id[i] = int(ch["key"]) if ch["key"].isdigit() and int(ch["key"]) < 2**31 else i
         if ch["key"] in tl_by_lane:
             ln.tl_state[i] = tl_by_lane[ch["key"]]
-
-
-def _road_lines(feats, origin):
-    """Road lines / edges as origin-relative 2-D polylines (the targets of boundary references)."""
-    return {k: {"polyline": _xy(f["polyline"]) - origin} for k, f in feats.items()
-            if "polyline" in f and not str(f.get("type", "")).startswith("LANE_")}
 
 
 def _lights(lights: dict, Ts: int, offset: int, Tw: int, name: str) -> dict:
@@ -444,13 +400,13 @@ def _fill_crosswalks_drivable(w, feats, sizes, origin, ego_path):
     for k, f in feats.items():
         typ = str(f.get("type", ""))
         if typ in ("CROSSWALK", "CROSS_WALK"):
-            poly = _xy(f.get("polygon", f.get("polyline", np.zeros((0, 3)))))
+            poly = scenarionet_map.xy_array(f.get("polygon", f.get("polyline", np.zeros((0, 3)))))
             if len(poly) >= 3:
                 if len(poly) > sizes.crosswalk_points:
                     poly = _min_rect(poly)
                 cws.append((near(poly - origin), k, poly - origin))
         elif typ == "DRIVEWAY":
-            poly = _xy(f.get("polygon", np.zeros((0, 3))))
+            poly = scenarionet_map.xy_array(f.get("polygon", np.zeros((0, 3))))
             if len(poly) >= 3:
                 if len(poly) > sizes.drivable_points:
                     poly = _min_rect(poly)
