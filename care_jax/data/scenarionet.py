@@ -286,11 +286,12 @@ def _lane_chunks(lanes, feats, origin, P, dataset, spacing):
         q = np.linspace(0.0, s_src[-1], len(pts))  # arc length of each resampled point
         src_index = np.clip(np.searchsorted(s_src, q), 0, len(pts_src) - 1)
         polygon = f.get("polygon")
-        half = scenarionet_map.DEFAULT_HALF_WIDTH
+        half = None
         if polygon is not None and len(polygon) >= 3:
             half = scenarionet_map.polygon_half_width(pts, scenarionet_map.xy_array(polygon) - origin)
-        left = scenarionet_map.reference_boundary(f.get("left_boundaries"), 1.0, pts, src_index, lines, half)
-        right = scenarionet_map.reference_boundary(f.get("right_boundaries"), -1.0, pts, src_index, lines, half)
+        left, left_known = scenarionet_map.reference_boundary(f.get("left_boundaries"), 1.0, pts, src_index, lines, half)
+        right, right_known = scenarionet_map.reference_boundary(f.get("right_boundaries"), -1.0, pts, src_index, lines,
+                                                                half)
         typ = str(f.get("type"))
         connector = bool(f.get("interpolating", False)) or typ == "LANE_SURFACE_UNSTRUCTURE" or (
             dataset == "nuscenes" and f.get("polygon") is None)
@@ -301,7 +302,7 @@ def _lane_chunks(lanes, feats, origin, P, dataset, spacing):
             if sl.stop - sl.start < 2:
                 continue
             chunks.append(dict(key=key, c=c, last=c == n_chunks - 1, pts=pts[sl], left=left[sl], right=right[sl],
-                               connector=connector, speed=speed, has_speed=has_speed))
+                               left_known=left_known[sl], right_known=right_known[sl], connector=connector, speed=speed, has_speed=has_speed))
     return chunks
 
 
@@ -320,8 +321,9 @@ def _widen_to_road(kept, lanes, feats, origin):
     ctx = scenarionet_map.LaneContext(edges, lines, {k: p - origin for k, (_, p) in lanes.items()})
     for ch in kept:
         pts = ch["pts"]
-        base_l = np.linalg.norm(ch["left"] - pts, axis=1)
-        base_r = np.linalg.norm(ch["right"] - pts, axis=1)
+        floor = scenarionet_map.MIN_HALF  # where the map gives the lane no width of its own
+        base_l = np.where(ch["left_known"], np.linalg.norm(ch["left"] - pts, axis=1), floor)
+        base_r = np.where(ch["right_known"], np.linalg.norm(ch["right"] - pts, axis=1), floor)
         ch["left"], ch["right"] = scenarionet_map.lane_boundaries(ctx, pts, ch["key"], base_l, base_r)
 
 

@@ -12,7 +12,8 @@ The half width on that side is then
   * otherwise (the outermost lane on this side): e, so shoulders, parking and bike lanes up to the
     curb are drivable, as in nuPlan's drivable area (road segments span curb to curb);
   * nothing within reach: `open_half` (intersections, car parks: paved, no edge near);
-never less than the lane's own width (the boundary references or polygon, else 1.75 m), never
+never less than the lane's own width where the map gives one (boundary references, lane polygon;
+else MIN_HALF), never
 beyond the road edge, and on the inside of a bend never beyond 0.9 x the bend radius (so the
 polygon does not fold over itself). A point beyond a road edge is therefore never inside a lane.
 """
@@ -24,6 +25,7 @@ import numpy as np
 MAX_REACH = 6.0  # m, lateral search distance
 MIN_HIT = 0.5  # m, hits nearer the centreline are noise (lines drawn on the centreline, merges)
 DEFAULT_HALF_WIDTH = 1.75  # m, a lane's own half width where the map gives none
+MIN_HALF = 1.0  # m, floor of the half width where the map gives the lane no width of its own
 OPEN_HALF = 3.0  # m, half width where nothing is found within MAX_REACH
 PARALLEL_DEG = 30.0  # a lane centreline hit counts as a neighbour lane within this angle
 BEND_FRACTION = 0.9  # inner half width <= this x the local bend radius
@@ -201,9 +203,12 @@ def nearest_on_polyline(p: np.ndarray, line: np.ndarray):
 
 
 def reference_boundary(refs, sign, pts, src_index, lines, half):
-    """Boundary points (sign +1 left, -1 right) for resampled centreline pts; src_index = nearest
-    source-polyline index per point (boundary references index the source polyline)."""
-    out = pts + sign * half * normals(pts)
+    """Boundary points [N, 2] (sign +1 left, -1 right) for resampled centreline pts, and which [N]
+    come from the map: a referenced road line / edge (src_index = nearest source-polyline index
+    per point; references index the source polyline), else the half width `half` (None: unknown,
+    DEFAULT_HALF_WIDTH used)."""
+    known = np.full(len(pts), half is not None)
+    out = pts + sign * (DEFAULT_HALF_WIDTH if half is None else half) * normals(pts)
     for ref in refs or []:
         try:
             a, b = int(ref["lane_start_index"]), int(ref["lane_end_index"])
@@ -220,17 +225,19 @@ def reference_boundary(refs, sign, pts, src_index, lines, half):
         good = (d > 0.3) & (d < 4.0)
         idx = np.flatnonzero(m)[good]
         out[idx] = near[good]
-    return out
+        known[idx] = True
+    return out, known
 
 
-def polygon_half_width(pts: np.ndarray, polygon) -> float:
+def polygon_half_width(pts: np.ndarray, polygon) -> float | None:
+    """Median distance from the centreline to the lane polygon's ring; None if implausible."""
     ring = np.asarray(polygon, np.float64)
     if len(ring) < 3:
-        return DEFAULT_HALF_WIDTH
+        return None
     closed = np.concatenate([ring, ring[:1]])
     d = np.linalg.norm(nearest_on_polyline(pts, closed) - pts, axis=1)
     h = float(np.median(d))
-    return h if 0.5 < h < 4.0 else DEFAULT_HALF_WIDTH
+    return h if 0.5 < h < 4.0 else None
 
 
 def road_lines(feats, origin):
