@@ -22,11 +22,11 @@ metadrive/scenario/scenario_description.py and the ScenarioNet documentation):
   `point_spacing` metres and split into chunks of `lane_points` points linked chunk -> next chunk;
   the last chunk links to the first chunk of each exit lane (`exit_lanes`, or, where a file has no
   links, lanes whose first point is within 0.5 m of this lane's last point).
-* Boundaries: from the lane's `left/right_boundaries` references (nearest point on the referenced
-  road line / edge, if within 0.3-4 m); otherwise a +-half-width offset of the centreline, the half
-  width being half the lane polygon's width (nuScenes), or 1.75 m.
-* Drivable polygons: WOMD DRIVEWAY polygons; nuScenes `boundary_*` rings are not used (their holes
-  cannot be expressed as a union; the lane strips cover the roads).
+* Boundaries: each side reaches the road edge / painted line / neighbour lane found sideways
+  (care_jax.data.scenarionet_map), never narrower than the lane's own width from its boundary
+  references (nearest point on the referenced line, 0.3-4 m) or polygon (nuScenes).
+* Drivable polygons: WOMD DRIVEWAY polygons; nuScenes `boundary_*` rings are not polygons of
+  their own (their holes cannot be expressed as a union) but act as road edges for the lanes.
 * Crosswalks: CROSSWALK polygons / old CROSS_WALK polylines (minimum rotated rectangle if they
   have more than `crosswalk_points` vertices). Road lines and road edges have no World field.
 * Traffic lights: `dynamic_map_states` (new and old layouts) -> lanes.tl_state of every chunk of
