@@ -140,16 +140,16 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """The recipe of the shipped checkpoint (checkpoints/care/, issue 13): the study's 3-layer model
-    at width 64, 6,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
+    at width 64, 4,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
     1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), and the body-circle
     risk geometry. It is the largest point of the scaling curve (experiments/scaling.py, point
-    w64-s6000; tests/test_config_presets.py checks the two configs are equal): about 1.5 h on one
+    w64-s4000; tests/test_scaling.py checks the two configs are equal): about 1 h on one
     idle CPU core, see docs/scaling.md for the measured wall time."""
     c = apply_study(c)
     c.model.dim = 64
-    c.train.num_steps = 6000
+    c.train.num_steps = 4000
     c.train.warmup_steps = 50
-    c.train.eval_every = 750
+    c.train.eval_every = 500
     c.train.log_every = 50
     c.data.num_scenes = 8000
     c.data.frames_per_scene = 0
