@@ -54,6 +54,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from care_jax import inference  # noqa: E402
+
 PY = sys.executable
 RUNS_DIR = ROOT / "experiments" / "runs" / "scaling"
 REFERENCE = "reference"
@@ -170,6 +172,14 @@ def train_done(runs: Path, p: Point) -> bool:
     return (workdir(runs, p) / "SCALING_DONE").exists()
 
 
+def checkpointed_step(run: Path) -> int:
+    """The last step with a complete periodic checkpoint in a run directory (-1 if none)."""
+    d = run / inference.PERIODIC
+    steps = [int(x.name) for x in d.iterdir() if x.name.isdigit() and (x / inference.COMMIT_FILE).is_file()] \
+        if d.is_dir() else []
+    return max(steps, default=-1)
+
+
 def eval_done(runs: Path, name: str) -> bool:
     out = eval_out(runs, name)
     return (out / "metrics.json").exists() and (out / "clearance.npz").exists()
@@ -248,6 +258,10 @@ def job(runs: Path, curve: Curve, p: Point | None, env: dict, cores: queue.Queue
         if p is not None and not train_done(runs, p):
             run_logged(train_cmd(runs, p), folder / "scaling.log", env, core, dry, wall, "train_s")
             if not dry:
+                # train.py exits 0 when a SIGTERM stopped it too: done means the last step is saved.
+                step = checkpointed_step(folder)
+                if step < p.steps:
+                    raise RuntimeError(f"train.py stopped at step {step} of {p.steps}; re-run to resume it")
                 (folder / "SCALING_DONE").write_text(f"{time.time() - t0:.0f} s\n")
         if not eval_done(runs, name):
             run_logged(eval_cmd(runs, curve, p), folder / "scaling.log", env, core, dry, wall, "eval_s")

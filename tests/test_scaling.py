@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from care_jax import datatypes
+from care_jax import datatypes, inference
 from experiments import scaling, scaling_results
 
 
@@ -52,13 +52,20 @@ def test_dry_run_prints_train_and_eval_commands(tmp_path, capsys):
 class FakeCommands:
     """Stands in for subprocess.run: records train.py / eval.py calls and writes what they would."""
 
-    def __init__(self, fail_on: str | None = None):
-        self.calls, self.fail_on = [], fail_on
+    def __init__(self, fail_on: str | None = None, preempt_on: str | None = None):
+        self.calls, self.fail_on, self.preempt_on = [], fail_on, preempt_on
 
     def __call__(self, cmd, log, env):
         self.calls.append(cmd)
         if self.fail_on and any(self.fail_on in c for c in cmd):
             return 3
+        if "train.py" in cmd:  # a checkpoint at the last step, or half-way when preempted (exit 0 both)
+            arg = lambda key: next(c for c in cmd if c.startswith(key))[len(key):]  # noqa: E731
+            steps = int(arg("--config.train.num_steps="))
+            preempted = self.preempt_on and any(self.preempt_on in c for c in cmd)
+            ck = Path(arg("--workdir=")) / inference.PERIODIC / str(steps // 2 if preempted else steps)
+            ck.mkdir(parents=True, exist_ok=True)
+            (ck / inference.COMMIT_FILE).write_text("{}")
         if "eval.py" in cmd:
             out = Path(next(c for c in cmd if c.startswith("--out="))[len("--out="):])
             out.mkdir(parents=True, exist_ok=True)
@@ -104,6 +111,19 @@ def test_a_failed_training_is_reported_and_retried(tmp_path, monkeypatch):
     assert scaling.main(args) == 0
     assert fake.count("train.py") == 1 and fake.count("eval.py") == 1
     assert json.loads((tmp_path / "w16-s4" / "wall.json").read_text())["train_s_attempts"] == 2
+
+
+def test_a_preempted_training_is_not_marked_done(tmp_path, monkeypatch):
+    """train.py exits 0 after a SIGTERM too (it saved a checkpoint): the point must not count as trained."""
+    monkeypatch.setattr(scaling, "build_dataset", lambda curve: None)
+    fake = FakeCommands(preempt_on="--workdir=" + str(tmp_path / "w16-s4"))
+    monkeypatch.setattr(scaling, "run_child", fake)
+    args = ["--tiny", "--runs-dir", str(tmp_path), "--jobs", "1", "--only", "w16-s4"]
+    assert scaling.main(args) == 1
+    assert not (tmp_path / "w16-s4" / "SCALING_DONE").exists() and fake.count("eval.py") == 0
+    fake.preempt_on, fake.calls = None, []
+    assert scaling.main(args) == 0
+    assert (tmp_path / "w16-s4" / "SCALING_DONE").exists() and fake.count("eval.py") == 1
 
 
 def test_apply_overrides_reads_literals_like_train_py():
