@@ -1,160 +1,234 @@
-"""Run the whole reproduction study, resumably: `python experiments/run_study.py`.
+"""Run the reproduction study (second edition), resumably: `python experiments/run_study.py`.
 
 Stages (each skipped where its output already exists, so re-running the command after a stop
 picks up where it was):
-  1. build the shared synthetic dataset (the `study` preset's data section);
-  2. train every run of experiments/study.py (train.py, the `study` preset + the run's overrides;
+  1. build the shared synthetic dataset (the preset's data section, with every core);
+  2. train every run of experiments/study.py (train.py, the preset + --set + the run's overrides;
      train.py itself resumes a half-finished run from its latest checkpoint);
-  3. score each with eval.py (best checkpoint; test-random, test-hard, real ScenarioNet scenes),
-     plus the risk-at-inference evaluations and the reference planners;
+  3. score each with eval.py (best checkpoint; test-random and test-hard at --per-type per type, a
+     fresh synthetic split, the real ScenarioNet scenes), plus the risk-aware mode choice, the
+     reference planners, and the per-step tail risk of CAR, CARE and two references on test-hard
+     (experiments/tail_risk_eval.py);
   4. python experiments/make_results.py: summary.json, figures and RESULTS.md.
 
-Jobs (train then eval of one run) go to `--jobs` worker slots, each pinned to its own CPU core
-when taskset is available; XLA's persistent compilation cache is shared so that seeds of one
-variant compile once. Logs: experiments/runs/<name>/study.log.
+Jobs (train, then the evaluations of one run) go to `--jobs` worker slots, each pinned to its own
+CPU core when taskset is available, the longest job first. SIGTERM / Ctrl-C is passed on to the
+running commands (train.py saves a checkpoint), nothing new starts, and the same command resumes.
+Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
+attempts), the wall time of every invocation in <runs>/study_wall.json.
 
-    python experiments/run_study.py                    # everything (about 2 h on 2 CPU cores)
-    python experiments/run_study.py --only care-s0     # one run (and its evaluations)
-    python experiments/run_study.py --group main       # the 15 main runs only
-    python experiments/run_study.py --dry-run          # print the commands
+    python experiments/run_study.py                          # everything (see RESULTS.md for the wall time)
+    python experiments/run_study.py --only care-s0           # one run (and its evaluations)
+    python experiments/run_study.py --group main             # the 15 main runs only
+    python experiments/run_study.py --set train.num_steps=2000 --runs-dir experiments/runs/study2-short
+    python experiments/run_study.py --dry-run                # print the commands of what is left
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import dataclasses
+import json
 import os
 import queue
 import shutil
-import subprocess
+import signal
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from experiments import scaling  # noqa: E402  (its process handling and wall-time record)
 from experiments import study as study_lib  # noqa: E402
 
 PY = sys.executable
+run_child = scaling.run_child  # module attribute, so that tests can fake the commands
+GROW = ("seeds", "ablation_seeds")  # Study fields a later call may extend in the same runs folder
 
 
-def real_split_dirs() -> list[str]:
-    root = study_lib.shared_data_root()
-    if root is None:
-        return []
-    return [str(root / s) for s in study_lib.REAL_SPLITS if (root / s).is_dir()]
+@dataclasses.dataclass
+class Job:
+    run: study_lib.Run | None  # None: the reference planners
+    evals: list
+    tails: list
+
+    @property
+    def name(self) -> str:
+        return self.run.name if self.run is not None else study_lib.REFERENCE
 
 
-def train_cmd(run: study_lib.Run, preset: str) -> list[str]:
-    cmd = [PY, "train.py", f"--config=configs/{run.variant}.py:{preset}", f"--workdir={run.workdir}",
+# ---------------------------------------------------------------------------------------------
+# configs and commands
+# ---------------------------------------------------------------------------------------------
+
+
+def run_config(study: study_lib.Study, run: study_lib.Run):
+    """The config train.py builds for `run` (preset + the study's and the run's overrides)."""
+    from care_jax.presets import variant_config
+
+    cfg = variant_config(run.variant, study.preset or None)
+    cfg.seed, cfg.data.shuffle_seed = run.seed, run.seed
+    scaling.apply_overrides(cfg, study.overrides + run.overrides)
+    return cfg
+
+
+def check_overrides(overrides, what: str) -> None:
+    """section.field=value naming an existing field outside the scene sections."""
+    from care_jax.presets import default_config
+
+    cfg = default_config()
+    for o in overrides:
+        key = o.partition("=")[0]
+        if "=" not in o or "." not in key:
+            raise SystemExit(f"run_study: {what} {o!r}: expected section.field=value")
+        section, _, field = key.partition(".")
+        if section in study_lib.SCENE_SECTIONS:
+            raise SystemExit(f"run_study: {what} {o!r}: the {'/'.join(study_lib.SCENE_SECTIONS)} sections shape "
+                             "the scored scenes, which must stay those of every other planner")
+        if section not in cfg or field.split(".")[0] not in cfg[section]:
+            raise SystemExit(f"run_study: {what} {o!r}: no config field {key}")
+
+
+def train_cmd(study: study_lib.Study, runs: Path, run: study_lib.Run) -> list[str]:
+    cmd = [PY, "train.py", f"--config={study.config_spec(run.variant)}", f"--workdir={run.workdir(runs)}",
            "--noprogress", f"--config.seed={run.seed}", f"--config.data.shuffle_seed={run.seed}"]
-    return cmd + [f"--config.{o}" for o in run.overrides]
+    return cmd + [f"--config.{o}" for o in study.overrides + run.overrides]
 
 
-def eval_cmd(ev: study_lib.Eval, real: list[str]) -> list[str]:
-    cmd = [PY, "eval.py", f"--out={ev.out}", f"--per-type={study_lib.PER_TYPE}", f"--batch-size={study_lib.EVAL_BATCH}",
+def eval_cmd(study: study_lib.Study, runs: Path, ev: study_lib.Eval, real: list[str]) -> list[str]:
+    cmd = [PY, "eval.py", f"--out={ev.out(runs)}", f"--per-type={study.per_type}", f"--batch-size={study.eval_batch}",
            "--no-gif", "--quiet", "--modes=" + ",".join(ev.modes)]
-    for s in list(study_lib.SYNTHETIC_SPLITS) + (real if ev.real else []):
-        cmd.append(f"--split={s}")
-    if ev.run is None:
-        cmd.append("--planner=" + ",".join(study_lib.REFERENCE_PLANNERS))
-    else:
-        cmd += [f"--ckpt={study_lib.run_by_name(ev.run).workdir}", f"--select={ev.select}"]
-    return cmd
+    cmd += [f"--split={s}" for s in list(ev.splits) + (real if ev.real else [])]
+    if ev.run is None:  # the worlds and the simulation of the learned planners' run configs
+        return cmd + [f"--config={study.config_spec()}", "--planner=" + ",".join(study_lib.REFERENCE_PLANNERS)]
+    return cmd + [f"--ckpt={study_lib.run_by_name(study, ev.run).workdir(runs)}", f"--select={ev.select}"]
 
 
-def train_done(run: study_lib.Run) -> bool:
-    return (run.workdir / "STUDY_DONE").exists()
+def tail_cmd(study: study_lib.Study, runs: Path, tr: study_lib.TailRisk) -> list[str]:
+    cmd = [PY, "experiments/tail_risk_eval.py", f"--out={tr.out(runs)}", f"--split={tr.split}",
+           f"--per-type={study.per_type}", f"--batch-size={study.eval_batch}"]
+    if tr.run is None:
+        return cmd + [f"--planner={tr.planner}", f"--config={study.config_spec()}"]
+    return cmd + [f"--ckpt={study_lib.run_by_name(study, tr.run).workdir(runs)}"]
 
 
-def eval_done(ev: study_lib.Eval) -> bool:
-    return (ev.out / "metrics.json").exists() and (ev.out / "clearance.npz").exists()
+# ---------------------------------------------------------------------------------------------
+# what is done
+# ---------------------------------------------------------------------------------------------
 
 
-def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool) -> None:
+def train_done(runs: Path, run: study_lib.Run) -> bool:
+    return (run.workdir(runs) / "STUDY_DONE").exists()
+
+
+def eval_done(runs: Path, ev: study_lib.Eval) -> bool:
+    return (ev.out(runs) / "metrics.json").exists() and (ev.out(runs) / "clearance.npz").exists()
+
+
+def tail_done(runs: Path, tr: study_lib.TailRisk) -> bool:
+    return tr.out(runs).exists()
+
+
+def last_step(workdir: Path) -> int:
+    """The highest step train.py logged (metrics.jsonl), -1 without a log."""
+    f = workdir / "metrics.jsonl"
+    steps = [json.loads(line).get("step", -1) for line in f.read_text().splitlines() if line.strip()] if f.exists() else []
+    return max(steps, default=-1)
+
+
+def job_done(runs: Path, job: Job) -> bool:
+    return ((job.run is None or train_done(runs, job.run)) and all(eval_done(runs, e) for e in job.evals)
+            and all(tail_done(runs, t) for t in job.tails))
+
+
+def job_cost(study: study_lib.Study, runs: Path, job: Job) -> float:
+    """Relative cost of what is left of a job: a training counts steps x (width / 32)^1.25 (as
+    experiments/scaling.train_cost), an evaluation or a tail-risk simulation a fixed share of it."""
+    cost = 0.0
+    if job.run is not None and not train_done(runs, job.run):
+        cfg = run_config(study, job.run)
+        cost += cfg.train.num_steps * (cfg.model.dim / 32) ** 1.25
+    per_eval = 600.0  # ~ one eval.py call of a width-64 checkpoint on ~700 scenarios, in the same units
+    cost += per_eval * sum(not eval_done(runs, e) for e in job.evals)
+    return cost + 0.3 * per_eval * sum(not tail_done(runs, t) for t in job.tails)
+
+
+def schedule(study: study_lib.Study, runs: Path, todo: list, jobs: int) -> list:
+    """Start order: longest first with several slots (stable, so seed-major order among equals)."""
+    if jobs <= 1:
+        return list(todo)
+    return sorted(todo, key=lambda j: -job_cost(study, runs, j))
+
+
+# ---------------------------------------------------------------------------------------------
+# running
+# ---------------------------------------------------------------------------------------------
+
+
+def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool, wall: Path, key: str) -> None:
     if core is not None and shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core)] + cmd
     if dry:
-        print(" ".join(cmd))
+        sys.stdout.write(" ".join(cmd) + "\n")
         return
+    if scaling.STOPPING.is_set():
+        raise RuntimeError("stopped before it started")
     log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "a") as f:
-        f.write(f"\n$ {' '.join(cmd)}\n")
-        f.flush()
-        rc = subprocess.run(cmd, cwd=study_lib.ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    t0 = time.time()
+    try:
+        with open(log, "a") as f:
+            f.write(f"\n$ {' '.join(cmd)}\n")
+            f.flush()
+            rc = run_child(cmd, f, env)
+    finally:
+        scaling.add_wall(wall, key, time.time() - t0)
     if rc != 0:
         raise RuntimeError(f"command failed (exit {rc}); see {log}:\n  {' '.join(cmd)}")
 
 
-def job(run: study_lib.Run | None, evs: list[study_lib.Eval], preset: str, real: list[str], env: dict, cores: queue.Queue,
-        dry: bool) -> str:
+def train(study, runs: Path, run: study_lib.Run, env: dict, core, dry: bool) -> None:
+    """train.py exits 0 also when SIGTERM stopped it early: the run is done only at its last step."""
+    folder = run.workdir(runs)
+    t0 = time.time()
+    run_logged(train_cmd(study, runs, run), folder / "study.log", env, core, dry, folder / "wall.json", "train_s")
+    if dry:
+        return
+    want, got = run_config(study, run).train.num_steps, last_step(folder)
+    if got < want:
+        raise RuntimeError(f"train.py stopped at step {got} of {want}; re-run the same command to resume")
+    (folder / "STUDY_DONE").write_text(f"{time.time() - t0:.0f} s\n")
+
+
+def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Queue, dry: bool) -> str:
     core = cores.get()
     try:
         t0 = time.time()
-        if run is not None and not train_done(run):
-            run_logged(train_cmd(run, preset), run.workdir / "study.log", env, core, dry)
-            if not dry:
-                (run.workdir / "STUDY_DONE").write_text(f"{time.time() - t0:.0f} s\n")
-        for ev in evs:
-            if not eval_done(ev):
-                log = (run.workdir if run is not None else study_lib.RUNS_DIR / "eval") / "study.log"
-                run_logged(eval_cmd(ev, real), log, env, core, dry)
-        name = run.name if run is not None else "reference"
-        return f"{name}: done in {time.time() - t0:.0f} s"
+        folder = jb.run.workdir(runs) if jb.run is not None else runs / "eval" / study_lib.REFERENCE
+        if jb.run is not None and not train_done(runs, jb.run):
+            train(study, runs, jb.run, env, core, dry)
+        for ev in jb.evals:
+            if not eval_done(runs, ev):
+                run_logged(eval_cmd(study, runs, ev, real), folder / "study.log", env, core, dry, folder / "wall.json",
+                           f"eval:{ev.name}_s")
+        for tr in jb.tails:
+            if not tail_done(runs, tr):
+                run_logged(tail_cmd(study, runs, tr), folder / "study.log", env, core, dry, folder / "wall.json",
+                           f"tail:{tr.name}_s")
+        return f"{jb.name}: done in {time.time() - t0:.0f} s"
     finally:
         cores.put(core)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="runs at a time")
-    ap.add_argument("--only", action="append", default=[], help="run name (repeatable)")
-    ap.add_argument("--group", choices=("main", "ablation", "all"), default="all")
-    ap.add_argument("--preset", default="study",
-                    help="config preset of every run: study (reduced CPU budget) or '' (paper sizes, GPU)")
-    ap.add_argument("--no-results", action="store_true", help="skip make_results.py at the end")
-    ap.add_argument("--dry-run", action="store_true")
-    args = ap.parse_args(argv)
-
-    env = dict(os.environ)
-    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path("~/.cache/care_jax/jax_cache").expanduser()))
-    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-    env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    env["PYTHONPATH"] = str(study_lib.ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-
-    runs = [r for r in study_lib.all_runs() if (args.group == "all" or r.group == args.group)
-            and (not args.only or r.name in args.only)]
-    unknown = set(args.only) - {r.name for r in study_lib.all_runs()} - {"reference"}
-    if unknown:
-        raise SystemExit(f"run_study: unknown run name(s) {sorted(unknown)}")
-    evs = study_lib.evals()
-    real = real_split_dirs()
-    if not real:
-        print("run_study: ../shared/data not found: the real-scene splits are skipped", file=sys.stderr)
-
-    # 1. the shared dataset, once, with every core (training runs would otherwise race to build it)
-    if not args.dry_run:
-        from care_jax.presets import variant_config
-        from care_jax.data.build import default_dataset
-
-        cfg = variant_config("care", args.preset or None)
-        cfg.data.workers = max(1, os.cpu_count() or 1)
-        print(f"dataset: {default_dataset(cfg)}", flush=True)
-
-    jobs = [(r, [e for e in evs if e.run == r.name]) for r in runs]
-    if not args.only or "reference" in args.only:
-        jobs.append((None, [e for e in evs if e.run is None]))
-    todo = [(r, e) for r, e in jobs if (r is not None and not train_done(r)) or any(not eval_done(x) for x in e)]
-    print(f"run_study: {len(todo)} of {len(jobs)} jobs to do, {args.jobs} at a time", flush=True)
-
+def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool) -> list[str]:
     cores: queue.Queue = queue.Queue()
-    for i in range(max(1, args.jobs)):
-        cores.put(i % (os.cpu_count() or 1) if args.jobs <= (os.cpu_count() or 1) else None)
-    failed = []
-    t0 = time.time()
-    with cf.ThreadPoolExecutor(max(1, args.jobs)) as ex:
-        futs = {ex.submit(job, r, e, args.preset, real, env, cores, args.dry_run): (r.name if r else "reference")
-                for r, e in todo}
+    ncpu = os.cpu_count() or 1
+    for i in range(max(1, jobs)):
+        cores.put(i % ncpu if jobs <= ncpu else None)
+    failed, t0 = [], time.time()
+    with cf.ThreadPoolExecutor(1 if dry else max(1, jobs)) as ex:  # dry run: in order
+        futs = {ex.submit(job, study, runs, j, real, env, cores, dry): j.name for j in todo}
         for i, f in enumerate(cf.as_completed(futs), 1):
             try:
                 msg = f.result()
@@ -162,11 +236,102 @@ def main(argv=None) -> int:
                 msg = f"{futs[f]}: FAILED: {e}"
                 failed.append(futs[f])
             print(f"[{i}/{len(todo)} {time.time() - t0:6.0f} s] {msg}", flush=True)
+    return failed
+
+
+# ---------------------------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------------------------
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="jobs at a time (one core each)")
+    ap.add_argument("--only", action="append", default=[], help="run name or 'reference' (repeatable)")
+    ap.add_argument("--group", choices=("main", "ablation", "all"), default="all")
+    ap.add_argument("--preset", default=study_lib.Study.preset, help="config preset of every run (default cpu)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="train.py override for every run, e.g. train.num_steps=2000 (use a new --runs-dir)")
+    ap.add_argument("--runs-dir", type=Path, default=study_lib.RUNS_DIR, help="where the runs go")
+    ap.add_argument("--per-type", type=int, default=study_lib.Study.per_type, help="built-in split scenarios per type")
+    ap.add_argument("--seeds", default=",".join(map(str, study_lib.Study.seeds)), help="seeds of the main runs")
+    ap.add_argument("--ablation-seeds", default=",".join(map(str, study_lib.Study.ablation_seeds)),
+                    help="seeds of the ablation runs")
+    ap.add_argument("--no-results", action="store_true", help="skip make_results.py at the end")
+    ap.add_argument("--dry-run", action="store_true", help="print the commands of what is left to do")
+    return ap.parse_args(argv)
+
+
+def merge_study(runs: Path, study: study_lib.Study) -> study_lib.Study:
+    """A runs folder holds one recipe; only the seed lists may grow (a later call extends them)."""
+    path = runs / "study.json"
+    if not path.exists():
+        return study
+    old, new = json.loads(path.read_text()), dataclasses.asdict(study)
+    norm = lambda v: list(v) if isinstance(v, tuple) else v  # noqa: E731
+    diff = [f"{k}: {old.get(k)!r} there, {norm(v)!r} now" for k, v in new.items() if k not in GROW and norm(v) != old.get(k)]
+    if diff:
+        raise SystemExit(f"run_study: {runs} holds another study ({'; '.join(diff)}); use another --runs-dir")
+    return dataclasses.replace(study, **{k: tuple(sorted(set(old[k]) | set(new[k]))) for k in GROW})
+
+
+def build_dataset(study: study_lib.Study) -> None:
+    """The shared dataset, once, with every core (parallel training runs would race to build it)."""
+    from care_jax.data.build import default_dataset
+
+    cfg = run_config(study, study_lib.main_runs(study)[0])
+    cfg.data.workers = max(1, os.cpu_count() or 1)
+    print(f"dataset: {default_dataset(cfg)}", flush=True)
+
+
+def select_jobs(study: study_lib.Study, args) -> list[Job]:
+    runs = [r for r in study_lib.all_runs(study) if (args.group == "all" or r.group == args.group)
+            and (not args.only or r.name in args.only)]
+    evs, tails = study_lib.evals(study), study_lib.tail_risks(study)
+    jobs = [Job(r, [e for e in evs if e.run == r.name], [t for t in tails if t.run == r.name]) for r in runs]
+    if (not args.only and args.group != "ablation") or study_lib.REFERENCE in args.only:
+        jobs.append(Job(None, [e for e in evs if e.run is None], [t for t in tails if t.run is None]))
+    return jobs
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    ints = lambda text: tuple(int(x) for x in text.split(",") if x.strip())  # noqa: E731
+    study = study_lib.Study(preset=args.preset, seeds=ints(args.seeds), ablation_seeds=ints(args.ablation_seeds),
+                            per_type=args.per_type, overrides=tuple(args.set))
+    check_overrides(study.overrides, "--set")
+    runs = args.runs_dir.resolve()
+    known = {r.name for r in study_lib.all_runs(study)} | {study_lib.REFERENCE}
+    if set(args.only) - known:
+        raise SystemExit(f"run_study: unknown run name(s) {sorted(set(args.only) - known)}; known: {sorted(known)}")
+    recorded = merge_study(runs, study)
+    jobs = select_jobs(study, args)
+    todo = [j for j in jobs if not job_done(runs, j)]
+    real = study_lib.real_split_dirs()
+    print(f"run_study: {len(todo)} of {len(jobs)} jobs to do, {args.jobs} at a time, in {runs}", flush=True)
+    if not real:
+        print("run_study: ../shared/data not found: the real-scene splits are skipped", file=sys.stderr)
+    if not args.dry_run:
+        runs.mkdir(parents=True, exist_ok=True)
+        (runs / "study.json").write_text(json.dumps(dataclasses.asdict(recorded), indent=1))
+        if any(j.run is not None and not train_done(runs, j.run) for j in todo):
+            build_dataset(study)
+    env = scaling.subprocess_env()
+    old = [signal.signal(s, scaling.stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
+    t0 = time.time()
+    try:
+        failed = run_jobs(study, runs, schedule(study, runs, todo, args.jobs), real, env, args.jobs, args.dry_run)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old[0])
+            signal.signal(signal.SIGINT, old[1])
+            scaling.add_wall(runs / "study_wall.json", "run_study_s", time.time() - t0)
     if failed:
         print(f"run_study: {len(failed)} job(s) failed: {failed}; re-run the same command to retry", file=sys.stderr)
         return 1
     if not args.no_results and not args.dry_run:
-        return subprocess.run([PY, str(study_lib.ROOT / "experiments" / "make_results.py")], cwd=study_lib.ROOT, env=env).returncode
+        return run_child([PY, str(study_lib.ROOT / "experiments" / "make_results.py"), f"--runs-dir={runs}"],
+                         None, env)
     return 0
 
 

@@ -1,35 +1,83 @@
-"""What the reproduction study runs: the training runs, the evaluations and where they are written.
+"""What the reproduction study (second edition, issue 17) runs: the training runs, the evaluations,
+the tail-risk simulations and where each is written.
 
 Shared by experiments/run_study.py (runs it) and experiments/make_results.py (reads it), so the
 two can never disagree on a run name or an override.
 
-Every run trains one paper variant with the `study` preset of care_jax/presets.py (the reduced
-budget: see `apply_study` there and RESULTS.md) and then scores its best checkpoint with eval.py
-on the same splits. Seeds change the parameter initialisation, dropout and the data order; the
-dataset is shared by every run.
+Every run trains one paper variant with one config preset of care_jax/presets.py (default `cpu`,
+the recipe of the shipped checkpoint) plus the study's `--set` overrides (budget reductions) plus
+the run's own overrides (ablations), then eval.py scores its best checkpoint. Seeds change the
+parameter initialisation, dropout and the data order; the dataset is shared by every run.
+
+The first edition (the `study` preset, 70 scenarios per split) is kept, re-drawable, under
+experiments/results/edition1/ (experiments/results_edition1.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
+from care_jax.data.synthetic.seeds import FRESH_SEED_RANGE
+
 ROOT = Path(__file__).resolve().parent.parent
-RUNS_DIR = ROOT / "experiments" / "runs"  # checkpoints and eval outputs (not committed)
-RESULTS_DIR = ROOT / "experiments" / "results"  # summary.json + figures (committed)
+RUNS_DIR = ROOT / "experiments" / "runs" / "study2"  # checkpoints and eval outputs (not committed)
+RESULTS_DIR = ROOT / "experiments" / "results"  # summary.json + figures of edition 2 (committed)
 
 VARIANTS = ("base", "base_risk", "plantf", "car", "care")
 VARIANT_TITLES = {"base": "Base", "base_risk": "Base+Risk", "plantf": "PlanTF (SDE)", "car": "CAR",
                   "care": "CARE"}
-SEEDS = (0, 1, 2)
-
-# Evaluation: the first PER_TYPE scenarios of each of the 14 types of the built-in splits, and every
-# real ScenarioNet scene of ../shared/data (skipped where the folder is absent).
-PER_TYPE = 5
+REFERENCE_PLANNERS = ("log_replay", "constant_velocity", "rule_based")
+REFERENCE = "reference"  # the job / eval name of the reference planners
+MODES = ("ols", "nr_cls", "r_cls")
+CLOSED_LOOP = ("nr_cls", "r_cls")
 SYNTHETIC_SPLITS = ("test-random", "test-hard")
+# A fresh split no run trained on and no earlier experiment looked at: seeds from the reserved
+# fresh range (care_jax/data/synthetic/seeds.py), offset from its start (3,000,000), which the
+# README and the checkpoint notes use.
+FRESH_FIRST_SEED = FRESH_SEED_RANGE[0] + 170_000
 REAL_SPLITS = ("womd_scenarionet", "nuscenes_scenarionet")
-EVAL_BATCH = 14  # 70 scenarios per synthetic split = 5 full batches
-REFERENCE_PLANNERS = ("log_replay", "rule_based", "constant_velocity")
+# Config sections that shape the scored scenes: no override may touch them, so that every planner
+# (and the reference planners, scored under the preset's config) sees the same worlds.
+SCENE_SECTIONS = ("world", "synthetic", "sim")
+TAIL_RISK_VARIANTS = ("car", "care")  # the paper's fig. 3-4 compare these two
+TAIL_RISK_REFERENCES = ("log_replay", "rule_based")
+TAIL_RISK_SPLIT = "test-hard"
+
+# (short name, overrides, what): the CARE ablations of issue 17; "(preset ...)" names the value of
+# the default run (tests/test_study2.py checks it against the `cpu` preset).
+ABLATIONS = (
+    ("care-nll", ("loss.mode_score=nll",), "CARE, paper-literal nll mode score (preset expert_ade)"),
+    ("care-point", ("risk.geometry=point",), "CARE, point risk geometry (preset circles)"),
+    ("care-m0", ("loss.alm_margin=0.0",), "CARE, ALM margin m = 0 (preset 0.12)"),
+    ("care-noalm", ("loss.alm=False",), "CARE without the ALM constraint, MDCA kept (preset with ALM)"),
+    ("care-lcvar0.25", ("risk.lambda_cvar=0.25",), "CARE, lambda_cvar 0.25 (preset 1.0)"),
+    ("care-lcvar4", ("risk.lambda_cvar=4.0",), "CARE, lambda_cvar 4 (preset 1.0)"),
+    ("care-alpha0.5", ("risk.alpha=0.5",), "CARE, alpha 0.5 (preset 0.9)"),
+    ("care-alpha0.97", ("risk.alpha=0.97",), "CARE, alpha 0.97 (preset 0.9)"),
+)
+RISKSEL_VARIANTS = ("car", "care")  # scored again with the risk-aware mode choice (eval.py --select risk)
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """The recipe of the whole study. `overrides` (--set) apply to every training run."""
+
+    preset: str = "cpu"
+    seeds: tuple = (0, 1, 2)
+    ablation_seeds: tuple = (0,)  # seeds as budget allows: add 1, 2 to extend
+    per_type: int = 20  # scenarios per type of the built-in splits (x 14 types)
+    fresh_count: int = 280
+    eval_batch: int = 14
+    overrides: tuple = ()
+
+    @property
+    def fresh_split(self) -> str:
+        return f"synthetic:{FRESH_FIRST_SEED}:{self.fresh_count}"
+
+    def config_spec(self, variant: str = "care") -> str:
+        return f"configs/{variant}.py" + (f":{self.preset}" if self.preset else "")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,69 +85,81 @@ class Run:
     name: str
     variant: str
     seed: int
-    overrides: tuple = ()  # ("risk.lambda_cvar=0.25", ...): train.py --config.<key>=<value>
+    overrides: tuple = ()  # the run's own ("risk.alpha=0.5", ...), after the study's
     group: str = "main"  # main | ablation
+    arm: str = ""  # what is compared across seeds: the variant, or the ablation's short name
     what: str = ""  # one line for the tables
 
-    @property
-    def workdir(self) -> Path:
-        return RUNS_DIR / self.name
+    def workdir(self, runs: Path) -> Path:
+        return runs / self.name
 
 
 @dataclasses.dataclass(frozen=True)
 class Eval:
-    name: str  # output folder under RUNS_DIR/eval and key in summary.json
-    run: str | None  # training run whose best checkpoint is scored; None = reference planners
+    name: str  # output folder under <runs>/eval and key in summary.json
+    run: str | None  # training run whose best checkpoint is scored; None = the reference planners
+    splits: tuple  # split names (real ScenarioNet folders are added at run time, see real_split_dirs)
+    modes: tuple = MODES
     select: str = "logit"  # logit | risk (the mode the checkpoint executes, eval.py --select)
-    what: str = ""
-    modes: tuple = ("ols", "nr_cls", "r_cls")
     real: bool = True  # also the real ScenarioNet scenes
+    arm: str = ""
+    what: str = ""
 
-    @property
-    def out(self) -> Path:
-        return RUNS_DIR / "eval" / self.name
-
-
-def main_runs() -> list[Run]:
-    # Seed-major order: if the study is stopped early, every variant has the same number of seeds.
-    return [Run(f"{v}-s{s}", v, s, what=VARIANT_TITLES[v]) for s in SEEDS for v in VARIANTS]
+    def out(self, runs: Path) -> Path:
+        return runs / "eval" / self.name
 
 
-def ablation_runs() -> list[Run]:
-    """One seed each, against care-s0 (same seed). Two points per sweep (the default and one other
-    value): what the 2-core session budget allowed; add values here and re-run to extend."""
-    a = [
-        ("care-lcvar4", ("risk.lambda_cvar=4.0",), "CARE, lambda_cvar 4 (default 1)"),
-        ("care-alpha0.5", ("risk.alpha=0.5",), "CARE, alpha 0.5 (default 0.9)"),
-        ("care-l2", ("loss.mode_score=l2",), "CARE, l2 imitation score (default nll)"),
-        ("care-m0", ("loss.alm_margin=0.0",), "CARE, ALM margin m = 0 (default 0.12)"),
-        ("care-noalm", ("loss.alm=False",), "CARE without the ALM constraint (MDCA kept)"),
-    ]
-    return [Run(f"{n}-s0", "care", 0, o, "ablation", w) for n, o, w in a]
+@dataclasses.dataclass(frozen=True)
+class TailRisk:
+    """Per-step plan VaR / CVaR of every scenario of one split (experiments/tail_risk_eval.py)."""
+
+    name: str
+    run: str | None  # None: the reference planner `planner`
+    planner: str = ""
+    split: str = TAIL_RISK_SPLIT
+
+    def out(self, runs: Path) -> Path:
+        return runs / "tail_risk" / f"{self.name}.npz"
 
 
-def all_runs() -> list[Run]:
-    return main_runs() + ablation_runs()
+def main_runs(study: Study) -> list[Run]:
+    # Seed-major order: a study stopped early has every variant at the same number of seeds.
+    return [Run(f"{v}-s{s}", v, s, arm=v, what=VARIANT_TITLES[v]) for s in study.seeds for v in VARIANTS]
 
 
-def evals() -> list[Eval]:
-    """Every evaluation, in the order run_study schedules them after their training run."""
-    # Ablations and risk-at-inference runs are scored closed loop only (and ablations on the
-    # synthetic splits only), to fit the session budget.
-    cl = ("nr_cls", "r_cls")
-    out = [Eval(r.name, r.name, what=r.what) if r.group == "main" else
-           Eval(r.name, r.name, what=r.what, modes=cl, real=False) for r in all_runs()]
-    # Risk at inference time: the executed mode picked by the risk-aware score of training.
-    out += [Eval(f"{v}-s{s}-risksel", f"{v}-s{s}", "risk", f"{VARIANT_TITLES[v]}, risk-aware mode at inference",
-                 modes=cl) for s in SEEDS for v in ("care", "car")]
-    out.append(Eval("reference", None, what="reference planners"))
+def ablation_runs(study: Study) -> list[Run]:
+    return [Run(f"{n}-s{s}", "care", s, o, "ablation", n, w) for s in study.ablation_seeds for n, o, w in ABLATIONS]
+
+
+def all_runs(study: Study) -> list[Run]:
+    return main_runs(study) + ablation_runs(study)
+
+
+def evals(study: Study) -> list[Eval]:
+    """Every evaluation, in the order run_study schedules them after their training run. Main runs:
+    every split and mode; ablations: the two built-in splits in closed loop (to fit the budget);
+    risk-aware mode choice: closed loop on every split."""
+    every = SYNTHETIC_SPLITS + (study.fresh_split,)
+    out = []
+    for r in all_runs(study):
+        if r.group == "main":
+            out.append(Eval(r.name, r.name, every, arm=r.arm, what=r.what))
+        else:
+            out.append(Eval(r.name, r.name, SYNTHETIC_SPLITS, CLOSED_LOOP, real=False, arm=r.arm, what=r.what))
+    out += [Eval(f"{v}-s{s}-risksel", f"{v}-s{s}", every, CLOSED_LOOP, "risk", arm=f"{v}+risksel",
+                 what=f"{VARIANT_TITLES[v]}, risk-aware mode at inference")
+            for s in study.seeds for v in RISKSEL_VARIANTS]
+    out.append(Eval(REFERENCE, None, every, what="reference planners"))
     return out
+
+
+def tail_risks(study: Study) -> list[TailRisk]:
+    out = [TailRisk(f"{v}-s{s}", f"{v}-s{s}") for s in study.seeds for v in TAIL_RISK_VARIANTS]
+    return out + [TailRisk(f"ref:{p}", None, p) for p in TAIL_RISK_REFERENCES]
 
 
 def shared_data_root() -> Path | None:
     """The real-data folder: $CARE_JAX_SHARED_DATA, else ../shared/data beside the repository."""
-    import os
-
     env = os.environ.get("CARE_JAX_SHARED_DATA")
     for cand in ([Path(env)] if env else []) + [ROOT.parent / "shared" / "data", Path("/work/shared/data")]:
         if cand.is_dir():
@@ -107,8 +167,16 @@ def shared_data_root() -> Path | None:
     return None
 
 
-def run_by_name(name: str) -> Run:
-    for r in all_runs():
+def real_split_dirs() -> list[str]:
+    """The real ScenarioNet folders present on this machine (none where the data folder is absent)."""
+    root = shared_data_root()
+    if root is None:
+        return []
+    return [str(root / s) for s in REAL_SPLITS if (root / s).is_dir()]
+
+
+def run_by_name(study: Study, name: str) -> Run:
+    for r in all_runs(study):
         if r.name == name:
             return r
-    raise KeyError(f"no study run named {name!r}; known: {[r.name for r in all_runs()]}")
+    raise KeyError(f"no study run named {name!r}; known: {[r.name for r in all_runs(study)]}")

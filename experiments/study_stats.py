@@ -1,0 +1,150 @@
+"""The study's statistics (second edition): means, paired differences and factor effects over
+seeds and scenarios, their 95% intervals, and the verdict rule of the paper's claims.
+
+Data layout (summary.json, experiments/study_collect.py): `source` = {entry name: {"arm", "seed",
+"splits": {split: {"ids": [...], "per_scenario": {mode: {metric: [value per id]}}}}}}. An arm is
+what is compared across seeds (a variant, an ablation, a variant with the risk-aware mode choice,
+a reference planner); a reference planner has seed None and stands for every seed.
+
+A contrast is {arm: weight}: {"care": 1, "car": -1} is CARE - CAR, {"care": 1} CARE's mean. For
+each seed s that every seeded arm of the contrast has, and each scenario i that every entry has,
+d[s, i] = sum_arm weight * score[arm, s, i] (paired per seed and scenario). The estimate is the
+mean of d; its 95% interval a percentile bootstrap that resamples seeds and scenarios
+independently, with replacement (a crossed two-way bootstrap; 2000 resamples, seeded). With one
+seed it is the scenario bootstrap eval.py reports; with 3 seeds the seed part understates the seed
+variance by a factor of about 2/3, so read intervals of few seeds as a little optimistic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+BOOTSTRAP = 2000
+LEVEL = 0.95
+HOLDS, FAILS, UNDECIDED = "holds", "does not hold", "undecided"
+
+
+def arm_entries(source: dict, arm: str) -> dict:
+    """{seed: entry name} of one arm (seed None for a reference planner)."""
+    return {e.get("seed"): name for name, e in source.items() if e.get("arm") == arm}
+
+
+def scenario_values(entry: dict, split: str, mode: str, key: str) -> dict | None:
+    """{scenario id: value} of one entry, None where it lacks the split, mode or metric."""
+    block = entry.get("splits", {}).get(split)
+    if block is None:
+        return None
+    vals = block.get("per_scenario", {}).get(mode, {}).get(key)
+    if vals is None:
+        return None
+    return {i: v for i, v in zip(block["ids"], vals) if v is not None}
+
+
+def contrast_matrix(source: dict, weights: dict, split: str, mode: str, key: str = "score"):
+    """(d [seeds, scenarios], seeds, ids) of a contrast (module docstring); None without data."""
+    by_arm = {arm: arm_entries(source, arm) for arm in weights}
+    if any(not e for e in by_arm.values()):
+        return None
+    seeded = [set(e) for e in by_arm.values() if None not in e]
+    seeds = sorted(set.intersection(*seeded)) if seeded else [None]
+    if not seeds:
+        return None
+    values = {}
+    for arm, entries in by_arm.items():
+        for s in seeds:
+            v = scenario_values(source[entries[s] if s in entries else entries[None]], split, mode, key)
+            if v is None:
+                return None
+            values[arm, s] = v
+    ids = sorted(set.intersection(*(set(v) for v in values.values())))
+    if not ids:
+        return None
+    d = np.zeros((len(seeds), len(ids)))
+    for arm, w in weights.items():
+        for j, s in enumerate(seeds):
+            d[j] += w * np.array([values[arm, s][i] for i in ids], np.float64)
+    return d, seeds, ids
+
+
+def crossed_bootstrap(d: np.ndarray, num: int = BOOTSTRAP, seed: int = 0, level: float = LEVEL) -> list:
+    """Percentile interval of mean(d) when rows (seeds) and columns (scenarios) are resampled
+    independently with replacement: resample b has the statistic r_b^T d c_b with r_b, c_b the
+    resample counts divided by the sizes."""
+    d = np.asarray(d, np.float64)
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, d.shape[0], size=(num, d.shape[0]))
+    cols = rng.integers(0, d.shape[1], size=(num, d.shape[1]))
+    wr = np.stack([np.bincount(r, minlength=d.shape[0]) for r in rows]) / d.shape[0]
+    wc = np.stack([np.bincount(c, minlength=d.shape[1]) for c in cols]) / d.shape[1]
+    stats = np.einsum("bs,sn,bn->b", wr, d, wc)
+    a = 100.0 * (1.0 - level) / 2.0
+    lo, hi = np.percentile(stats, [a, 100.0 - a])
+    return [float(lo), float(hi)]
+
+
+def crossed_bootstrap_series(x: np.ndarray, mask: np.ndarray, num: int = 500, seed: int = 0, level: float = LEVEL):
+    """Per-column (step) mean of x [seeds, scenarios, steps] over its valid entries (mask), with the
+    crossed-bootstrap percentile band of each step: (mean, lo, hi), [steps] each (NaN where no
+    entry is valid). Fewer resamples than the scalar intervals: a band for a figure."""
+    x = np.where(mask, np.asarray(x, np.float64), 0.0)
+    m = np.asarray(mask, np.float64)
+    rng = np.random.default_rng(seed)
+    ns, nn = x.shape[:2]
+    wr = np.stack([np.bincount(r, minlength=ns) for r in rng.integers(0, ns, size=(num, ns))]).astype(np.float64)
+    wc = np.stack([np.bincount(c, minlength=nn) for c in rng.integers(0, nn, size=(num, nn))]).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = x.sum((0, 1)) / m.sum((0, 1))
+        stats = np.einsum("bs,snt,bn->bt", wr, x, wc, optimize=True) / np.einsum("bs,snt,bn->bt", wr, m, wc, optimize=True)
+    a = 100.0 * (1.0 - level) / 2.0
+    lo, hi = np.nanpercentile(stats, [a, 100.0 - a], axis=0) if np.isfinite(stats).any() else (mean, mean)
+    return mean, lo, hi
+
+
+def contrast(source: dict, weights: dict, split: str, mode: str, key: str = "score") -> dict | None:
+    """{"mean", "ci95", "n_seeds", "n_scenarios"} of a contrast, None without data."""
+    m = contrast_matrix(source, weights, split, mode, key)
+    if m is None:
+        return None
+    d, seeds, ids = m
+    return {"mean": float(d.mean()), "ci95": crossed_bootstrap(d), "n_seeds": len(seeds) if seeds != [None] else 0,
+            "n_scenarios": len(ids)}
+
+
+def difference(a: str, b: str) -> dict:
+    return {a: 1.0, b: -1.0}
+
+
+# 2 x 2 design of the paper's variants (risk module x MDCA + ALM): main effects and interaction.
+FACTORS = (
+    ("risk module: (Base+Risk + CARE)/2 - (Base + CAR)/2",
+     {"base_risk": 0.5, "care": 0.5, "base": -0.5, "car": -0.5}),
+    ("MDCA + ALM: (CAR + CARE)/2 - (Base + Base+Risk)/2",
+     {"car": 0.5, "care": 0.5, "base": -0.5, "base_risk": -0.5}),
+    ("interaction: (CARE - CAR) - (Base+Risk - Base)",
+     {"care": 1.0, "car": -1.0, "base_risk": -1.0, "base": 1.0}),
+)
+
+
+def verdict(ci: list | None, sign: int = 1) -> str:
+    """The claim that a difference has sign `sign` (+1: higher is the claimed direction): holds if
+    its 95% interval lies entirely on that side of 0, does not hold if it lies entirely on the
+    other side, undecided if it contains 0 (or there are no data)."""
+    if ci is None:
+        return UNDECIDED
+    lo, hi = sorted(sign * np.asarray(ci, np.float64))
+    if lo > 0:
+        return HOLDS
+    if hi < 0:
+        return FAILS
+    return UNDECIDED
+
+
+def combine(verdicts: list) -> str:
+    """A claim made of several differences: holds if every one holds, does not hold if any does
+    not, else undecided (an intersection-union reading: no multiplicity correction is needed for
+    'holds'; 'does not hold' is the more liberal side)."""
+    if verdicts and all(v == HOLDS for v in verdicts):
+        return HOLDS
+    if any(v == FAILS for v in verdicts):
+        return FAILS
+    return UNDECIDED

@@ -1,0 +1,232 @@
+"""The second edition's RESULTS.md tables (markdown) from summary.json; every interval is the
+crossed seed x scenario bootstrap of experiments/study_stats.py."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from care_jax.metrics.registry import TABLE2
+from experiments import study as study_lib
+from experiments import study_claims, study_stats
+
+MODE_TITLES = {"ols": "OLS", "nr_cls": "NR-CLS", "r_cls": "R-CLS"}
+REF_TITLES = {"log_replay": "Log replay (expert)", "rule_based": "Rule-based (PDM-Closed-like)",
+              "constant_velocity": "Constant velocity"}
+PAIRS = (("care", "car"), ("care", "plantf"), ("base_risk", "base"), ("car", "plantf"))
+
+
+def split_title(split: str) -> str:
+    if split.startswith("synthetic:"):
+        return f"fresh {split}"
+    return {"womd_scenarionet": "Waymo (real)", "nuscenes_scenarionet": "nuScenes (real)"}.get(split, split)
+
+
+def fmt(res: dict | None, scale: float = 100.0, digits: int = 1, signed: bool = False) -> str:
+    """`mean [lo, hi]` of a study_stats.contrast result (x scale), '-' without data."""
+    if res is None:
+        return "-"
+    f = (lambda x: f"{x * scale:+.{digits}f}") if signed else (lambda x: f"{x * scale:.{digits}f}")
+    lo, hi = res["ci95"]
+    return f"{f(res['mean'])} [{f(lo)}, {f(hi)}]"
+
+
+def present_splits(summary: dict, synthetic: bool | None = None) -> list[str]:
+    have = {s for e in summary["evals"].values() for s in e["splits"]}
+    spl = [s for s in summary["study"]["splits"] if s in have]
+    if synthetic is None:
+        return spl
+    return [s for s in spl if (s in study_lib.SYNTHETIC_SPLITS or s.startswith("synthetic:")) == synthetic]
+
+
+def arms_present(summary: dict, arms) -> list[str]:
+    have = {e.get("arm") for e in summary["evals"].values()}
+    return [a for a in arms if a in have]
+
+
+def reference_arms(summary: dict) -> list[str]:
+    return arms_present(summary, [f"ref:{p}" for p in REF_TITLES])
+
+
+def arm_title(arm: str) -> str:
+    if arm.startswith("ref:"):
+        return REF_TITLES.get(arm[4:], arm[4:])
+    return study_lib.VARIANT_TITLES.get(arm, arm)
+
+
+def n_seeds(summary: dict, arm: str) -> str:
+    seeds = study_stats.arm_entries(summary["evals"], arm)
+    return "-" if None in seeds else str(len(seeds))
+
+
+def n_scenarios(summary: dict, split: str) -> int:
+    return max((len(e["splits"][split]["ids"]) for e in summary["evals"].values() if split in e["splits"]), default=0)
+
+
+def table1(summary: dict, synthetic: bool) -> str:
+    spl = present_splits(summary, synthetic)
+    cols = [(s, m) for s in spl for m in (study_lib.MODES if synthetic else study_lib.CLOSED_LOOP)]
+    head = "| Planner | seeds | " + " | ".join(f"{split_title(s)} {MODE_TITLES[m]} (n={n_scenarios(summary, s)})"
+                                               for s, m in cols) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 2)]
+    for arm in reference_arms(summary) + arms_present(summary, study_lib.VARIANTS):
+        cells = [fmt(study_stats.contrast(summary["evals"], {arm: 1.0}, s, m)) for s, m in cols]
+        lines.append(f"| {arm_title(arm)} | {n_seeds(summary, arm)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table2(summary: dict, split: str = "test-hard", mode: str = "r_cls") -> str:
+    keys = [k for _, k in TABLE2] + ["score"]
+    lines = ["| Planner | seeds | " + " | ".join(t for t, _ in TABLE2) + f" | {MODE_TITLES[mode]} |",
+             "|" + "---|" * (len(keys) + 2)]
+    for arm in reference_arms(summary) + arms_present(summary, study_lib.VARIANTS):
+        cells = [fmt(study_stats.contrast(summary["evals"], {arm: 1.0}, split, mode, k)) for k in keys]
+        lines.append(f"| {arm_title(arm)} | {n_seeds(summary, arm)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _n(res: dict | None) -> str:
+    return f"{res['n_seeds']} x {res['n_scenarios']}" if res else "-"
+
+
+def paired_table(summary: dict) -> str:
+    lines = ["| A - B | split | seeds x scenarios | OLS | NR-CLS | R-CLS |", "|---|---|---|---|---|---|"]
+    for a, b in PAIRS:
+        for s in present_splits(summary):
+            res = {m: study_stats.contrast(summary["evals"], study_stats.difference(a, b), s, m) for m in study_lib.MODES}
+            first = next((r for r in res.values() if r), None)
+            if first is None:
+                continue
+            lines.append(f"| {arm_title(a)} - {arm_title(b)} | {split_title(s)} | {_n(first)} | "
+                         + " | ".join(fmt(res[m], signed=True) for m in study_lib.MODES) + " |")
+    return "\n".join(lines)
+
+
+def paired_sub_table(summary: dict, split: str = "test-hard", mode: str = "r_cls") -> str:
+    keys = [k for _, k in TABLE2]
+    lines = ["| A - B | " + " | ".join(t for t, _ in TABLE2) + " |", "|" + "---|" * (len(keys) + 1)]
+    for a, b in PAIRS:
+        cells = [fmt(study_stats.contrast(summary["evals"], study_stats.difference(a, b), split, mode, k), signed=True)
+                 for k in keys]
+        lines.append(f"| {arm_title(a)} - {arm_title(b)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def factor_table(summary: dict) -> str:
+    cols = [(s, m, "score") for s in present_splits(summary, True) for m in study_lib.CLOSED_LOOP]
+    cols += [("test-hard", "r_cls", "no_at_fault_collisions"), ("test-hard", "r_cls", "drivable_area_compliance")]
+    sub = {k: t for t, k in TABLE2}
+    head = "| Effect (x100) | " + " | ".join(f"{split_title(s)} {MODE_TITLES[m]}" + ("" if k == "score" else f" {sub[k]}")
+                                             for s, m, k in cols) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 1)]
+    for label, weights in study_stats.FACTORS:
+        cells = [fmt(study_stats.contrast(summary["evals"], weights, s, m, k), signed=True) for s, m, k in cols]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def cv_check(summary: dict, split: str = "test-random", mode: str = "nr_cls") -> str:
+    """Every learned variant against constant velocity (reported, not asserted)."""
+    lines = [f"| Variant | {MODE_TITLES[mode]} - constant velocity ({split}) | mean above | interval above 0 |",
+             "|---|---|---|---|"]
+    for v in arms_present(summary, study_lib.VARIANTS):
+        res = study_stats.contrast(summary["evals"], study_stats.difference(v, "ref:constant_velocity"), split, mode)
+        above = "-" if res is None else ("yes" if res["mean"] > 0 else "no")
+        strict = "-" if res is None else ("yes" if res["ci95"][0] > 0 else "no")
+        lines.append(f"| {arm_title(v)} | {fmt(res, signed=True)} | {above} | {strict} |")
+    return "\n".join(lines)
+
+
+def _val_mean(summary: dict, arm: str, key: str):
+    vals = [(t.get("val_curve") or [{}])[-1].get(key) for t in summary["training"].values() if t.get("arm") == arm]
+    vals = [v for v in vals if v is not None]
+    return f"{np.mean(vals):.3f}" if vals else "-"
+
+
+def ablation_table(summary: dict) -> str:
+    cols = [(s, m) for s in study_lib.SYNTHETIC_SPLITS for m in study_lib.CLOSED_LOOP]
+    extra = ("min_ade", "mode_best", "kl", "tail_risk_chosen", "alm_g")
+    lines = ["| Run | seeds | " + " | ".join(f"{s} {MODE_TITLES[m]}: run - CARE" for s, m in cols)
+             + " | test-hard R-CLS collisions: run - CARE | " + " | ".join(f"val {k}" for k in extra) + " |",
+             "|" + "---|" * (len(cols) + len(extra) + 3)]
+    care = " | ".join(_val_mean(summary, "care", k) for k in extra)
+    lines.append(f"| CARE (the preset) | {n_seeds(summary, 'care')} | " + " | ".join("0" for _ in cols) + f" | 0 | {care} |")
+    for name, _, what in study_lib.ABLATIONS:
+        diff = study_stats.difference(name, "care")
+        if not study_stats.arm_entries(summary["evals"], name):
+            continue
+        cells = [fmt(study_stats.contrast(summary["evals"], diff, s, m), signed=True) for s, m in cols]
+        coll = fmt(study_stats.contrast(summary["evals"], diff, "test-hard", "r_cls", "no_at_fault_collisions"), signed=True)
+        lines.append(f"| {what} | {n_seeds(summary, name)} | " + " | ".join(cells) + f" | {coll} | "
+                     + " | ".join(_val_mean(summary, name, k) for k in extra) + " |")
+    return "\n".join(lines)
+
+
+def risksel_table(summary: dict) -> str:
+    cols = [(s, m) for s in present_splits(summary) for m in study_lib.CLOSED_LOOP]
+    lines = ["| Variant | seeds | " + " | ".join(f"{split_title(s)} {MODE_TITLES[m]}" for s, m in cols) + " |",
+             "|" + "---|" * (len(cols) + 2)]
+    for v in study_lib.RISKSEL_VARIANTS:
+        arm = f"{v}+risksel"
+        if not study_stats.arm_entries(summary["evals"], arm):
+            continue
+        cells = [fmt(study_stats.contrast(summary["evals"], study_stats.difference(arm, v), s, m), signed=True)
+                 for s, m in cols]
+        lines.append(f"| {arm_title(v)}: risk-aware - highest probability | {n_seeds(summary, arm)} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def per_type_table(summary: dict, split: str = "test-hard", mode: str = "r_cls") -> str:
+    arms = reference_arms(summary)[1:2] + arms_present(summary, study_lib.VARIANTS)  # rule-based + variants
+    types = sorted({t for e in summary["evals"].values() for t in e["splits"].get(split, {}).get("per_type", {})})
+    lines = ["| Type | " + " | ".join(arm_title(a) for a in arms) + " |", "|" + "---|" * (len(arms) + 1)]
+    for t in types:
+        cells = []
+        for a in arms:
+            vals = [summary["evals"][n]["splits"].get(split, {}).get("per_type", {}).get(t, {}).get(mode)
+                    for n in study_stats.arm_entries(summary["evals"], a).values()]
+            vals = [v for v in vals if v is not None]
+            cells.append(f"{100 * np.mean(vals):.1f}" if vals else "-")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def per_run_table(summary: dict) -> str:
+    cols = [(s, m) for s in study_lib.SYNTHETIC_SPLITS for m in study_lib.CLOSED_LOOP]
+    lines = ["| Run | " + " | ".join(f"{s} {MODE_TITLES[m]}" for s, m in cols)
+             + " | val minADE (m) | val mode_best | train s |", "|" + "---|" * (len(cols) + 4)]
+    for name, t in summary["training"].items():
+        e = summary["evals"].get(name)
+        if e is None or t.get("group") != "main":
+            continue
+        v = (t.get("val_curve") or [{}])[-1]
+        cells = [f"{100 * e['splits'][s]['overall'][m]['score']:.1f}" if m in e["splits"].get(s, {}).get("overall", {})
+                 else "-" for s, m in cols]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {v.get('min_ade', float('nan')):.2f} | "
+                     f"{v.get('mode_best', float('nan')):.2f} | {t.get('wall', {}).get('train_s', 0):.0f} |")
+    return "\n".join(lines)
+
+
+def claims_table(summary: dict) -> str:
+    lines = ["| Claim | verdict | deciding difference | predicted sign | estimate [95% interval] | its verdict |",
+             "|---|---|---|---|---|---|"]
+    for c in study_claims.evaluate(summary):
+        for i, d in enumerate(c["differences"]):
+            tail = d["label"].find("per-step") >= 0
+            est = fmt(d["result"], scale=1.0 if tail else 100.0, digits=3 if tail else 1, signed=True)
+            head = f"**{c['name']}**: {c['claim']} | **{c['verdict']}**" if i == 0 else " | "
+            lines.append(f"| {head} | {d['label']} | {'+' if d['sign'] > 0 else '-'} | {est} | {d['verdict']} |")
+    return "\n".join(lines)
+
+
+def tail_table(summary: dict) -> str:
+    lines = ["| Planner | seeds x scenarios | mean per-step VaR | mean per-step CVaR | max per-step CVaR |",
+             "|---|---|---|---|---|"]
+    src = summary.get("tail_risk", {})
+    arms = list(dict.fromkeys(e["arm"] for e in src.values()))
+    for arm in arms:
+        res = {k: study_stats.contrast(src, {arm: 1.0}, study_lib.TAIL_RISK_SPLIT, "r_cls", k)
+               for k in ("plan_var_mean", "plan_cvar_mean", "plan_cvar_max")}
+        lines.append(f"| {arm_title(arm)} | {_n(res['plan_var_mean'])} | "
+                     + " | ".join(fmt(res[k], scale=1.0, digits=3) for k in res) + " |")
+    return "\n".join(lines)
