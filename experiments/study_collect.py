@@ -5,8 +5,9 @@ summary = {
   "edition": 2, "study": the Study's fields + "splits" (split keys in table order),
   "training": {run: {"variant", "seed", "group", "arm", "what", "overrides", "done", "wall", ...}},
   "evals": {name: {"arm", "seed", "run", "select", "what", "elapsed_s",
-                   "splits": {split: {"ids", "types", "overall", "overall_ci95", "per_type",
+                   "splits": {split: {"ids", "overall", "overall_ci95", "per_type",
                                       "per_scenario": {mode: {metric: [value per id]}}}}}},
+           (every mode keeps its per-scenario score, R-CLS also its sub-metrics),
   "tail_risk": {name: {"arm", "seed", "splits": {split: {"ids", "per_scenario": {"r_cls": {
                 "plan_var_mean", "plan_cvar_mean", "plan_cvar_max": [per id]}}}}}},
   "tail_risk_curves": {arm: {"var" / "cvar": {"mean", "lo", "hi"} per step, "ecdf": {...}, "n_seeds", ...}},
@@ -29,6 +30,7 @@ from experiments import study_stats
 
 QUANTILES = np.linspace(0.0, 1.0, 101)  # where each run's ECDF of per-step VaR / CVaR is stored
 DIGITS = 4
+SUB_MODES = ("r_cls",)  # modes whose per-scenario sub-metrics are kept (Table 2, the claims); others: the score
 
 
 def split_key(name: str) -> str:
@@ -47,9 +49,9 @@ def split_entry(r: dict) -> dict:
     """One planner x split block of metrics.json in the columnar layout of the summary."""
     rows = r["per_scenario"]
     modes = [m for m in study_lib.MODES if m in r["overall"]]
-    per = {m: {k: [_num(row.get(m, {}).get(k)) for row in rows] for k in PAIRED_KEYS
+    per = {m: {k: [_num(row.get(m, {}).get(k)) for row in rows] for k in (PAIRED_KEYS if m in SUB_MODES else ("score",))
                if any(k in row.get(m, {}) for row in rows)} for m in modes}
-    return {"ids": [row["id"] for row in rows], "types": [row["type"] for row in rows],
+    return {"ids": [row["id"] for row in rows],
             "overall": {m: {k: _num(v) for k, v in r["overall"][m].items()} for m in modes},
             "overall_ci95": {m: {k: [_num(x) for x in v] for k, v in r.get("overall_ci95", {}).get(m, {}).items()}
                              for m in modes},

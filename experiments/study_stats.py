@@ -17,6 +17,8 @@ variance by a factor of about 2/3, so read intervals of few seeds as a little op
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 BOOTSTRAP = 2000
@@ -96,7 +98,9 @@ def crossed_bootstrap_series(x: np.ndarray, mask: np.ndarray, num: int = 500, se
         mean = x.sum((0, 1)) / m.sum((0, 1))
         stats = np.einsum("bs,snt,bn->bt", wr, x, wc, optimize=True) / np.einsum("bs,snt,bn->bt", wr, m, wc, optimize=True)
     a = 100.0 * (1.0 - level) / 2.0
-    lo, hi = np.nanpercentile(stats, [a, 100.0 - a], axis=0) if np.isfinite(stats).any() else (mean, mean)
+    with warnings.catch_warnings():  # steps without any valid entry stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        lo, hi = np.nanpercentile(stats, [a, 100.0 - a], axis=0)
     return mean, lo, hi
 
 

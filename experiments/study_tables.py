@@ -85,7 +85,7 @@ def table2(summary: dict, split: str = "test-hard", mode: str = "r_cls") -> str:
 
 
 def _n(res: dict | None) -> str:
-    return f"{res['n_seeds']} x {res['n_scenarios']}" if res else "-"
+    return f"{res['n_seeds'] or '-'} x {res['n_scenarios']}" if res else "-"  # '-': a reference, no seeds
 
 
 def paired_table(summary: dict) -> str:
@@ -177,7 +177,7 @@ def risksel_table(summary: dict) -> str:
 
 
 def per_type_table(summary: dict, split: str = "test-hard", mode: str = "r_cls") -> str:
-    arms = reference_arms(summary)[1:2] + arms_present(summary, study_lib.VARIANTS)  # rule-based + variants
+    arms = arms_present(summary, ("ref:rule_based",) + study_lib.VARIANTS)
     types = sorted({t for e in summary["evals"].values() for t in e["splits"].get(split, {}).get("per_type", {})})
     lines = ["| Type | " + " | ".join(arm_title(a) for a in arms) + " |", "|" + "---|" * (len(arms) + 1)]
     for t in types:

@@ -1,0 +1,231 @@
+"""The second edition of the study (experiments/study.py, run_study.py): its run list, its commands
+and its resumption, with the commands faked (nothing trains or evaluates here)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from care_jax.data.synthetic.seeds import FRESH_SEED_RANGE
+from care_jax.evaluation import splits
+from care_jax.presets import check_config, variant_config
+from experiments import run_study, scaling
+from experiments import study as study_lib
+
+STUDY = study_lib.Study()
+
+
+def test_run_list_has_five_variants_times_three_seeds_and_every_ablation():
+    runs = study_lib.all_runs(STUDY)
+    assert len({r.name for r in runs}) == len(runs)
+    main = [r for r in runs if r.group == "main"]
+    assert {(r.variant, r.seed) for r in main} == {(v, s) for v in study_lib.VARIANTS for s in (0, 1, 2)}
+    assert [r.seed for r in main[:5]] == [0] * 5  # seed-major: a study stopped early is balanced
+    abl = {r.arm: r for r in runs if r.group == "ablation"}
+    overrides = {o for r in abl.values() for o in r.overrides}
+    for o in ("loss.mode_score=nll", "risk.geometry=point", "loss.alm_margin=0.0", "loss.alm=False"):
+        assert o in overrides
+    assert any(o.startswith("risk.lambda_cvar=") for o in overrides)
+    assert any(o.startswith("risk.alpha=") for o in overrides)
+    assert all(r.variant == "care" for r in abl.values())
+    evs = study_lib.evals(STUDY)
+    assert len({e.name for e in evs}) == len(evs)
+    assert {e.run for e in evs if e.select == "risk"} == {f"{v}-s{s}" for v in ("car", "care") for s in (0, 1, 2)}
+    with pytest.raises(KeyError, match="no study run"):
+        study_lib.run_by_name(STUDY, "nope")
+
+
+def _value(cfg, key):
+    node = cfg
+    for part in key.split("."):
+        assert part in node, f"{key} names no config field"
+        node = node[part]
+    return node
+
+
+@pytest.mark.parametrize("run", study_lib.all_runs(STUDY), ids=lambda r: r.name)
+def test_every_run_config_is_valid_and_each_ablation_changes_the_preset(run):
+    base = variant_config(run.variant, STUDY.preset)
+    for o in run.overrides:
+        key, _, text = o.partition("=")
+        assert key.split(".")[0] not in study_lib.SCENE_SECTIONS
+        before = _value(base, key)
+        cfg = run_study.run_config(STUDY, run)
+        assert _value(cfg, key) != before, f"{run.name}: {o} leaves the preset's value {before!r}"
+        assert f"(preset {before}" in run.what or (key == "loss.alm" and before is True), run.what
+    cfg = run_study.run_config(STUDY, run)
+    check_config(cfg)
+    assert cfg.seed == run.seed and cfg.data.shuffle_seed == run.seed
+    run_study.check_overrides(run.overrides, "ablation")  # the same check as --set
+
+
+def test_the_cpu_preset_is_the_study_default_and_its_defaults_are_what_the_tables_say():
+    cfg = variant_config("care", "cpu")
+    assert STUDY.preset == "cpu" and cfg.model.dim == 64 and cfg.risk.geometry == "circles"
+    assert cfg.loss.mode_score == "expert_ade" and cfg.loss.alm_margin == 0.12 and cfg.loss.alm
+
+
+def test_evaluation_splits_are_large_enough_and_the_fresh_split_is_unseen():
+    first, count = (int(x) for x in STUDY.fresh_split.split(":")[1:])
+    assert FRESH_SEED_RANGE[0] <= first and first + count - 1 <= FRESH_SEED_RANGE[1]
+    assert count >= 280 and STUDY.per_type >= 20
+    items = splits.fresh_synthetic(STUDY.fresh_split)
+    assert len(items) == count and len({t for _, t in items}) == 14
+    for e in study_lib.evals(STUDY):
+        if e.run is None or study_lib.run_by_name(STUDY, e.run).group == "main":
+            assert set(e.splits) >= {"test-random", "test-hard", STUDY.fresh_split}
+    ref = next(e for e in study_lib.evals(STUDY) if e.run is None)
+    assert ref.modes == study_lib.MODES and ref.real
+
+
+def test_dry_run_prints_every_command_and_writes_nothing(tmp_path, capsys):
+    argv = ["--dry-run", "--runs-dir", str(tmp_path), "--only", "care-s0", "--only", "care-nll-s0", "--only", "reference",
+            "--set", "train.num_steps=100"]
+    assert run_study.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    train = [x for x in lines if "train.py" in x]
+    assert len(train) == 2
+    for piece in ("--config=configs/care.py:cpu", f"--workdir={tmp_path / 'care-nll-s0'}", "--config.seed=0",
+                  "--config.train.num_steps=100", "--config.loss.mode_score=nll"):
+        assert piece in next(x for x in train if "care-nll-s0" in x)
+    evals = [x for x in lines if " eval.py " in x]
+    assert len(evals) == 4  # care-s0, its risk-aware choice, care-nll-s0, the references
+    assert all("--per-type=20" in e and "--split=test-hard" in e and "--split=test-random" in e for e in evals)
+    assert sum(f"--split={STUDY.fresh_split}" in e for e in evals) == 3  # not the ablation
+    assert any("--select=risk" in e and f"--ckpt={tmp_path / 'care-s0'}" in e for e in evals)
+    ref = next(e for e in evals if "--planner=" in e)
+    assert "--planner=log_replay,constant_velocity,rule_based" in ref and "--config=configs/care.py:cpu" in ref
+    for real in study_lib.real_split_dirs():
+        assert f"--split={real}" in ref
+    tails = [x for x in lines if "tail_risk_eval.py" in x]
+    assert len(tails) == 3 and all("--split=test-hard" in t for t in tails)  # care-s0 + two references
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("bad, match", [(["--set", "synthetic.num_agents=3"], "scored scenes"),
+                                        (["--set", "train.nope=3"], "no config field"),
+                                        (["--set", "num_steps"], "section.field=value"),
+                                        (["--only", "nope"], "unknown run")])
+def test_bad_arguments_are_refused(tmp_path, bad, match):
+    with pytest.raises(SystemExit, match=match):
+        run_study.main(["--dry-run", "--runs-dir", str(tmp_path)] + bad)
+
+
+class FakeCommands:
+    """Stands in for the commands: train.py logs `steps` steps; eval.py and tail_risk_eval.py write
+    their outputs; everything is recorded."""
+
+    def __init__(self, steps=10**9, fail_on=None):
+        self.calls, self.steps, self.fail_on = [], steps, fail_on
+
+    def __call__(self, cmd, log, env):
+        self.calls.append(cmd)
+        arg = lambda p: next(c[len(p):] for c in cmd if c.startswith(p))  # noqa: E731
+        if self.fail_on and any(self.fail_on in c for c in cmd):
+            return 3
+        if "train.py" in cmd:
+            wd = Path(arg("--workdir="))
+            wd.mkdir(parents=True, exist_ok=True)
+            (wd / "metrics.jsonl").write_text(json.dumps({"step": self.steps, "split": "train"}) + "\n")
+        elif "eval.py" in cmd:
+            out = Path(arg("--out="))
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "metrics.json").write_text("{}")
+            (out / "clearance.npz").write_bytes(b"")
+        elif any("tail_risk_eval.py" in c for c in cmd):
+            out = Path(arg("--out="))
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_bytes(b"")
+        return 0
+
+    def count(self, prog):
+        return sum(any(c == prog or c.endswith("/" + prog) for c in cmd) for cmd in self.calls)
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    monkeypatch.setattr(run_study, "build_dataset", lambda study: None)
+    f = FakeCommands()
+    monkeypatch.setattr(run_study, "run_child", f)
+    return f
+
+
+ARGS = ["--jobs", "1", "--no-results", "--only", "care-s0", "--only", "reference"]
+
+
+def test_resumption_skips_what_is_done_and_records_wall_time(tmp_path, fake):
+    args = ["--runs-dir", str(tmp_path)] + ARGS
+    assert run_study.main(args) == 0
+    assert fake.count("train.py") == 1 and fake.count("eval.py") == 3 and fake.count("tail_risk_eval.py") == 3
+    wall = json.loads((tmp_path / "care-s0" / "wall.json").read_text())
+    assert wall["train_s_attempts"] == 1 and "eval:care-s0-risksel_s" in wall and "tail:care-s0_s" in wall
+    assert json.loads((tmp_path / "study_wall.json").read_text())["run_study_s_attempts"] == 1
+    assert json.loads((tmp_path / "study.json").read_text())["preset"] == "cpu"
+
+    fake.calls.clear()
+    assert run_study.main(args) == 0
+    assert fake.calls == []  # everything done: nothing runs
+
+    (tmp_path / "eval" / "care-s0-risksel" / "metrics.json").unlink()  # one evaluation lost: only it runs
+    (tmp_path / "tail_risk" / "ref:rule_based.npz").unlink()
+    assert run_study.main(args) == 0
+    assert fake.count("train.py") == 0 and fake.count("eval.py") == 1 and fake.count("tail_risk_eval.py") == 1
+    assert any("--select=risk" in c for c in fake.calls[0])
+
+
+def test_a_stopped_training_is_not_done_and_is_resumed(tmp_path, fake):
+    fake.steps = 10  # train.py exits 0 after a SIGTERM: fewer steps than the config's num_steps
+    args = ["--runs-dir", str(tmp_path)] + ARGS
+    assert run_study.main(args) == 1
+    assert not (tmp_path / "care-s0" / "STUDY_DONE").exists()
+    assert fake.count("eval.py") == 1  # the reference planners ran; care-s0's evaluations did not
+    fake.steps, fake.calls = 10**9, []
+    assert run_study.main(args) == 0
+    assert fake.count("train.py") == 1 and fake.count("eval.py") == 2
+    assert json.loads((tmp_path / "care-s0" / "wall.json").read_text())["train_s_attempts"] == 2
+
+
+def test_a_failed_command_is_reported_and_retried(tmp_path, fake):
+    fake.fail_on = "--out=" + str(tmp_path / "eval" / "care-s0")
+    args = ["--runs-dir", str(tmp_path)] + ARGS
+    assert run_study.main(args) == 1
+    assert (tmp_path / "care-s0" / "STUDY_DONE").exists()
+    fake.fail_on, fake.calls = None, []
+    assert run_study.main(args) == 0
+    assert fake.count("train.py") == 0 and fake.count("eval.py") == 2
+
+
+def test_a_runs_folder_keeps_one_recipe(tmp_path, fake):
+    assert run_study.main(["--runs-dir", str(tmp_path)] + ARGS) == 0
+    with pytest.raises(SystemExit, match="holds another study"):
+        run_study.main(["--runs-dir", str(tmp_path), "--set", "train.num_steps=5"] + ARGS)
+    assert run_study.main(["--runs-dir", str(tmp_path), "--seeds", "0,1,2,3"] + ARGS) == 0  # seeds may grow
+    assert json.loads((tmp_path / "study.json").read_text())["seeds"] == [0, 1, 2, 3]
+
+
+def test_sigterm_is_passed_on_to_the_running_commands(monkeypatch):
+    class Proc:
+        sent = []
+
+        def send_signal(self, s):
+            self.sent.append(s)
+
+    monkeypatch.setattr(scaling, "RUNNING", {Proc()})
+    monkeypatch.setattr(scaling, "STOPPING", scaling.threading.Event())
+    scaling.stop_children(15, None)
+    assert Proc.sent == [15] and scaling.STOPPING.is_set()
+    with pytest.raises(RuntimeError, match="stopped"):
+        run_study.run_logged(["true"], Path("/nonexistent/log"), {}, None, False, Path("/nonexistent/w"), "k")
+
+
+def test_longest_job_starts_first(tmp_path):
+    jobs = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "car-s0", "--only", "care-s1",
+                                                              "--only", "reference"]))
+    (tmp_path / "care-s1").mkdir()
+    (tmp_path / "care-s1" / "STUDY_DONE").write_text("1 s\n")  # trained: only its evaluations remain
+    order = [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 2)]
+    assert order[0] == "car-s0" and order.index("care-s1") > 0
+    assert [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 1)] == [j.name for j in jobs]
+    costs = [run_study.job_cost(STUDY, tmp_path, j) for j in jobs]
+    assert np.argmax(costs) == 0

@@ -1,0 +1,195 @@
+"""The second edition's results (experiments/study_stats.py, study_collect.py, study_claims.py,
+make_results.py) on fabricated eval outputs whose answer is known: variants differ by set offsets on
+every scenario, so each paired difference is exact and each claim's verdict is known."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from care_jax import datatypes
+from care_jax.metrics import aggregate
+from care_jax.metrics.registry import TABLE2
+from experiments import make_results, results_edition1, study_claims, study_collect, study_stats
+from experiments import study as study_lib
+
+STUDY = study_lib.Study()
+TYPES = datatypes.SCENARIO_TYPES[:14]
+KEYS = ("score",) + tuple(k for _, k in TABLE2)
+OFFSETS = {"base": 0.0, "base_risk": 0.01, "plantf": -0.01, "car": 0.02, "care": 0.07}  # CARE = CAR + 0.05
+
+
+def _split_block(ids, base, offset):
+    rows = [{"id": i, "type": TYPES[j % 14], **{m: {k: float(b + offset) for k in KEYS} for m in study_lib.MODES}}
+            for j, (i, b) in enumerate(zip(ids, base))]
+    overall = aggregate.summarize(rows, study_lib.MODES)
+    by_type = {t: aggregate.summarize([r for r in rows if r["type"] == t], study_lib.MODES) for t in TYPES}
+    return {"overall": overall, "overall_ci95": aggregate.summarize_ci(rows, study_lib.MODES, num=50),
+            "per_type": by_type, "per_scenario": rows}
+
+
+def _write_eval(path, blocks):
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "metrics.json").write_text(json.dumps({"planners": blocks, "elapsed_s": 3.0}))
+    (path / "clearance.npz").write_bytes(b"")
+
+
+def fabricate(runs, offsets=OFFSETS, n=28, steps=20):
+    """Every eval of the study: per split a random base score per scenario, + 0.1 x seed, + the
+    variant's offset; rows of each planner in its own shuffled order (pairing must go by id)."""
+    rng = np.random.default_rng(0)
+    runs.mkdir(parents=True, exist_ok=True)
+    (runs / "study.json").write_text(json.dumps({"preset": "cpu", "seeds": [0, 1, 2], "ablation_seeds": [0]}))
+    names = {"test-random": "test-random", "test-hard": "test-hard", STUDY.fresh_split: STUDY.fresh_split,
+             "womd_scenarionet": "/data/somewhere/womd_scenarionet"}
+    ids = {s: [f"{s[:6]}-{i:03d}" for i in range(n)] for s in names}
+    base = {s: rng.uniform(0.2, 0.6, n) for s in names}
+
+    def blocks(offset, splits, shuffle_seed):
+        out = {}
+        for s in splits:
+            order = np.random.default_rng(shuffle_seed).permutation(n)
+            b = _split_block([ids[s][k] for k in order], base[s][order], offset)
+            out[names[s]] = b
+        return out
+
+    for ev in study_lib.evals(STUDY):
+        spl = [s for s in ev.splits] + (["womd_scenarionet"] if ev.real else [])
+        if ev.run is None:
+            refs = {"log_replay": 0.35, "constant_velocity": -0.15, "rule_based": 0.2}
+            _write_eval(ev.out(runs), {p: blocks(o, spl, 7) for p, o in refs.items()})
+            continue
+        run = study_lib.run_by_name(STUDY, ev.run)
+        off = offsets.get(run.variant, 0.0) + 0.1 * run.seed
+        if run.group == "ablation":
+            if ev.name != "care-nll-s0":
+                continue
+            off -= 0.03
+        if ev.select == "risk":
+            off += 0.01
+        _write_eval(ev.out(runs), {ev.run: blocks(off, spl, sum(ev.name.encode()))})
+    for run in study_lib.all_runs(STUDY):
+        wd = run.workdir(runs)
+        wd.mkdir(parents=True, exist_ok=True)
+        rows = [{"step": 0, "split": "val", "min_ade": 3.0, "mode_best": 0.5, "task": 2.0},
+                {"step": 10, "split": "train", "samples_per_s": 40.0, "alm_lambda": 0.0}]
+        (wd / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+        (wd / "STUDY_DONE").write_text("5 s\n")
+        (wd / "wall.json").write_text(json.dumps({"train_s": 3600.0, "eval:x_s": 600.0}))
+    (runs / "study_wall.json").write_text(json.dumps({"run_study_s": 7200.0}))
+    tail_base = rng.uniform(0.5, 1.0, (n, steps))
+    hard_ids = ids["test-hard"]
+    for tr in study_lib.tail_risks(STUDY):
+        shift = {"car": 0.0, "care": -0.1}.get(tr.run.split("-s")[0] if tr.run else "", 0.3) + (
+            0.05 * int(tr.run.split("-s")[1]) if tr.run else 0.0)
+        valid = np.ones((n, steps), bool)
+        valid[:, -1] = False
+        tr.out(runs).parent.mkdir(parents=True, exist_ok=True)
+        np.savez(tr.out(runs), ids=np.array(hard_ids), types=np.array([TYPES[j % 14] for j in range(n)]),
+                 var=(tail_base + shift).astype(np.float32), cvar=(tail_base + shift + 0.2).astype(np.float32),
+                 valid=valid)
+    return ids
+
+
+@pytest.fixture
+def summary(tmp_path):
+    fabricate(tmp_path / "runs")
+    return study_collect.collect(make_results.load_study(tmp_path / "runs"), tmp_path / "runs")
+
+
+def test_paired_difference_is_exact_when_the_effect_is_constant(summary):
+    res = study_stats.contrast(summary["evals"], study_stats.difference("care", "car"), "test-hard", "r_cls")
+    assert res["n_seeds"] == 3 and res["n_scenarios"] == 28
+    # paired per seed and scenario: no spread left but the summary's 4-digit rounding
+    assert res["mean"] == pytest.approx(0.05, abs=2e-4)
+    assert res["ci95"] == pytest.approx([0.05, 0.05], abs=2e-4)
+    # unpaired (scenario order ignored) the same means would leave a wide interval
+    a = np.array(summary["evals"]["care-s0"]["splits"]["test-hard"]["per_scenario"]["r_cls"]["score"])
+    b = np.array(summary["evals"]["car-s0"]["splits"]["test-hard"]["per_scenario"]["r_cls"]["score"])
+    assert np.std(a - b) > 0.05  # rows are stored in each planner's own order
+    mean = study_stats.contrast(summary["evals"], {"care": 1.0}, "test-hard", "r_cls")
+    assert mean["ci95"][1] - mean["ci95"][0] > 0.05  # a variant's mean keeps the seed and scenario spread
+
+
+def test_a_reference_pairs_with_every_seed(summary):
+    res = study_stats.contrast(summary["evals"], study_stats.difference("base", "ref:constant_velocity"),
+                               "test-random", "nr_cls")
+    assert res["mean"] == pytest.approx(0.15 + 0.1, abs=2e-4)  # offsets 0 - (-0.15), mean seed shift 0.1
+    assert res["n_seeds"] == 3
+
+
+def test_one_seed_matches_the_paired_difference_eval_py_writes(summary, tmp_path):
+    ev_a = json.loads((tmp_path / "runs" / "eval" / "care-s1" / "metrics.json").read_text())["planners"]["care-s1"]
+    ev_b = json.loads((tmp_path / "runs" / "eval" / "plantf-s1" / "metrics.json").read_text())["planners"]["plantf-s1"]
+    want = aggregate.paired_difference(ev_a["test-hard"]["per_scenario"], ev_b["test-hard"]["per_scenario"],
+                                       ["nr_cls"], ["score"])["nr_cls"]["score"]
+    only1 = {k: v for k, v in summary["evals"].items() if v["seed"] in (1, None)}
+    got = study_stats.contrast(only1, study_stats.difference("care", "plantf"), "test-hard", "nr_cls")
+    assert got["mean"] == pytest.approx(want["mean"], abs=1e-4) and got["n_seeds"] == 1
+
+
+def test_factor_effects_and_interaction(summary):
+    effects = {label.split(":")[0]: study_stats.contrast(summary["evals"], w, "test-random", "r_cls")["mean"]
+               for label, w in study_stats.FACTORS}
+    o = OFFSETS
+    assert effects["risk module"] == pytest.approx((o["base_risk"] + o["care"] - o["base"] - o["car"]) / 2, abs=2e-4)
+    assert effects["MDCA + ALM"] == pytest.approx((o["car"] + o["care"] - o["base"] - o["base_risk"]) / 2, abs=2e-4)
+    assert effects["interaction"] == pytest.approx((o["care"] - o["car"]) - (o["base_risk"] - o["base"]), abs=2e-4)
+
+
+@pytest.mark.parametrize("ci, sign, want", [([0.01, 0.1], 1, "holds"), ([-0.1, 0.1], 1, "undecided"),
+                                            ([-0.1, -0.01], 1, "does not hold"), ([-0.1, -0.01], -1, "holds"),
+                                            ([0.0, 0.0], 1, "undecided"), (None, 1, "undecided")])
+def test_verdict_rule(ci, sign, want):
+    assert study_stats.verdict(ci, sign) == want
+
+
+def test_combine_needs_every_difference_for_holds():
+    assert study_stats.combine(["holds", "holds"]) == "holds"
+    assert study_stats.combine(["holds", "undecided"]) == "undecided"
+    assert study_stats.combine(["holds", "does not hold", "undecided"]) == "does not hold"
+    assert study_stats.combine([]) == "undecided"
+
+
+@pytest.mark.parametrize("care_minus_car, want", [(0.05, "holds"), (0.0, "undecided"), (-0.05, "does not hold")])
+def test_claims_follow_the_sign_of_the_effect(tmp_path, care_minus_car, want):
+    offsets = dict(OFFSETS, care=OFFSETS["car"] + care_minus_car)
+    fabricate(tmp_path / "runs", offsets)
+    s = study_collect.collect(make_results.load_study(tmp_path / "runs"), tmp_path / "runs")
+    verdicts = {c["name"]: c for c in study_claims.evaluate(s)}
+    best = verdicts["CARE best overall"]
+    assert best["verdict"] == want
+    care_car = [d for d in best["differences"] if d["label"].startswith("CARE - CAR,")]
+    assert len(care_car) == 2 and all(d["verdict"] == want for d in care_car)
+    assert verdicts["VaR/CVaR ECDF shifts left"]["verdict"] == "holds"  # CARE 0.1 lower than CAR at every seed
+    if want == "holds":
+        assert all(c["verdict"] == "holds" for c in verdicts.values())
+
+
+def test_make_results_writes_every_table_and_figure(tmp_path, monkeypatch):
+    fabricate(tmp_path / "runs")
+    monkeypatch.setattr(study_lib, "RESULTS_DIR", tmp_path / "results")
+    monkeypatch.setattr(make_results, "SUMMARY", tmp_path / "results" / "summary.json")
+    monkeypatch.setattr(make_results, "RESULTS_MD", tmp_path / "RESULTS.md")
+    monkeypatch.setattr(make_results, "DISCUSSION", tmp_path / "discussion.md")
+    monkeypatch.setattr(results_edition1, "SUMMARY", tmp_path / "absent.json")
+    (tmp_path / "discussion.md").write_text("## Discussion\n\nhand-written\n")
+    assert make_results.main(["--runs-dir", str(tmp_path / "runs")]) == 0
+    md = (tmp_path / "RESULTS.md").read_text()
+    assert re.search(r"\| CARE - CAR \| test-hard \| 3 x 28 \| \+5\.0 \[\+5\.0, \+5\.0\] \|", md)
+    assert "| **CARE best overall**" in md and md.count("| **holds** |") == 5
+    assert "| CARE | 3 | " in md and "| Log replay (expert) | - | " in md
+    assert re.search(r"\| interaction: [^|]*\| \+4\.0 \[\+4\.0, \+4\.0\]", md)
+    assert re.search(r"\| CARE, paper-literal nll[^|]*\| 1 \| -3\.0 \[-3\.0, -3\.0\]", md)
+    assert re.search(r"\| CARE: risk-aware - highest probability \| 3 \| \+1\.0 \[\+1\.0, \+1\.0\]", md)
+    assert re.search(r"\| Base \| \+25\.0 \[[^]]*\] \| yes \| yes \|", md)  # above constant velocity
+    assert "Waymo (real)" in md and "2.0 h for the whole study" in md
+    assert md.rstrip().endswith("hand-written")
+    for f in ("scores.png", "training_curves.png", "tail_risk.png"):
+        assert (tmp_path / "results" / f).stat().st_size > 5000
+    # the committed summary alone re-draws the page (a fresh clone: no runs)
+    first = md
+    (tmp_path / "RESULTS.md").unlink()
+    assert make_results.main(["--render", "--runs-dir", str(tmp_path / "nothing")]) == 0
+    assert (tmp_path / "RESULTS.md").read_text() == first
