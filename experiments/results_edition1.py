@@ -188,7 +188,7 @@ def ablation_table(summary) -> str:
 
     care = variant_evals(summary, "care")
     if care:
-        lines.append(f"| CARE, 3 seeds (mean ± sd) | " + " | ".join(cell(care, s, m) for s, m in cols)
+        lines.append("| CARE, 3 seeds (mean ± sd) | " + " | ".join(cell(care, s, m) for s, m in cols)
                      + f" | {cell(care, 'test-hard', 'r_cls', 'no_at_fault_collisions')} | "
                      + " | ".join("" for _ in extra) + " | |")
     for name in ["care-s0"] + run_names(summary, "ablation"):
@@ -340,6 +340,28 @@ def figure_training(summary, path):
 # ---------------------------------------------------------------------------------------------
 
 
+def showcase_section(summary, ty, fig_rel: str) -> list[str]:
+    """The table and figure of one showcase scenario."""
+    sc = summary["showcase"][ty]
+    parts = [f"### {ty}\n", "| Planner | mean per-step VaR | mean per-step CVaR | max per-step CVaR | "
+             "R-CLS of this scenario (x100) |", "|---|---|---|---|---|"]
+    names = {}
+    for name in sc["series"]:
+        key = name if name.startswith("ref:") else summary["training"].get(name, {}).get("variant", name)
+        names.setdefault(key, []).append(name)
+    for key, ss in _series_group(sc["series"], summary).items():
+        title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else study_lib.VARIANT_TITLES.get(key, key)
+        ok = lambda s: np.asarray(s["valid"], bool)  # noqa: E731
+        vm = [np.mean(np.asarray(s["var"])[ok(s)]) for s in ss]
+        cm = [np.mean(np.asarray(s["cvar"])[ok(s)]) for s in ss]
+        cx = [np.max(np.asarray(s["cvar"])[ok(s)]) for s in ss]
+        rc = [scenario_score(summary, n, SHOWCASE_SPLIT, sc["scenario"], "r_cls") for n in names[key]]
+        parts.append(f"| {title} (n={len(ss)}) | {fmt(*mean_sd(vm)[:2], scale=1, digits=3)} | "
+                     f"{fmt(*mean_sd(cm)[:2], scale=1, digits=3)} | {fmt(*mean_sd(cx)[:2], scale=1, digits=3)} | "
+                     f"{fmt(*mean_sd(rc)[:2])} |")
+    return parts + ["", f"![{ty}](" + fig_rel + ")\n"]
+
+
 def render(summary, md: Path = RESULTS_MD, fig_dir: Path = EDITION_DIR, note: str = "") -> None:
     """Figures into fig_dir, the page into md (figure links relative to md's folder)."""
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -367,7 +389,7 @@ def render(summary, md: Path = RESULTS_MD, fig_dir: Path = EDITION_DIR, note: st
         "`experiments/study.py` there). Do not edit the tables by hand; the discussion comes from "
         "`experiments/results/edition1/discussion.md`.\n",
         "## What was run\n",
-        f"- **Reduced budget** (the `study` preset, `care_jax/presets.py:apply_study`): PlanTF at dim 32, 3 encoder "
+        "- **Reduced budget** (the `study` preset, `care_jax/presets.py:apply_study`): PlanTF at dim 32, 3 encoder "
         "layers, 16 agents, 64 map polylines, 6 modes; 800 steps of batch 32 (25.6k samples, about 6 epochs) "
         "on 1,200 synthetic scenes x 4 frames (4,320 training samples), cosine schedule, PlanTF's augmentation. "
         "This is **about 1/16 of the paper's model width and well under 1 % of its training samples** "
@@ -408,24 +430,7 @@ def render(summary, md: Path = RESULTS_MD, fig_dir: Path = EDITION_DIR, note: st
         "alpha 0.9, the training risk's settings). Top: the per-step series; bottom: their ECDF (left = safer).\n",
     ]
     for ty, f in figs:
-        sc = summary["showcase"][ty]
-        parts += [f"### {ty}\n", "| Planner | mean per-step VaR | mean per-step CVaR | max per-step CVaR | "
-                  "R-CLS of this scenario (x100) |", "|---|---|---|---|---|"]
-        names = {}
-        for name in sc["series"]:
-            key = name if name.startswith("ref:") else summary["training"].get(name, {}).get("variant", name)
-            names.setdefault(key, []).append(name)
-        for key, ss in _series_group(sc["series"], summary).items():
-            title = REF_TITLES.get(key[4:], key) if key.startswith("ref:") else study_lib.VARIANT_TITLES.get(key, key)
-            ok = lambda s: np.asarray(s["valid"], bool)  # noqa: E731
-            vm = [np.mean(np.asarray(s["var"])[ok(s)]) for s in ss]
-            cm = [np.mean(np.asarray(s["cvar"])[ok(s)]) for s in ss]
-            cx = [np.max(np.asarray(s["cvar"])[ok(s)]) for s in ss]
-            rc = [scenario_score(summary, n, SHOWCASE_SPLIT, sc["scenario"], "r_cls") for n in names[key]]
-            parts.append(f"| {title} (n={len(ss)}) | {fmt(*mean_sd(vm)[:2], scale=1, digits=3)} | "
-                         f"{fmt(*mean_sd(cm)[:2], scale=1, digits=3)} | {fmt(*mean_sd(cx)[:2], scale=1, digits=3)} | "
-                         f"{fmt(*mean_sd(rc)[:2])} |")
-        parts += ["", f"![{ty}](" + rel(f) + ")\n"]
+        parts += showcase_section(summary, ty, rel(f))
     parts += ["## Ablations (CARE, seed 0 unless noted; x100 for scores)\n",
               "Validation columns are the last validation of the run (`tail_risk_chosen` = mean tail risk of "
               "the supervised mode; `alm_g` = mean |a - 1/6| - m, <= 0 means the constraint holds).\n",

@@ -1,47 +1,16 @@
-"""experiments/: the study's run list, its commands, and RESULTS.md rendering from a summary."""
+"""experiments/: the first edition's RESULTS.md re-drawn from its committed summary (the second
+edition's run list, commands and results are tested in tests/test_study2*.py)."""
 
+import json
 import re
 
-import pytest
-
-from experiments import make_results
-from experiments import run_study
+from experiments import make_results, results_edition1
 from experiments import study as study_lib
-def test_study_runs_are_unique_and_their_overrides_exist():
-    from care_jax.presets import variant_config
-
-    runs = study_lib.all_runs()
-    assert len({r.name for r in runs}) == len(runs)
-    assert sum(r.group == "main" for r in runs) == len(study_lib.VARIANTS) * len(study_lib.SEEDS) >= 15
-    for r in runs:
-        c = variant_config(r.variant, "study")
-        for o in r.overrides:
-            key, _ = o.split("=", 1)
-            node = c
-            for part in key.split("."):
-                assert part in node, f"{r.name}: override {o} names no config field"
-                node = node[part]
-    evs = study_lib.evals()
-    assert len({e.name for e in evs}) == len(evs)
-    assert all(e.run is None or study_lib.run_by_name(e.run) for e in evs)
-    with pytest.raises(KeyError, match="no study run"):
-        study_lib.run_by_name("nope")
-
-
-def test_dry_run_prints_train_and_eval_commands(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(study_lib, "RUNS_DIR", tmp_path)
-    assert run_study.main(["--dry-run", "--only", "care-lcvar4-s0"]) == 0
-    out = capsys.readouterr().out
-    assert "train.py --config=configs/care.py:study" in out and "--config.risk.lambda_cvar=4.0" in out
-    assert "--config.seed=0" in out and f"--workdir={tmp_path / 'care-lcvar4-s0'}" in out
-    assert "eval.py" in out and "--modes=nr_cls,r_cls" in out and "--split=test-hard" in out
-    with pytest.raises(SystemExit, match="unknown run"):
-        run_study.main(["--dry-run", "--only", "nope"])
 
 
 def _fake_summary():
     def ev(run, nr, select="logit"):
-        overall = {m: {"score": nr, "no_at_fault_collisions": 0.5} for m in make_results.MODES}
+        overall = {m: {"score": nr, "no_at_fault_collisions": 0.5} for m in results_edition1.MODES}
         split = {"overall": overall, "per_type": {"starting_right_turn": {"r_cls": nr}},
                  "scores": [["sc-1", "starting_right_turn", 0.1, nr, nr]]}
         return {"run": run, "select": select, "what": run or "Log replay (expert)", "elapsed_s": 1.0,
@@ -59,17 +28,15 @@ def _fake_summary():
     series = {"var": [0.1, 0.2, 0.3], "cvar": [0.2, 0.3, 0.4], "valid": [1, 1, 0]}
     showcase = {"starting_right_turn": {"scenario": "sc-1", "series": {"ref:log_replay": series, "care-s0": series,
                                                                        "care-s1": series}}}
-    return {"study": {"splits": ["test-random", "test-hard"]}, "training": training, "evals": evals,
+    return {"study": {"splits": ["test-random", "test-hard"], "seeds": [0, 1], "per_type": 5}, "training": training,
+            "evals": evals,
             "showcase": showcase}
 
 
 def test_render_writes_tables_with_mean_and_sd_and_figures(tmp_path, monkeypatch):
-    monkeypatch.setattr(study_lib, "RESULTS_DIR", tmp_path / "results")
-    monkeypatch.setattr(study_lib, "ROOT", tmp_path)
-    monkeypatch.setattr(make_results, "RESULTS_MD", tmp_path / "RESULTS.md")
     (tmp_path / "discussion.md").write_text("## Discussion\n\nhand-written\n")
-    monkeypatch.setattr(make_results, "DISCUSSION", tmp_path / "discussion.md")
-    make_results.render(_fake_summary())
+    monkeypatch.setattr(results_edition1, "DISCUSSION", tmp_path / "discussion.md")
+    results_edition1.render(_fake_summary(), tmp_path / "RESULTS.md", tmp_path / "results")
     md = (tmp_path / "RESULTS.md").read_text()
     # CAR: 20 and 40 -> mean 30, sample sd 14.1; CARE: 50 and 70 -> 60 ± 14.1
     assert re.search(r"\| CAR \| 2 \| 30\.0 ± 14\.1 \|", md)
@@ -84,3 +51,31 @@ def test_render_writes_tables_with_mean_and_sd_and_figures(tmp_path, monkeypatch
     assert md.rstrip().endswith("hand-written")
     for f in ("scores.png", "training_curves.png", "tail_risk_starting_right_turn.png"):
         assert (tmp_path / "results" / f).stat().st_size > 5000
+    assert "![scores](results/scores.png)" in md  # figure links relative to the page
+
+
+def test_the_committed_first_edition_is_redrawn_unchanged(tmp_path, monkeypatch):
+    """make_results re-draws edition 1 from experiments/results/edition1/summary.json: the page it
+    writes equals the committed one (figures into a scratch folder)."""
+    summary = json.loads(results_edition1.SUMMARY.read_text())
+    md = results_edition1.EDITION_DIR / "RESULTS.md"
+    out = tmp_path / "RESULTS.md"
+    monkeypatch.setattr(results_edition1, "figure_showcase", lambda *a: None)
+    monkeypatch.setattr(results_edition1, "figure_scores", lambda *a: None)
+    monkeypatch.setattr(results_edition1, "figure_training", lambda *a: None)
+    results_edition1.render(summary, out, tmp_path)
+    strip = lambda text: re.sub(r"\]\([^)]*\.png\)", "](figure)", text)  # noqa: E731  (links differ by folder)
+    assert strip(out.read_text()) == strip(md.read_text())
+    assert "| CARE | 3 | 36.1 ± 0.6 | 19.5 ± 2.9 |" in out.read_text()
+
+
+def test_root_results_page_is_the_first_edition_until_the_second_has_a_summary(tmp_path, monkeypatch):
+    monkeypatch.setattr(make_results, "SUMMARY", tmp_path / "absent.json")
+    monkeypatch.setattr(make_results, "RESULTS_MD", tmp_path / "RESULTS.md")
+    monkeypatch.setattr(results_edition1, "RESULTS_MD", tmp_path / "edition1.md")
+    monkeypatch.setattr(results_edition1, "EDITION_DIR", tmp_path / "figs")
+    monkeypatch.setattr(results_edition1, "render", lambda s, md=tmp_path / "edition1.md", fig_dir=None, note="":
+                        md.write_text(note + "edition 1"))
+    assert make_results.main(["--render", "--runs-dir", str(tmp_path / "no-runs")]) == 0
+    assert (tmp_path / "RESULTS.md").read_text() == make_results.EDITION1_NOTE + "edition 1"
+    assert study_lib.RESULTS_DIR.name == "results"

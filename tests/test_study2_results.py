@@ -193,3 +193,19 @@ def test_make_results_writes_every_table_and_figure(tmp_path, monkeypatch):
     (tmp_path / "RESULTS.md").unlink()
     assert make_results.main(["--render", "--runs-dir", str(tmp_path / "nothing")]) == 0
     assert (tmp_path / "RESULTS.md").read_text() == first
+
+
+def test_tail_risk_eval_writes_per_step_series_that_collect_reads(tmp_path):
+    """One real (tiny) simulation: 1 scenario, 10 steps, the constant-velocity planner."""
+    from experiments import tail_risk_eval
+
+    out = tmp_path / "tail_risk" / "ref:constant_velocity.npz"
+    assert tail_risk_eval.main(["--planner", "constant_velocity", "--config", "configs/care.py:cpu", "--split",
+                                "test-hard", "--max-scenarios", "1", "--batch-size", "1", "--num-steps", "10",
+                                "--out", str(out)]) == 0
+    t = study_collect.load_tail(out)
+    assert t["var"].shape == t["cvar"].shape == t["valid"].shape == (1, 11)
+    assert t["valid"][0, :-1].all() and not t["valid"][0, -1]  # the last step has no future frame
+    assert (t["cvar"][t["valid"]] >= t["var"][t["valid"]] - 1e-6).all()  # CVaR >= VaR
+    per = study_collect.per_scenario_tail(t)
+    assert per["plan_cvar_mean"][0] == pytest.approx(float(t["cvar"][0, :-1].mean()), abs=1e-4)
