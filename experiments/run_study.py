@@ -17,11 +17,18 @@ running commands (train.py saves a checkpoint), nothing new starts, and the same
 Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
 attempts), the wall time of every invocation in <runs>/study_wall.json.
 
-    python experiments/run_study.py                          # everything (see RESULTS.md for the wall time)
+    python experiments/run_study.py                          # everything (about a day on 2 cores, see below)
     python experiments/run_study.py --only care-s0           # one run (and its evaluations)
     python experiments/run_study.py --group main             # the 15 main runs only
     python experiments/run_study.py --set train.num_steps=2000 --runs-dir experiments/runs/study2-short
     python experiments/run_study.py --dry-run                # print the commands of what is left
+
+Expected wall time at the default (`cpu` preset, 23 training runs, 30 evaluations, 8 tail-risk
+simulations, 2 jobs): an estimate, not a measurement. Training: about 1.5 h per run on one idle
+core (the preset's note in care_jax/presets.py) -> ~35 core-hours; evaluation: ~15 core-hours
+(scaled from the first edition's 245 s per 151-scenario evaluation at width 32 to ~700 scenarios at
+width 64); so about 25 h on 2 cores. `--set train.num_steps=3000` halves the training part (use
+its own --runs-dir). The measured figures land in RESULTS.md ("What was run").
 """
 
 from __future__ import annotations
@@ -144,19 +151,21 @@ def job_done(runs: Path, job: Job) -> bool:
 
 
 def job_cost(study: study_lib.Study, runs: Path, job: Job) -> float:
-    """Relative cost of what is left of a job: a training counts steps x (width / 32)^1.25 (as
-    experiments/scaling.train_cost), an evaluation or a tail-risk simulation a fixed share of it."""
-    cost = 0.0
+    """Relative cost of what is left of a job: a pending training counts steps x (width / 32)^1.25
+    (as experiments/scaling.train_cost) and outweighs any evaluation, so that jobs that still train
+    tie with each other (and keep the seed-major order); otherwise a fixed share per evaluation
+    (the reference job's counts once per planner) and per tail-risk simulation."""
     if job.run is not None and not train_done(runs, job.run):
         cfg = run_config(study, job.run)
-        cost += cfg.train.num_steps * (cfg.model.dim / 32) ** 1.25
-    per_eval = 600.0  # ~ one eval.py call of a width-64 checkpoint on ~700 scenarios, in the same units
-    cost += per_eval * sum(not eval_done(runs, e) for e in job.evals)
-    return cost + 0.3 * per_eval * sum(not tail_done(runs, t) for t in job.tails)
+        return cfg.train.num_steps * (cfg.model.dim / 32) ** 1.25
+    per_planner = 1 if job.run is not None else len(study_lib.REFERENCE_PLANNERS)
+    left = sum(not eval_done(runs, e) for e in job.evals) * per_planner + 0.3 * sum(not tail_done(runs, t) for t in job.tails)
+    return 1e-3 * left  # below any training (>= 1 step)
 
 
 def schedule(study: study_lib.Study, runs: Path, todo: list, jobs: int) -> list:
-    """Start order: longest first with several slots (stable, so seed-major order among equals)."""
+    """Start order: longest first with several slots (the longest-processing-time rule: the longest
+    job does not start last and run alone at the end); stable, so seed-major order among equals."""
     if jobs <= 1:
         return list(todo)
     return sorted(todo, key=lambda j: -job_cost(study, runs, j))

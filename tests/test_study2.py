@@ -228,4 +228,7 @@ def test_longest_job_starts_first(tmp_path):
     assert order[0] == "car-s0" and order.index("care-s1") > 0
     assert [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 1)] == [j.name for j in jobs]
     costs = [run_study.job_cost(STUDY, tmp_path, j) for j in jobs]
-    assert np.argmax(costs) == 0
+    assert np.argmax(costs) == 0 and costs[2] > costs[1] > 0  # the references (3 planners) before care-s1's evals
+    # every job that still trains ties: seed-major order, even where one has more evaluations (care, tail risk)
+    jobs = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "base-s0", "--only", "care-s0"]))
+    assert [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 2)] == ["base-s0", "care-s0"]
