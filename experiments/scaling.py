@@ -216,7 +216,7 @@ def run_child(cmd: list[str], log, env: dict) -> int:
 
 
 def stop_children(signum, frame) -> None:
-    """SIGTERM / SIGINT: pass SIGTERM on (train.py saves a checkpoint and exits 143), start nothing new;
+    """SIGTERM / SIGINT: pass SIGTERM on (train.py saves a checkpoint and exits 0, eval.py stops), start nothing new;
     the jobs then fail, their wall time is recorded, and the same command resumes them."""
     STOPPING.set()
     with _LOCK:
