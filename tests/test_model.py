@@ -162,9 +162,10 @@ def test_map_compaction_is_exact_with_room_and_counts_overflow():
     assert np.isfinite(np.asarray(o.trajectory)).all()
 
 
-def test_sde_dropout_masks_only_dynamic_channels_in_training():
-    c = tiny_config("plantf")
-    c.model.state_dropout = 1.0
+@pytest.mark.parametrize("variant, field", [("plantf", "state_dropout"), ("care", "mdca_state_dropout")])
+def test_sde_dropout_masks_only_dynamic_channels_in_training(variant, field):
+    c = tiny_config(variant)
+    c.model[field] = 1.0
     x = tiny_batch(c, batch=8)
     model = build_model(c)
     jm = build(c)

@@ -27,6 +27,9 @@ class ModelConfig:
     ego_encoder: str = "mdca"  # mlp (Base, Base+Risk) | sde (PlanTF) | mdca (CAR, CARE)
     ego_heads: int = 4
     state_dropout: float = 0.75  # SDE only: p of masking each of v, a, steer in training
+    # MDCA with PlanTF's state dropout on top (not in the paper; 0 = off, the paper's MDCA). An
+    # experiment against the speed inertia of issue 13's closed-loop failures (docs/training.md).
+    mdca_state_dropout: float = 0.0
     nat_depths: tuple = (2, 2, 2)
     nat_heads: tuple = (2, 4, 8)
     nat_kernels: tuple = (3, 3, 5)
@@ -47,6 +50,8 @@ class ModelConfig:
         checks.need(self.encoder_depth >= 0, "encoder_depth", ">= 0")
         checks.need(is_number(self.drop_path) and 0 <= self.drop_path < 1, "drop_path", "in [0, 1)")
         checks.need(is_number(self.state_dropout) and 0 <= self.state_dropout <= 1, "state_dropout", "in [0, 1]")
+        checks.need(is_number(self.mdca_state_dropout) and 0 <= self.mdca_state_dropout <= 1, "mdca_state_dropout",
+                    "in [0, 1]")
         checks.need(len(self.nat_depths) == len(self.nat_heads) == len(self.nat_kernels), "nat_depths",
                     "as many entries as model.nat_heads and model.nat_kernels")
         checks.need(self.map_capacity >= 0, "map_capacity", ">= 0 (0 = off)")

@@ -35,6 +35,7 @@ class PlanTF(nn.Module):
     ego_encoder: str = "mdca"
     ego_heads: int = 4
     state_dropout: float = 0.75
+    mdca_state_dropout: float = 0.0
     nat_depths: Sequence[int] = (2, 2, 2)
     nat_heads: Sequence[int] = (2, 4, 8)
     nat_kernels: Sequence[int] = (3, 3, 5)
@@ -59,7 +60,7 @@ class PlanTF(nn.Module):
         if self.ego_encoder == "mlp":
             x_ego, attn = EgoMLP(d, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
         elif self.ego_encoder in ("sde", "mdca"):
-            p = self.state_dropout if self.ego_encoder == "sde" else 0.0
+            p = self.state_dropout if self.ego_encoder == "sde" else self.mdca_state_dropout
             x_ego, attn = EgoStateAttention(d, self.ego_heads, p, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
         else:
             raise ValueError(f"model.ego_encoder must be one of {EGO_ENCODERS}, got {self.ego_encoder!r}")
