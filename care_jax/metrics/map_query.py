@@ -38,7 +38,7 @@ def closed_edges(poly, pv):
 def box_distance(lo, hi, box_lo, box_hi):
     """Distance between axis-aligned boxes [K, 2] (lo / hi corners) and [S, 2] -> [S, K]."""
     gap = jnp.maximum(0.0, jnp.maximum(lo[None] - box_hi[:, None], box_lo[:, None] - hi[None]))
-    return jnp.linalg.norm(gap, axis=-1)
+    return jnp.sqrt(gap[..., 0] * gap[..., 0] + gap[..., 1] * gap[..., 1])
 
 
 def rank_polygons(poly, pv, box_lo, box_hi, k):
@@ -66,13 +66,16 @@ def contains(pts, a, b, valid, n_valid):
 
 def edge_distance(pts, a, b, valid, n_valid):
     """Distance from points [P, 2] to the boundaries of polygons (edges a, b [K, Q, 2]) -> [P, K]
-    (+inf with < 2 vertices; same arithmetic as geom.boundary_distance)."""
-    ab = b - a
-    ap = pts[:, None, None] - a  # [P, K, Q, 2]
-    t = jnp.clip(jnp.sum(ap * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    d = jnp.linalg.norm(ap - t[..., None] * ab, axis=-1)
-    d = jnp.min(jnp.where(valid, d, jnp.inf), -1)
-    return jnp.where(n_valid >= 2, d, jnp.inf)
+    (+inf with < 2 vertices; geom.boundary_distance's formula). x and y are kept apart, as a
+    reduction over a minor axis of 2 is slow on CPU, and the root is taken after the minimum."""
+    px, py = pts[:, None, None, 0], pts[:, None, None, 1]
+    ax, ay = a[..., 0], a[..., 1]
+    abx, aby = b[..., 0] - ax, b[..., 1] - ay
+    apx, apy = px - ax, py - ay  # [P, K, Q]
+    t = jnp.clip((apx * abx + apy * aby) / jnp.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+    dx, dy = apx - t * abx, apy - t * aby
+    d2 = jnp.min(jnp.where(valid, dx * dx + dy * dy, jnp.inf), -1)
+    return jnp.where(n_valid >= 2, jnp.sqrt(d2), jnp.inf)
 
 
 def _scatter(x, idx, n):
@@ -83,12 +86,12 @@ def _scatter(x, idx, n):
 
 def _lane_heading_at(point, cl, cv, seg_heading):
     """Heading of the nearest valid segment of each centreline cl [K, P, 2] to point [2] (first
-    minimum, as geometry.project_to_polyline) -> [K]."""
-    a, b = cl[:, :-1], cl[:, 1:]
-    ab = b - a
-    t = jnp.clip(jnp.sum((point - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    d = jnp.linalg.norm(point - (a + t[..., None] * ab), axis=-1)
-    d = jnp.where(cv[:, :-1] & cv[:, 1:], d, jnp.inf)
+    minimum, as geometry.project_to_polyline; x and y apart) -> [K]."""
+    ax, ay = cl[:, :-1, 0], cl[:, :-1, 1]
+    abx, aby = cl[:, 1:, 0] - ax, cl[:, 1:, 1] - ay
+    t = jnp.clip(((point[0] - ax) * abx + (point[1] - ay) * aby) / jnp.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+    dx, dy = point[0] - (ax + t * abx), point[1] - (ay + t * aby)
+    d = jnp.where(cv[:, :-1] & cv[:, 1:], jnp.sqrt(dx * dx + dy * dy), jnp.inf)  # root first: ties as there
     i = jnp.argmin(d, -1)
     return jnp.take_along_axis(seg_heading, i[:, None], 1)[:, 0]
 
