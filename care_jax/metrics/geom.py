@@ -92,10 +92,20 @@ def successor_matrix(successors: jax.Array, num_lanes: int) -> jax.Array:
     return jnp.any(onehot, -2)
 
 
-def _half_extent(yaw, half_len, half_wid, axis):
-    """Half extent of a box (heading yaw) along the unit vectors axis [..., 2]."""
-    return (half_len * jnp.abs(jnp.cos(yaw) * axis[..., 0] + jnp.sin(yaw) * axis[..., 1])
-            + half_wid * jnp.abs(-jnp.sin(yaw) * axis[..., 0] + jnp.cos(yaw) * axis[..., 1]))
+def _half_extent(yaw, half_len, half_wid, nx, ny):
+    """Half extent of a box (heading yaw) along the unit vectors (nx, ny)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return half_len * jnp.abs(c * nx + s * ny) + half_wid * jnp.abs(-s * nx + c * ny)
+
+
+def _box_axes(yaw1, yaw2):
+    """The 4 separating axes (nx, ny) of two boxes: each box's heading and its normal. x and y are
+    kept apart throughout (a reduction over a minor axis of 2 is slow on CPU)."""
+    out = []
+    for yaw in (yaw1, yaw2):
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        out += [(c, s), (-s, c)]
+    return out
 
 
 def overlap_interval(c1, yaw1, l1, w1, v1, c2, yaw2, l2, w2, v2):
@@ -107,17 +117,16 @@ def overlap_interval(c1, yaw1, l1, w1, v1, c2, yaw2, l2, w2, v2):
     u = v2 - v1
     lo = jnp.full(jnp.broadcast_shapes(r0.shape[:-1], jnp.shape(yaw1), jnp.shape(yaw2)), -jnp.inf)
     hi = jnp.full(lo.shape, jnp.inf)
-    for yaw in (yaw1, yaw2):
-        for n in (jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1), jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)], -1)):
-            R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, n) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, n)
-            p = jnp.sum(r0 * n, -1)
-            q = jnp.sum(u * n, -1)
-            still = q == 0.0
-            qs = jnp.where(still, 1.0, q)
-            t1, t2 = (-R - p) / qs, (R - p) / qs
-            inside = jnp.abs(p) <= R
-            lo = jnp.maximum(lo, jnp.where(still, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2)))
-            hi = jnp.minimum(hi, jnp.where(still, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2)))
+    for nx, ny in _box_axes(yaw1, yaw2):
+        R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, nx, ny) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, nx, ny)
+        p = r0[..., 0] * nx + r0[..., 1] * ny
+        q = u[..., 0] * nx + u[..., 1] * ny
+        still = q == 0.0
+        qs = jnp.where(still, 1.0, q)
+        t1, t2 = (-R - p) / qs, (R - p) / qs
+        inside = jnp.abs(p) <= R
+        lo = jnp.maximum(lo, jnp.where(still, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2)))
+        hi = jnp.minimum(hi, jnp.where(still, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2)))
     return lo, hi
 
 
@@ -127,9 +136,8 @@ def boxes_overlap(c1, yaw1, l1, w1, c2, yaw2, l2, w2) -> jax.Array:
     geometry.box_overlap without building corners). Broadcasts."""
     r = c2 - c1
     out = None
-    for yaw in (yaw1, yaw2):
-        for n in (jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1), jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)], -1)):
-            R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, n) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, n)
-            ok = jnp.abs(jnp.sum(r * n, -1)) <= R
-            out = ok if out is None else out & ok
+    for nx, ny in _box_axes(yaw1, yaw2):
+        R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, nx, ny) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, nx, ny)
+        ok = jnp.abs(r[..., 0] * nx + r[..., 1] * ny) <= R
+        out = ok if out is None else out & ok
     return out
