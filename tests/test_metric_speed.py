@@ -54,7 +54,7 @@ def test_nearest_polygon_queries_equal_testing_every_polygon():
     # drift the ego sideways so that corners leave the lanes
     drift = jnp.linspace(0.0, 3.0, logs.ego_xy.shape[1])[None, :, None] * jnp.array([0.0, 1.0])
     logs = logs.replace(ego_xy=logs.ego_xy + drift)
-    full = closed_loop.CLSConfig(map_lanes=10_000, map_distance_lanes=10_000, map_drivable=10_000)
+    full = closed_loop.CLSConfig(map_lanes=10_000, map_drivable=10_000)
     fast = closed_loop.CLSConfig()
     run = lambda cfg: jax.jit(jax.vmap(lambda w, lg: closed_loop.score_details(w, lg, False, cfg)))(worlds, logs)  # noqa: E731
     a, b = run(full), run(fast)
@@ -76,7 +76,7 @@ def test_nearest_polygon_queries_are_exact_on_the_real_scenes(shared_data):
     paths = sorted(p for p in shared_data.glob("*_scenarionet/*.pkl") if not p.name.startswith("dataset_"))
     if not paths:
         pytest.skip("no ScenarioNet pickles")
-    full = closed_loop.CLSConfig(map_lanes=10_000, map_distance_lanes=10_000, map_drivable=10_000)
+    full = closed_loop.CLSConfig(map_lanes=10_000, map_drivable=10_000)
     f_full = jax.jit(lambda w, lg: closed_loop.score_details(w, lg, False, full))
     f_fast = jax.jit(lambda w, lg: closed_loop.score_details(w, lg, False))
     lfw = jax.jit(expert_log.log_from_world)

@@ -95,7 +95,7 @@ def test_pruned_map_queries_equal_brute_force(seed):
 def test_too_few_candidates_are_flagged_not_silently_wrong():
     # with 2 lanes / 1 polygon per step the pruning drops pieces: every step that then differs
     # from the brute force must be flagged in `overflow`
-    cfg = CLSConfig(map_lanes=2, map_distance_lanes=2, map_drivable=1)
+    cfg = CLSConfig(map_lanes=2, map_drivable=1)
     flagged = 0
     for seed in range(3):
         w, rear, yaw = _random_case(seed)

@@ -52,8 +52,8 @@ class CLSConfig:
     physical_lateral_accel: bool = False  # False: nuPlan's simulated lateral accel (= 0); True: v * yaw rate
     # map queries: per step only the lanes / drivable polygons whose bounding boxes are nearest to
     # the ego box are tested (exact while no more than these touch the ego box: `num_map_overflow`)
-    map_lanes: int = 16  # containment tests
-    map_distance_lanes: int = 16  # corner-distance tests (care_jax/metrics/map_query.py); 4 fails on real maps
+    map_lanes: int = 16  # containment and corner-distance tests (care_jax/metrics/map_query.py); 4 fails on real maps
     map_drivable: int = 8
+    map_rank_steps: int = 4  # the candidates are chosen once per this many steps (the certificates per step)
     # memory: steps per chunk of the map containment / distance queries (lax.map batch_size)
     map_chunk: int = 4

@@ -3,17 +3,24 @@ centre and rear axle, how far each corner is from the drivable area, and which l
 the ego heading (jnp, static shapes).
 
 Only the polygons nearest to the ego box are tested, so the cost does not grow with the map:
-polygons are ranked per step by the distance between their bounding box and the ego box's, the
-`cfg.map_lanes` nearest lanes and `cfg.map_drivable` nearest drivable polygons are tested for
-containment, and the `cfg.map_distance_lanes` nearest lanes (with the drivable ones) for the
-corner distance. Both are exact under a certificate that is computed alongside:
+once per `cfg.map_rank_steps` steps, polygons are ranked by the distance between their bounding
+box and the box of the ego over those steps, and the `cfg.map_lanes` nearest lanes and
+`cfg.map_drivable` nearest drivable polygons are tested at each of those steps (containment and
+corner distance). Both are exact under a certificate computed per step against that step's ego
+box (any choice of candidates keeps it valid):
   * containment: a polygon whose bounding box misses the ego box's holds no ego point, so the
     result is exact while no more polygons than were tested touch the ego box;
   * distance: an untested polygon is at least its bounding-box distance away, so the minimum over
-    the tested ones is exact while it does not exceed the next untested polygon's box distance.
+    the tested ones is exact while it does not exceed the nearest untested polygon's box distance.
 Steps where a certificate fails for a decision that matters (a corner outside the drivable area
 with an untested polygon possibly within `dac_max_violation`, or more touching polygons than
 tested) are flagged in `overflow` (reported as `num_map_overflow`).
+
+Speed (XLA on CPU): x and y are kept apart in every per-edge formula (a reduction over a minor
+axis of 2 is several times slower), square roots are taken after the minimum, the ranking runs
+once per chunk of steps and the selected results are scattered, not multiplied by one-hot
+matrices. The formulas are those of geometry.point_in_polygon / geom.boundary_distance; the
+distances may differ from them in the last bit (the compiler may fuse a*b + c*d differently).
 """
 
 from __future__ import annotations
@@ -41,15 +48,31 @@ def box_distance(lo, hi, box_lo, box_hi):
     return jnp.sqrt(gap[..., 0] * gap[..., 0] + gap[..., 1] * gap[..., 1])
 
 
-def rank_polygons(poly, pv, box_lo, box_hi, k):
-    """Indices [S, k] of the k polygons whose bounding boxes are nearest to each step's ego box, and
-    the sorted box distances [S, min(k + 1, K)] (the last one: the nearest untested polygon)."""
+def polygon_boxes(poly, pv):
+    """Bounding boxes lo, hi [K, 2] of masked polygons and whether each is a polygon (>= 2 vertices)."""
     big = 1e9
     lo = jnp.min(jnp.where(pv[..., None], poly, big), 1)
     hi = jnp.max(jnp.where(pv[..., None], poly, -big), 1)
-    d = jnp.where(jnp.sum(pv, -1)[None] >= 2, box_distance(lo, hi, box_lo, box_hi), jnp.inf)
-    neg, idx = jax.lax.top_k(-d, min(k + 1, d.shape[-1]))
-    return idx[:, :k], -neg
+    return lo, hi, jnp.sum(pv, -1) >= 2
+
+
+def candidates(boxes, box_lo, box_hi, step_valid, steps, k):
+    """Polygons to test per step, chosen once per chunk of `steps` steps: the k whose bounding
+    boxes are nearest to the chunk's box (over its valid steps). -> indices [S, k] and, per step,
+    the box distance of the nearest polygon NOT tested [S] (+inf if none; the certificates)."""
+    lo, hi, ok = boxes
+    S, K = box_lo.shape[0], lo.shape[0]
+    nc = -(-S // steps)
+    step_of = jnp.minimum(jnp.arange(nc * steps), S - 1).reshape(nc, steps)
+    use = step_valid[step_of] | ~jnp.any(step_valid[step_of], -1, keepdims=True)  # all steps if none valid
+    c_lo = jnp.min(jnp.where(use[..., None], box_lo[step_of], jnp.inf), 1)  # [nc, 2]
+    c_hi = jnp.max(jnp.where(use[..., None], box_hi[step_of], -jnp.inf), 1)
+    d_chunk = jnp.where(ok[None], box_distance(lo, hi, c_lo, c_hi), jnp.inf)
+    _, idx = jax.lax.top_k(-d_chunk, k)
+    idx = idx[jnp.arange(S) // steps]  # [S, k]
+    d_step = jnp.where(ok[None], box_distance(lo, hi, box_lo, box_hi), jnp.inf)  # [S, K]
+    tested = jnp.any(idx[..., None] == jnp.arange(K), -2)
+    return idx, jnp.min(jnp.where(tested, jnp.inf, d_step), -1)
 
 
 def contains(pts, a, b, valid, n_valid):
@@ -79,9 +102,11 @@ def edge_distance(pts, a, b, valid, n_valid):
 
 
 def _scatter(x, idx, n):
-    """x [S, P, k] bool of the selected polygons idx [S, k] -> [S, P, n] over all polygons."""
-    onehot = (idx[..., None] == jnp.arange(n)).astype(jnp.float32)  # [S, k, n]
-    return jnp.einsum("spk,skn->spn", x.astype(jnp.float32), onehot) > 0
+    """x [S, P, k] bool of the selected polygons idx [S, k] (distinct per step) -> [S, P, n] over
+    all polygons (a scatter: cheaper on CPU than a one-hot product)."""
+    S, P, _ = x.shape
+    out = jnp.zeros((S, n, P), bool)
+    return out.at[jnp.arange(S)[:, None], idx].set(jnp.swapaxes(x, 1, 2)).swapaxes(1, 2)
 
 
 def _lane_heading_at(point, cl, cv, seg_heading):
@@ -96,24 +121,27 @@ def _lane_heading_at(point, cl, cv, seg_heading):
     return jnp.take_along_axis(seg_heading, i[:, None], 1)[:, 0]
 
 
-def map_queries(world, corners, center, rear, yaw, cfg):
+def map_queries(world, corners, center, rear, yaw, cfg, step_valid=None):
     """-> (in_lane [S, 6, L] for the 4 corners, centre, rear axle; corner_in_drivable [S, 4, D];
-    corner_area_distance [S, 4]; centre lane aligned with the ego heading [S, L]; overflow [S])."""
+    corner_area_distance [S, 4]; centre lane aligned with the ego heading [S, L]; overflow [S]).
+    step_valid [S] (default all): the steps whose ego boxes choose the candidates (an invalid step
+    far away does not crowd out its chunk; the certificates are per step either way)."""
     lanes = world.lanes
     lpoly, lpv = geom.lane_polygons(lanes)
     dpoly, dpv = world.drivable.polygon, world.drivable.point_valid & world.drivable.valid[:, None]
     L, D = lpoly.shape[0], dpoly.shape[0]
-    kl, kd, kdist = min(cfg.map_lanes, L), min(cfg.map_drivable, D), min(cfg.map_distance_lanes, cfg.map_lanes, L)
+    kl, kd = min(cfg.map_lanes, L), min(cfg.map_drivable, D)
     la, lb = closed_edges(lpoly, lpv)
     ln = jnp.sum(lpv, -1)
     seg = lanes.centerline[:, 1:] - lanes.centerline[:, :-1]
     seg_heading = jnp.arctan2(seg[..., 1], seg[..., 0])  # [L, P-1]
     box_lo, box_hi = jnp.min(corners, 1), jnp.max(corners, 1)  # [S, 2]; the centre and rear axle are inside
-    l_idx, l_d = rank_polygons(lpoly, lpv, box_lo, box_hi, kl)
+    valid = jnp.ones(corners.shape[:1], bool) if step_valid is None else step_valid
+    l_idx, next_lane = candidates(polygon_boxes(lpoly, lpv), box_lo, box_hi, valid, cfg.map_rank_steps, kl)
     if D:
         da, db = closed_edges(dpoly, dpv)
         dn = jnp.sum(dpv, -1)
-        d_idx, d_d = rank_polygons(dpoly, dpv, box_lo, box_hi, kd)
+        d_idx, next_drv = candidates(polygon_boxes(dpoly, dpv), box_lo, box_hi, valid, cfg.map_rank_steps, kd)
     else:
         d_idx = jnp.zeros((corners.shape[0], 0), jnp.int32)
     pts = jnp.concatenate([corners, center[:, None], rear[:, None]], 1)  # [S, 6, 2]
@@ -121,8 +149,7 @@ def map_queries(world, corners, center, rear, yaw, cfg):
     def one(xs):  # one step: its 6 points, ego yaw and selected polygons
         p, psi, li, di = xs
         in_l = contains(p, la[li], lb[li], lpv[li], ln[li])  # [6, kl]
-        lj = li[:kdist]
-        dist = jnp.min(edge_distance(p[:4], la[lj], lb[lj], lpv[lj], ln[lj]), -1)
+        dist = jnp.min(edge_distance(p[:4], la[li], lb[li], lpv[li], ln[li]), -1)
         if D:
             in_d = contains(p[:4], da[di], db[di], dpv[di], dn[di])  # [4, kd]
             dist = jnp.minimum(dist, jnp.min(edge_distance(p[:4], da[di], db[di], dpv[di], dn[di]), -1))
@@ -137,13 +164,11 @@ def map_queries(world, corners, center, rear, yaw, cfg):
     # certificates (see the module docstring)
     outside = ~jnp.any(in_l[:, :4], -1) & ~jnp.any(in_d, -1)  # [S, 4]
     thr = cfg.dac_max_violation
-    next_lane = l_d[:, kdist] if L > kdist else jnp.full(dist.shape[:1], jnp.inf)
     unsure = (dist > next_lane[:, None]) & (next_lane[:, None] < thr)
-    overflow = (l_d[:, kl] <= 0.0) if L > kl else jnp.zeros(dist.shape[:1], bool)
+    overflow = next_lane <= 0.0  # an untested lane touches the ego box
     if D:
-        next_drv = d_d[:, kd] if D > kd else jnp.full(dist.shape[:1], jnp.inf)
         unsure = unsure | ((dist > next_drv[:, None]) & (next_drv[:, None] < thr))
-        overflow = overflow | ((d_d[:, kd] <= 0.0) if D > kd else False)
+        overflow = overflow | (next_drv <= 0.0)
     overflow = overflow | jnp.any(outside & unsure, -1)
     in_d = _scatter(in_d, d_idx, D) if D else jnp.zeros((pts.shape[0], 4, 0), bool)
     return _scatter(in_l, l_idx, L), in_d, dist, _scatter(aligned[:, None], l_idx, L)[:, 0], overflow

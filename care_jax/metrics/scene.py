@@ -133,7 +133,8 @@ def build_scene(world: datatypes.World, log: datatypes.SimLog, reactive=False, c
 
     lanes = world.lanes
     adj = geom.successor_matrix(lanes.successors, Ln) & lanes.valid[:, None] & lanes.valid[None, :]
-    in_l, corner_in_drv, d_area, center_aligned, overflow = map_query.map_queries(world, corners, center, rear, yaw, cfg)
+    in_l, corner_in_drv, d_area, center_aligned, overflow = map_query.map_queries(
+        world, corners, center, rear, yaw, cfg, step_valid)
     corner_in_lane, center_in_lane, rear_in_lane = in_l[:, :4], in_l[:, 4], in_l[:, 5]  # [S,4,L], [S,L], [S,L]
     return Scene(
         world=world, log=log, t_idx=t_idx, in_world=in_world, step_valid=step_valid, n_steps=prefix_len(step_valid),
