@@ -92,20 +92,21 @@ def successor_matrix(successors: jax.Array, num_lanes: int) -> jax.Array:
     return jnp.any(onehot, -2)
 
 
-def _half_extent(yaw, half_len, half_wid, nx, ny):
-    """Half extent of a box (heading yaw) along the unit vectors (nx, ny)."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
+def _half_extent(cs, half_len, half_wid, nx, ny):
+    """Half extent of a box (heading cos, sin = cs) along the unit vectors (nx, ny)."""
+    c, s = cs
     return half_len * jnp.abs(c * nx + s * ny) + half_wid * jnp.abs(-s * nx + c * ny)
 
 
-def _box_axes(yaw1, yaw2):
+def _box_axes(cs1, cs2):
     """The 4 separating axes (nx, ny) of two boxes: each box's heading and its normal. x and y are
-    kept apart throughout (a reduction over a minor axis of 2 is slow on CPU)."""
-    out = []
-    for yaw in (yaw1, yaw2):
-        c, s = jnp.cos(yaw), jnp.sin(yaw)
-        out += [(c, s), (-s, c)]
-    return out
+    kept apart throughout (a reduction over a minor axis of 2 is slow on CPU), and the sines and
+    cosines are computed once."""
+    return [(cs1[0], cs1[1]), (-cs1[1], cs1[0]), (cs2[0], cs2[1]), (-cs2[1], cs2[0])]
+
+
+def _extents(cs1, l1, w1, cs2, l2, w2, nx, ny):
+    return _half_extent(cs1, 0.5 * l1, 0.5 * w1, nx, ny) + _half_extent(cs2, 0.5 * l2, 0.5 * w2, nx, ny)
 
 
 def overlap_interval(c1, yaw1, l1, w1, v1, c2, yaw2, l2, w2, v2):
@@ -117,8 +118,9 @@ def overlap_interval(c1, yaw1, l1, w1, v1, c2, yaw2, l2, w2, v2):
     u = v2 - v1
     lo = jnp.full(jnp.broadcast_shapes(r0.shape[:-1], jnp.shape(yaw1), jnp.shape(yaw2)), -jnp.inf)
     hi = jnp.full(lo.shape, jnp.inf)
-    for nx, ny in _box_axes(yaw1, yaw2):
-        R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, nx, ny) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, nx, ny)
+    cs1, cs2 = (jnp.cos(yaw1), jnp.sin(yaw1)), (jnp.cos(yaw2), jnp.sin(yaw2))
+    for nx, ny in _box_axes(cs1, cs2):
+        R = _extents(cs1, l1, w1, cs2, l2, w2, nx, ny)
         p = r0[..., 0] * nx + r0[..., 1] * ny
         q = u[..., 0] * nx + u[..., 1] * ny
         still = q == 0.0
@@ -136,8 +138,9 @@ def boxes_overlap(c1, yaw1, l1, w1, c2, yaw2, l2, w2) -> jax.Array:
     geometry.box_overlap without building corners). Broadcasts."""
     r = c2 - c1
     out = None
-    for nx, ny in _box_axes(yaw1, yaw2):
-        R = _half_extent(yaw1, 0.5 * l1, 0.5 * w1, nx, ny) + _half_extent(yaw2, 0.5 * l2, 0.5 * w2, nx, ny)
+    cs1, cs2 = (jnp.cos(yaw1), jnp.sin(yaw1)), (jnp.cos(yaw2), jnp.sin(yaw2))
+    for nx, ny in _box_axes(cs1, cs2):
+        R = _extents(cs1, l1, w1, cs2, l2, w2, nx, ny)
         ok = jnp.abs(r[..., 0] * nx + r[..., 1] * ny) <= R
         out = ok if out is None else out & ok
     return out

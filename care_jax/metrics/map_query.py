@@ -58,8 +58,8 @@ def polygon_boxes(poly, pv):
 
 def candidates(boxes, box_lo, box_hi, step_valid, steps, k):
     """Polygons to test per step, chosen once per chunk of `steps` steps: the k whose bounding
-    boxes are nearest to the chunk's box (over its valid steps). -> indices [S, k] and, per step,
-    the box distance of the nearest polygon NOT tested [S] (+inf if none; the certificates)."""
+    boxes are nearest to the chunk's box (over its valid steps). -> indices [n_chunks, k] and, per
+    step, the box distance of the nearest polygon NOT tested [S] (+inf if none; the certificates)."""
     lo, hi, ok = boxes
     S, K = box_lo.shape[0], lo.shape[0]
     nc = -(-S // steps)
@@ -69,9 +69,8 @@ def candidates(boxes, box_lo, box_hi, step_valid, steps, k):
     c_hi = jnp.max(jnp.where(use[..., None], box_hi[step_of], -jnp.inf), 1)
     d_chunk = jnp.where(ok[None], box_distance(lo, hi, c_lo, c_hi), jnp.inf)
     _, idx = jax.lax.top_k(-d_chunk, k)
-    idx = idx[jnp.arange(S) // steps]  # [S, k]
     d_step = jnp.where(ok[None], box_distance(lo, hi, box_lo, box_hi), jnp.inf)  # [S, K]
-    tested = jnp.any(idx[..., None] == jnp.arange(K), -2)
+    tested = jnp.any(idx[jnp.arange(S) // steps][..., None] == jnp.arange(K), -2)
     return idx, jnp.min(jnp.where(tested, jnp.inf, d_step), -1)
 
 
@@ -143,24 +142,30 @@ def map_queries(world, corners, center, rear, yaw, cfg, step_valid=None):
         dn = jnp.sum(dpv, -1)
         d_idx, next_drv = candidates(polygon_boxes(dpoly, dpv), box_lo, box_hi, valid, cfg.map_rank_steps, kd)
     else:
-        d_idx = jnp.zeros((corners.shape[0], 0), jnp.int32)
+        d_idx = jnp.zeros((l_idx.shape[0], 0), jnp.int32)
     pts = jnp.concatenate([corners, center[:, None], rear[:, None]], 1)  # [S, 6, 2]
+    S, T = pts.shape[0], cfg.map_rank_steps
+    step_of = jnp.minimum(jnp.arange(l_idx.shape[0] * T), S - 1).reshape(-1, T)
 
-    def one(xs):  # one step: its 6 points, ego yaw and selected polygons
-        p, psi, li, di = xs
-        in_l = contains(p, la[li], lb[li], lpv[li], ln[li])  # [6, kl]
-        dist = jnp.min(edge_distance(p[:4], la[li], lb[li], lpv[li], ln[li]), -1)
+    def one(xs):  # one chunk: its steps' 6 points and ego yaws, the chunk's polygons
+        p, psi, li, di = xs  # [T, 6, 2], [T], [kl], [kd]
+        in_l = contains(p.reshape(-1, 2), la[li], lb[li], lpv[li], ln[li]).reshape(T, 6, -1)
+        c4 = p[:, :4].reshape(-1, 2)
+        dist = jnp.min(edge_distance(c4, la[li], lb[li], lpv[li], ln[li]), -1)
         if D:
-            in_d = contains(p[:4], da[di], db[di], dpv[di], dn[di])  # [4, kd]
-            dist = jnp.minimum(dist, jnp.min(edge_distance(p[:4], da[di], db[di], dpv[di], dn[di]), -1))
+            in_d = contains(c4, da[di], db[di], dpv[di], dn[di]).reshape(T, 4, -1)
+            dist = jnp.minimum(dist, jnp.min(edge_distance(c4, da[di], db[di], dpv[di], dn[di]), -1))
         else:
-            in_d = jnp.zeros((4, 0), bool)
-        heading = _lane_heading_at(p[4], lanes.centerline[li], lanes.point_valid[li], seg_heading[li])
-        aligned = jnp.abs(geometry.wrap_angle(heading - psi)) < 0.5 * jnp.pi  # [kl]
-        return in_l, in_d, dist, aligned
+            in_d = jnp.zeros((T, 4, 0), bool)
+        cl, cv, sh = lanes.centerline[li], lanes.point_valid[li], seg_heading[li]
+        heading = jax.vmap(lambda c: _lane_heading_at(c, cl, cv, sh))(p[:, 4])  # [T, kl]
+        aligned = jnp.abs(geometry.wrap_angle(heading - psi[:, None])) < 0.5 * jnp.pi
+        return in_l, in_d, dist.reshape(T, 4), aligned
 
-    # chunked over steps to bound the memory of the [points, polygons, vertices] tests
-    in_l, in_d, dist, aligned = jax.lax.map(one, (pts, yaw, l_idx, d_idx), batch_size=cfg.map_chunk)
+    # a loop over chunks bounds the memory of the [points, polygons, vertices] tests
+    out = jax.lax.map(one, (pts[step_of], yaw[step_of], l_idx, d_idx), batch_size=max(1, cfg.map_chunk // T))
+    in_l, in_d, dist, aligned = (x.reshape((-1,) + x.shape[2:])[:S] for x in out)
+    l_idx, d_idx = l_idx[jnp.arange(S) // T], d_idx[jnp.arange(S) // T]
     # certificates (see the module docstring)
     outside = ~jnp.any(in_l[:, :4], -1) & ~jnp.any(in_d, -1)  # [S, 4]
     thr = cfg.dac_max_violation

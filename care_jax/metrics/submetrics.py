@@ -90,8 +90,9 @@ def time_to_collision(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     lo, hi = geom.overlap_interval(sc.center[None], sc.yaw[None], e_len, e_wid, v_e[None],
                                    sc.a_xy, sc.a_yaw, sc.a_len, sc.a_wid, v_a)  # [A, S]
     k = jnp.clip(jnp.ceil(lo / cfg.ttc_step), 1, n_t - 1).astype(jnp.int32)  # first projection index >= lo
-    k = jnp.where(times[k - 1] < lo, k + 1, k)  # rounding of the division
-    t_hit = times[jnp.clip(k - 1, 0, n_t - 2)]
+    time_at = lambda j: j.astype(f32) * times.dtype.type(cfg.ttc_step)  # noqa: E731  = times[j - 1], no gather
+    k = jnp.where(time_at(k) < lo, k + 1, k)  # rounding of the division
+    t_hit = time_at(jnp.clip(k, 1, n_t - 1))
     hit = tracks & (k <= n_t - 1) & (t_hit >= lo) & (t_hit <= hi)
     ttc_proj = jnp.min(jnp.where(hit, t_hit, jnp.inf), 0)  # [S]
     no_track = ~jnp.any(tracks, 0)
