@@ -177,9 +177,10 @@ def expert_route_progress(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult
                             (ex_c[last_ex] + cfg.route_extension * d1)[None]])
     pv = jnp.ones((S + 2,), bool)
     s_of = jax.vmap(lambda p: geometry.project_to_polyline(p, path, pv)[1])
-    s_ego = s_of(sc.center)
     last_ego = jnp.clip(sc.n_steps - 1, 0, S - 1)
-    ego_progress = s_ego[last_ego] - s_ego[0]
+    s_ends = s_of(sc.center[jnp.stack([0, last_ego])])  # the value needs 2 projections, the series all
+    ego_progress = s_ends[1] - s_ends[0]
+    s_ego = s_of(sc.center)
     s_ex = s_of(ex_c[jnp.stack([0, last_ex])])
     expert_progress = s_ex[1] - s_ex[0]
     thr = cfg.progress_threshold
