@@ -50,10 +50,11 @@ class CLSConfig:
     max_abs_yaw_rate: float = 0.95
     max_abs_yaw_accel: float = 1.93
     physical_lateral_accel: bool = False  # False: nuPlan's simulated lateral accel (= 0); True: v * yaw rate
-    # map queries: per step only the lanes / drivable polygons whose bounding boxes are nearest to
-    # the ego box are tested (exact while no more than these touch the ego box: `num_map_overflow`)
-    map_lanes: int = 16  # containment and corner-distance tests (care_jax/metrics/map_query.py); 4 fails on real maps
+    # map queries (care_jax/metrics/map_query.py): per chunk of map_rank_steps steps only the lanes /
+    # drivable polygons whose bounding boxes are nearest to the chunk's ego boxes are tested (exact
+    # while no untested one touches a step's ego box: `num_map_overflow`)
+    map_lanes: int = 16  # containment and corner-distance tests; real maps have up to 14 lanes on one ego box
     map_drivable: int = 8
-    map_rank_steps: int = 4  # the candidates are chosen once per this many steps (the certificates per step)
-    # memory: steps per chunk of the map containment / distance queries (lax.map batch_size)
+    map_rank_steps: int = 4  # the candidates are chosen (and gathered) once per this many steps
+    # memory: steps per loop iteration of the map tests (whole chunks of map_rank_steps; 4 is fastest on CPU)
     map_chunk: int = 4
