@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from care_jax import datatypes, geometry
+from care_jax import geometry
 from care_jax.data import synthetic
 from care_jax.metrics import geom, map_query
 from care_jax.metrics.cls_config import CLSConfig
