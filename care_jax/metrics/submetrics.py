@@ -90,8 +90,9 @@ def time_to_collision(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult:
     lo, hi = geom.overlap_interval(sc.center[None], sc.yaw[None], e_len, e_wid, v_e[None],
                                    sc.a_xy, sc.a_yaw, sc.a_len, sc.a_wid, v_a)  # [A, S]
     k = jnp.clip(jnp.ceil(lo / cfg.ttc_step), 1, n_t - 1).astype(jnp.int32)  # first projection index >= lo
-    k = jnp.where(times[k - 1] < lo, k + 1, k)  # rounding of the division
-    t_hit = times[jnp.clip(k - 1, 0, n_t - 2)]
+    time_at = lambda j: j.astype(f32) * times.dtype.type(cfg.ttc_step)  # noqa: E731  = times[j - 1], no gather
+    k = jnp.where(time_at(k) < lo, k + 1, k)  # rounding of the division
+    t_hit = time_at(jnp.clip(k, 1, n_t - 1))
     hit = tracks & (k <= n_t - 1) & (t_hit >= lo) & (t_hit <= hi)
     ttc_proj = jnp.min(jnp.where(hit, t_hit, jnp.inf), 0)  # [S]
     no_track = ~jnp.any(tracks, 0)
@@ -176,9 +177,10 @@ def expert_route_progress(sc: Scene, done: dict, cfg: CLSConfig) -> MetricResult
                             (ex_c[last_ex] + cfg.route_extension * d1)[None]])
     pv = jnp.ones((S + 2,), bool)
     s_of = jax.vmap(lambda p: geometry.project_to_polyline(p, path, pv)[1])
-    s_ego = s_of(sc.center)
     last_ego = jnp.clip(sc.n_steps - 1, 0, S - 1)
-    ego_progress = s_ego[last_ego] - s_ego[0]
+    s_ends = s_of(sc.center[jnp.stack([0, last_ego])])  # the value needs 2 projections, the series all
+    ego_progress = s_ends[1] - s_ends[0]
+    s_ego = s_of(sc.center)
     s_ex = s_of(ex_c[jnp.stack([0, last_ex])])
     expert_progress = s_ex[1] - s_ex[0]
     thr = cfg.progress_threshold
