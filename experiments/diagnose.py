@@ -46,6 +46,8 @@ DT = 0.1
 QUERY_EVERY = 10  # steps between the 1 s queries of (b) and (c)
 OFFROAD_HORIZON = 30  # plan steps (3 s) checked against the drivable area in (c)
 HORIZONS_S = (1, 2, 3, 4, 5, 6, 7, 8)
+SPEED_WINDOW_S = 6.0  # (d) the mean speed excess over the log is taken over the first 6 s
+STOPPED, MOVING = 0.5, 2.0  # m/s: (d) "stuck" = the ego ends below STOPPED while the log ends above MOVING
 
 
 # ---------------------------------------------------------------------------------------------
@@ -97,11 +99,26 @@ def plan_error(world, log, steps: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.linalg.norm(plans[..., :2] - expert[..., :2], axis=-1), ok
 
 
+def nearest_agent(log) -> jax.Array:
+    """[S, 2] the nearest valid agent's box centre in the ego frame (rear axle, x forward) at every
+    step; +inf where no agent is valid. At an at-fault collision it is (almost always) the agent hit."""
+    rel = jax.vmap(geometry.to_local, in_axes=(1, 0, 0), out_axes=1)(log.agent_xy, log.ego_xy, log.ego_yaw)  # [A, S, 2]
+    d = jnp.where(log.agent_valid, jnp.linalg.norm(rel, axis=-1), jnp.inf)  # [A, S]
+    j = jnp.argmin(d, 0)
+    pick = jnp.take_along_axis(rel, j[None, :, None], 0)[0]
+    return jnp.where(jnp.isfinite(jnp.min(d, 0))[:, None], pick, jnp.inf)
+
+
 def loop_quantities(world, closed, opened, steps) -> dict:
-    """(c) of one scenario: closed-loop drift, plan off-road flags in both loops, open-loop plan error."""
+    """(c) of one scenario: closed-loop drift, plan off-road flags in both loops, open-loop plan error;
+    (d) the closed-loop ego speed beside the log's, and the nearest agent in the ego frame."""
     err, ok = plan_error(world, opened, steps)
+    now = datatypes.world_sizes(world).now
+    S = closed.ego_xy.shape[0]
     return dict(drift=drift(world, closed), cl_offroad=plan_offroad(world, closed, steps),
-                ol_offroad=plan_offroad(world, opened, steps), ol_error=err, ol_error_ok=ok, valid=closed.valid)
+                ol_offroad=plan_offroad(world, opened, steps), ol_error=err, ol_error_ok=ok, valid=closed.valid,
+                ego_speed=closed.ego_speed, log_speed=jnp.linalg.norm(world.ego.vel[now:now + S], axis=-1),
+                log_valid=world.ego.valid[now:now + S], nearest=nearest_agent(closed))
 
 
 def mode_stats(out, inputs) -> dict:
@@ -229,13 +246,38 @@ def open_closed_summary(res: dict, steps: np.ndarray, num_steps: int) -> dict:
             "plan_offroad_open": _mean(res["ol_offroad"], qv), "plan_offroad_closed": _mean(res["cl_offroad"], qv)}
 
 
+def speed_summary(res: dict) -> dict:
+    """(d) the ego's speed against the log's: at the first at-fault collision (and where the nearest
+    agent sits then: in front, beside or behind the ego), over the first SPEED_WINDOW_S seconds, and
+    scenarios that end stopped while the log drives on."""
+    hit = first_true(res["at_fault"])
+    rows = np.flatnonzero(hit >= 0)
+    ego, log_v = res["ego_speed"], res["log_speed"]
+    dv_hit = ego[rows, hit[rows]] - log_v[rows, hit[rows]]
+    x, y = res["nearest"][rows, hit[rows], 0], res["nearest"][rows, hit[rows], 1]
+    where = np.where(np.abs(y) < np.abs(x), np.where(x > 0, "front", "rear"), "side")
+    w = min(int(SPEED_WINDOW_S / DT) + 1, ego.shape[1])
+    ok = res["valid"][:, :w] & res["log_valid"][:, :w]
+    excess = [_mean(ego[i, :w] - log_v[i, :w], ok[i]) for i in range(len(ego))]
+    last = np.array([np.flatnonzero(v)[-1] if v.any() else 0 for v in res["valid"] & res["log_valid"]])
+    idx = np.arange(len(ego))
+    stuck = (ego[idx, last] < STOPPED) & (log_v[idx, last] > MOVING)
+    return {"collisions": int(len(rows)), "dv_at_collision_median": float(np.median(dv_hit)) if len(rows) else None,
+            "faster_at_collision": _mean(dv_hit > 1.0) if len(rows) else None,
+            "collision_front": _mean(where == "front") if len(rows) else None,
+            "collision_side": _mean(where == "side") if len(rows) else None,
+            "collision_rear": _mean(where == "rear") if len(rows) else None,
+            "speed_excess_mean": _mean([e for e in excess if e is not None]) if any(e is not None for e in excess) else None,
+            "stuck": _mean(stuck), "stuck_by_type": {t: _mean(stuck[res["type"] == t]) for t in sorted(set(res["type"]))}}
+
+
 def summarize(res: dict, train_end_s: float, num_steps: int) -> dict:
     now = int(res["now"])
     steps = np.arange(0, num_steps + 1, QUERY_EVERY)
     return {"num_scenarios": len(res["id"]), "train_end_s": train_end_s, "now_s": now * DT,
             "first_failure": first_failure_summary(res, train_end_s),
             "mode_choice": mode_choice_summary(res, (now + steps) * DT, train_end_s),
-            "open_vs_closed": open_closed_summary(res, steps, num_steps)}
+            "open_vs_closed": open_closed_summary(res, steps, num_steps), "speed": speed_summary(res)}
 
 
 def figures(res: dict, summ: dict, out: Path) -> dict:
@@ -317,6 +359,16 @@ def page(summ: dict, files: dict, header: str) -> str:
               "Off-road plans from the log's own state are plain prediction error; off-road only in closed loop "
               "points at compounding error (states the training data never showed).", "",
               f"![open vs closed]({files['open_vs_closed']})", ""]
+    sp = summ["speed"]
+    lines += ["## (d) Speed against the log", "",
+              f"At the first at-fault collision ({sp['collisions']} scenarios) the ego is a median "
+              f"{_f(sp['dv_at_collision_median'])} m/s faster than the log at that time, faster by more than 1 m/s in "
+              f"{_f(sp['faster_at_collision'], 100, 0)}% of them; the nearest agent then sits in front in "
+              f"{_f(sp['collision_front'], 100, 0)}%, beside in {_f(sp['collision_side'], 100, 0)}% and behind in "
+              f"{_f(sp['collision_rear'], 100, 0)}%. Over the first {SPEED_WINDOW_S:g} s the ego drives "
+              f"{_f(sp['speed_excess_mean'], 1, 2)} m/s faster than the log on average. "
+              f"{_f(sp['stuck'], 100, 0)}% of the scenarios end with the ego stopped (< {STOPPED:g} m/s) while the log "
+              f"drives on (> {MOVING:g} m/s).", ""]
     return "\n".join(lines)
 
 

@@ -54,6 +54,7 @@ def test_loop_quantities_on_a_straight_road():
     steps = jnp.arange(0, 91, diagnose.QUERY_EVERY)
     q = jax.jit(lambda w, c, o: diagnose.loop_quantities(w, c, o, steps))
     res = q(world, log, log)
+    np.testing.assert_allclose(np.asarray(res["ego_speed"]), np.asarray(res["log_speed"]), atol=1e-3)  # log replay
     ok = np.asarray(res["ol_error_ok"])
     assert ok[0].all() and np.asarray(res["valid"]).all()
     np.testing.assert_allclose(np.asarray(res["drift"]), 0.0, atol=1e-4)
@@ -78,7 +79,12 @@ def _fake_results(num_steps=90):
     ex = np.zeros((n, Q), int)
     best = np.zeros((n, Q), int)
     best[:, -2:] = 1  # the last two queries (t = 10, 11 s) pick another mode
+    ego_speed, log_speed = np.full((n, S), 10.0), np.full((n, S), 8.0)  # 2 m/s too fast everywhere ...
+    ego_speed[3] = 0.0  # ... but scenario d, which never moves while its log does
+    nearest = np.tile(np.array([6.0, 0.5]), (n, S, 1))  # an agent 6 m ahead
+    nearest[1, 80] = (1.0, -3.0)  # beside the ego at scenario b's collision
     return {"off_road": off, "at_fault": hit, "now": 20, "id": np.array(list("abcd")),
+            "ego_speed": ego_speed, "log_speed": log_speed, "log_valid": np.ones((n, S), bool), "nearest": nearest,
             "type": np.array(["x", "x", "y", "y"]), "valid": np.ones((n, S), bool),
             "drift": np.tile(np.arange(S, dtype=float) * 0.1, (n, 1)),
             "ol_error": np.ones((n, Q, 8)), "ol_error_ok": np.ones((n, Q, 8), bool),
@@ -100,11 +106,17 @@ def test_summary_figures_and_page(tmp_path):
     oc = s["open_vs_closed"]
     assert oc["closed_loop_drift_m"] == pytest.approx([1.0 * h for h in diagnose.HORIZONS_S])
     assert oc["open_loop_plan_error_m"] == [1.0] * 8 and oc["plan_offroad_closed"] == pytest.approx(4 / 40)
+    sp = s["speed"]  # collisions in b (step 80) and c (step 30); d stuck
+    assert sp["collisions"] == 2 and sp["dv_at_collision_median"] == 2.0 and sp["faster_at_collision"] == 1.0
+    assert sp["collision_front"] == 0.5 and sp["collision_side"] == 0.5 and sp["collision_rear"] == 0.0
+    assert sp["speed_excess_mean"] == pytest.approx((2 + 2 + 2 - 8) / 4) and sp["stuck"] == 0.25
+    assert sp["stuck_by_type"] == {"x": 0.0, "y": 0.5}
     files = diagnose.figures(res, s, tmp_path)
     assert all((tmp_path / f).stat().st_size > 5_000 for f in files.values())
     text = diagnose.page(s, files, "header")
     assert "75% of 4 scenarios" in text and "| 40 | 20% | 2.00 | 1.00 | 0.50 | 0% / 100% |" in text
     assert "| closed-loop drift from the log (m) | 1.00 | 2.00 |" in text
+    assert "median 2.0 m/s faster" in text and "25% of the scenarios end with the ego stopped" in text
 
 
 @pytest.mark.slow
@@ -124,3 +136,19 @@ def test_diagnose_command_on_a_tiny_checkpoint(tmp_path):
     text = (out / "diagnose.md").read_text()
     assert "## (a)" in text and "## (b)" in text and "## (c)" in text
     assert all((out / f).exists() for f in ("first_failure.png", "mode_choice.png", "open_vs_closed.png"))
+
+
+def test_nearest_agent_in_the_ego_frame():
+    """One agent 5 m ahead of the ego along its heading, one 20 m behind: (5, 0) at every step; none valid: inf."""
+    log = log_from_world(testing.straight_road(), num_steps=20)
+    yaw = np.asarray(log.ego_yaw)
+    ahead = np.asarray(log.ego_xy) + 5.0 * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    behind = np.asarray(log.ego_xy) - 20.0 * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    xy = np.zeros(np.asarray(log.agent_xy).shape, np.float32)
+    xy[0], xy[1] = ahead, behind
+    valid = np.zeros(np.asarray(log.agent_valid).shape, bool)
+    valid[:2] = True
+    near = np.asarray(diagnose.nearest_agent(log.replace(agent_xy=jnp.asarray(xy), agent_valid=jnp.asarray(valid))))
+    np.testing.assert_allclose(near, np.tile([5.0, 0.0], (near.shape[0], 1)), atol=1e-3)
+    none = np.asarray(diagnose.nearest_agent(log.replace(agent_valid=jnp.zeros_like(log.agent_valid))))
+    assert np.isinf(none).all()
