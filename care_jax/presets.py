@@ -140,13 +140,15 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """The recipe of the shipped checkpoint (checkpoints/care/, issue 13): the study's 3-layer model
-    at width 64, 4,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
-    1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), and the body-circle
-    risk geometry. It is the largest point of the scaling curve (experiments/scaling.py, point
-    w64-s4000; tests/test_scaling.py checks the two configs are equal): about 1 h on one
-    idle CPU core, see docs/scaling.md for the measured wall time."""
+    at width 32, 4,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
+    1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), the body-circle
+    risk geometry, and PlanTF's state dropout on MDCA's v / a / steer tokens (not in the paper:
+    without it the planner keeps its current speed, docs/training.md). It is the scaling curve's
+    point w32-s4000 with `--set model.mdca_state_dropout=0.75` (tests/test_scaling.py checks the two
+    configs are equal): 31 min on one CPU core of the shared 2-core machine."""
     c = apply_study(c)
-    c.model.dim = 64
+    c.model.dim = 32
+    c.model.mdca_state_dropout = 0.75
     c.train.num_steps = 4000
     c.train.warmup_steps = 50
     c.train.eval_every = 500
