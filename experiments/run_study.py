@@ -24,10 +24,10 @@ attempts), the wall time of every invocation in <runs>/study_wall.json.
     python experiments/run_study.py --dry-run                # print the commands of what is left
 
 Expected wall time at the default (`cpu` preset, 23 training runs, 30 evaluations, 8 tail-risk
-simulations, 2 jobs): an estimate, not a measurement. Training: about 1.5 h per run on one idle
-core (the preset's note in care_jax/presets.py) -> ~35 core-hours; evaluation: ~15 core-hours
-(scaled from the first edition's 245 s per 151-scenario evaluation at width 32 to ~700 scenarios at
-width 64); so about 25 h on 2 cores. `--set train.num_steps=3000` halves the training part (use
+simulations, 2 jobs): an estimate. Training: ~31 min per run on one core of the shared machine
+(the measured shipped run, care_jax/presets.py) -> ~12 core-hours; evaluation: ~10 core-hours
+(the shipped checkpoint's 140-scenario test-random evaluation took ~4.5 min on one core, and each
+run scores ~700 scenarios); so about 11 h on 2 cores. `--set train.num_steps=3000` halves the training part (use
 its own --runs-dir). The measured figures land in RESULTS.md ("What was run").
 """
 
