@@ -34,7 +34,6 @@ its own --runs-dir). The measured figures land in RESULTS.md ("What was run").
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import dataclasses
 import json
 import os
@@ -231,21 +230,9 @@ def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Que
 
 
 def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool) -> list[str]:
-    cores: queue.Queue = queue.Queue()
-    ncpu = os.cpu_count() or 1
-    for i in range(max(1, jobs)):
-        cores.put(i % ncpu if jobs <= ncpu else None)
-    failed, t0 = [], time.time()
-    with cf.ThreadPoolExecutor(1 if dry else max(1, jobs)) as ex:  # dry run: in order
-        futs = {ex.submit(job, study, runs, j, real, env, cores, dry): j.name for j in todo}
-        for i, f in enumerate(cf.as_completed(futs), 1):
-            try:
-                msg = f.result()
-            except Exception as e:  # noqa: BLE001 - reported, the other jobs go on
-                msg = f"{futs[f]}: FAILED: {e}"
-                failed.append(futs[f])
-            print(f"[{i}/{len(todo)} {time.time() - t0:6.0f} s] {msg}", flush=True)
-    return failed
+    """Every job of `todo` on `jobs` pinned slots (experiments/scaling.run_pool); the names of the failed ones."""
+    return scaling.run_pool([(j.name, lambda cores, j=j: job(study, runs, j, real, env, cores, dry)) for j in todo],
+                            jobs, dry)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -366,16 +366,18 @@ def merge_curve(runs: Path, curve: Curve) -> Curve:
     return dataclasses.replace(curve, **{k: tuple(sorted(set(old[k]) | set(new[k]))) for k in grow})
 
 
-def run_jobs(runs: Path, curve: Curve, todo: list, env: dict, jobs: int, dry: bool) -> list[str]:
-    """Every job of `todo` on `jobs` worker slots (each pinned to a core where taskset exists);
-    the names of the failed ones."""
+def run_pool(named: list, jobs: int, dry: bool) -> list[str]:
+    """Run every (name, fn) of `named`, fn(cores) -> message, on `jobs` worker slots (each pinned to
+    a core where taskset exists; fn takes its core from the queue and puts it back), in the given
+    start order; print each result as it ends; the names of the failed ones. Shared by
+    experiments/run_study.py."""
     cores: queue.Queue = queue.Queue()
     ncpu = os.cpu_count() or 1
     for i in range(max(1, jobs)):
         cores.put(i % ncpu if jobs <= ncpu else None)
-    failed, t0 = [], time.time()
+    failed, t0, todo = [], time.time(), list(named)
     with cf.ThreadPoolExecutor(1 if dry else max(1, jobs)) as ex:  # dry run: in order
-        futs = {ex.submit(job, runs, curve, p, env, cores, dry): (p.name if p else REFERENCE) for p in todo}
+        futs = {ex.submit(fn, cores): name for name, fn in todo}
         for i, f in enumerate(cf.as_completed(futs), 1):
             try:
                 msg = f.result()
@@ -384,6 +386,12 @@ def run_jobs(runs: Path, curve: Curve, todo: list, env: dict, jobs: int, dry: bo
                 failed.append(futs[f])
             print(f"[{i}/{len(todo)} {time.time() - t0:6.0f} s] {msg}", flush=True)
     return failed
+
+
+def run_jobs(runs: Path, curve: Curve, todo: list, env: dict, jobs: int, dry: bool) -> list[str]:
+    """Every point of `todo` (None = the reference planners) through `job`; the names of the failed ones."""
+    return run_pool([(p.name if p else REFERENCE, lambda cores, p=p: job(runs, curve, p, env, cores, dry)) for p in todo],
+                    jobs, dry)
 
 
 def main(argv=None) -> int:
