@@ -146,13 +146,10 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     without it the planner keeps its current speed, docs/training.md). It is the scaling curve's
     point w32-s4000 with `--set model.mdca_state_dropout=0.75` (tests/test_scaling.py checks the two
     configs are equal): 31 min on one CPU core of the shared 2-core machine."""
-    c = apply_study(c)
-    c.model.dim = 32
+    c = apply_study(c)  # width 32, warm-up 50 and log every 50 come from there
     c.model.mdca_state_dropout = 0.75
     c.train.num_steps = 4000
-    c.train.warmup_steps = 50
     c.train.eval_every = 500
-    c.train.log_every = 50
     c.data.num_scenes = 8000
     c.data.frames_per_scene = 0
     c.data.min_future_steps = 10
