@@ -477,3 +477,31 @@ def test_lane_changing_ego_yields_to_pedestrians_in_the_lane_it_enters():
     ped = np.asarray(w.agents.type) == datatypes.PEDESTRIAN
     gaps = checks.box_distances(w)[ped][:, 20:]
     assert gaps.min() >= 1.0, gaps.min()
+
+
+def test_sharp_curves_have_one_lane_each_way_and_a_median():
+    """High-lateral-acceleration roads: one lane per direction, the lane centres
+    width + SHARP_CURVE_MEDIAN apart (the median strip is not drivable)."""
+    from care_jax.data.synthetic import road_scenes
+    for seed in range(3):
+        scene = road_scenes.road_scene(np.random.default_rng(seed), 171, synthetic_lib.SyntheticConfig(),
+                                       "high_lateral_acceleration")
+        info = scene.map.info
+        assert info["n_fwd"] == info["n_bwd"] == 1 and info["curve"] == "sharp"
+        fwd = scene.map.lanes[info["ids"]["fwd"][0][0]].pts
+        bwd = scene.map.lanes[info["ids"]["bwd"][0][-1]].pts
+        gap = np.min(np.linalg.norm(fwd[:, None] - bwd[None], axis=-1))
+        assert gap == pytest.approx(info["width"] + road_scenes.SHARP_CURVE_MEDIAN, abs=0.05), gap
+
+
+@pytest.mark.parametrize("seed", [1086813, 1117148, 1962304])
+def test_log_replay_passes_ttc_on_sharp_curves(seed):
+    """Replayed in closed loop, the expert passes nuPlan's TTC on sharp curves: without a median,
+    the straight projections of the ego and of an oncoming car or truck (20-30 deg apart at the
+    meeting point) overlapped within 0.5-0.9 s in 8 of test-random's 20 scenes of this type
+    (these three among them; log replay NR-CLS 87.5 for the type)."""
+    from care_jax.metrics import closed_loop
+    w = synthetic_lib.generate(seed, None, "high_lateral_acceleration")
+    log = runner.simulate_one(planners.LogReplayPlanner(), w, "nr_cls")
+    d = closed_loop.score_details(jax.tree_util.tree_map(jnp.asarray, w), jax.tree_util.tree_map(jnp.asarray, log))
+    assert float(d["ttc_within_bound"]) == 1.0, float(d["min_ttc"])

@@ -29,8 +29,9 @@ from care_jax.data.synthetic.simulation import DT, simulate
 SYNTHETIC_TYPES = tuple(datatypes.SCENARIO_TYPES[:14])
 # Bumped whenever generate(seed) changes its worlds, so dataset caches keyed on it rebuild.
 # 2: the expert fixes of 2026-12-16 (wider junctions, slower junction turns, braking jerk <= 4 m/s^3,
-# pedestrians in the lane being entered).
-GENERATOR_VERSION = 2
+# pedestrians in the lane being entered). 3: sharp curves (high_lateral_acceleration) with one lane
+# each way, a 2.5 m median, short walker chords and kerb objects further out.
+GENERATOR_VERSION = 3
 
 
 @dataclasses.dataclass(frozen=True)

@@ -111,11 +111,12 @@ def _split_points(n_pts: int, seg_len: float) -> list:
 
 
 def add_two_way_road(m: RoadMap, ref: np.ndarray, n_fwd: int, n_bwd: int, width: float, limit: float,
-                     seg_len: float, road: int) -> dict:
+                     seg_len: float, road: int, median: float = 0.0) -> dict:
     """Add lanes along `ref` (dense, driving direction of the forward lanes).
 
-    Forward lane k is (k + 0.5) * width to the RIGHT of ref (k = 0 next to the centre line),
-    backward lane k (k + 0.5) * width to the left, driving the other way. Returns
+    Forward lane k is median / 2 + (k + 0.5) * width to the RIGHT of ref (k = 0 next to the centre
+    line), backward lane k as far to the left, driving the other way; the median strip between
+    them is not drivable. Returns
     {"fwd": [[ids per segment] per k], "bwd": [...]} with segments in driving order.
     """
     nrm = left_normals(ref)
@@ -125,7 +126,7 @@ def add_two_way_road(m: RoadMap, ref: np.ndarray, n_fwd: int, n_bwd: int, width:
         for k in range(count):
             ids = []
             for si, (a, b) in enumerate(zip(cuts[:-1], cuts[1:])):
-                pts = ref[a:b + 1] + sign * (k + 0.5) * width * nrm[a:b + 1]
+                pts = ref[a:b + 1] + sign * (0.5 * median + (k + 0.5) * width) * nrm[a:b + 1]
                 if direction == "bwd":
                     pts = pts[::-1]
                 seg_key = si if direction == "fwd" else len(cuts) - 2 - si
@@ -180,26 +181,28 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
 
 def build_road(rng: np.random.Generator, length: float, curve: str, n_fwd: int, n_bwd: int,
                width: float, limit: float, seg_len: float = 50.0, crosswalk_at: float | None = None,
-               bay: tuple | None = None) -> RoadMap:
+               bay: tuple | None = None, median: float = 0.0) -> RoadMap:
     """A two-way road starting at the origin heading +x (the World is later moved/rotated).
 
     crosswalk_at: arc position of a mid-block crosswalk (3.5 m wide). bay: (s0, s1) arc range of a
-    3 m wide pickup/drop-off bay to the right of the forward lanes (a drivable polygon).
+    3 m wide pickup/drop-off bay to the right of the forward lanes (a drivable polygon). median:
+    width of a non-drivable strip between the two directions (m).
     """
     ref = curve_from_curvature(curvature_profile(rng, length, curve))
     m = RoadMap([], [], [])
-    ids = add_two_way_road(m, ref, n_fwd, n_bwd, width, limit, seg_len, road=0)
+    ids = add_two_way_road(m, ref, n_fwd, n_bwd, width, limit, seg_len, road=0, median=median)
     nrm = left_normals(ref)
-    m.info.update(kind="road", ref=ref, nrm=nrm, ids=ids, width=width, n_fwd=n_fwd, n_bwd=n_bwd)
+    m.info.update(kind="road", ref=ref, nrm=nrm, ids=ids, width=width, n_fwd=n_fwd, n_bwd=n_bwd, median=median,
+                  curve=curve)
     if crosswalk_at is not None:
         i0, i1 = int(crosswalk_at / DS), int((crosswalk_at + 3.5) / DS)
-        lo, hi = -(n_fwd * width + 1.0), n_bwd * width + 1.0
+        lo, hi = -(0.5 * median + n_fwd * width + 1.0), 0.5 * median + n_bwd * width + 1.0
         poly = np.stack([ref[i0] + lo * nrm[i0], ref[i1] + lo * nrm[i1], ref[i1] + hi * nrm[i1], ref[i0] + hi * nrm[i0]])
         m.crosswalks.append(poly)
         m.info["crosswalk_idx"] = (i0 + i1) // 2
     if bay is not None:
         a, b = int(bay[0] / DS), int(bay[1] / DS)
-        edge = -n_fwd * width
+        edge = -(0.5 * median + n_fwd * width)
         idx = np.linspace(a, b, 24).astype(int)
         taper = np.clip(np.minimum(idx - a, b - idx) / 8.0, 0.15, 1.0)  # tapered ends
         outer = ref[idx] + (edge - 3.0 * taper)[:, None] * nrm[idx]

@@ -13,6 +13,14 @@ from care_jax.data.synthetic.scene_parts import (Scene, agent_spec, car_dims, ch
 from care_jax.data.synthetic.simulation import PedSpec
 
 
+# Sharp curves (R 35-70 m) separate the two directions by a non-drivable median. Without it,
+# nuPlan's TTC, which projects both boxes straight along their headings, finds the expert within
+# 0.5-0.9 s of the oncoming car or truck in almost half of the scenes (its box turned 20-30 deg
+# against the ego's at the meeting point), although the log passes it 0.7-0.9 m apart.
+SHARP_CURVE_MEDIAN = 2.5
+SHARP_CURVE_KERB_EXTRA = 2.5  # m, added to the 1.5-3.5 m kerb offset of parked cars and objects
+
+
 def road_scene(rng, T, opts, stype: str) -> Scene:
     high = stype == "high_magnitude_speed"
     low = stype == "low_magnitude_speed"
@@ -23,6 +31,8 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     n_bwd = max(1, n_fwd - int(rng.random() < 0.3))
     width = rng.uniform(3.3, 3.8)
     curve = "sharp" if stype == "high_lateral_acceleration" else ("straight" if rng.random() < 0.4 else "gentle")
+    if curve == "sharp":  # one lane each way (after the draws, so the random stream is unchanged)
+        n_fwd = n_bwd = 1
     length = 640.0 if high else 480.0
     ego_start = rng.uniform(30.0, 60.0)
     ego_v = limit * rng.uniform(0.5, 0.9)
@@ -41,7 +51,9 @@ def road_scene(rng, T, opts, stype: str) -> Scene:
     if stype == "traversing_pickup_dropoff":
         b0 = ego_start + rng.uniform(30, 60)
         bay = (b0, b0 + rng.uniform(50, 80))
-    m = road_map.build_road(rng, length, curve, n_fwd, n_bwd, width, limit, crosswalk_at=cross_at, bay=bay)
+    median = SHARP_CURVE_MEDIAN if curve == "sharp" else 0.0
+    m = road_map.build_road(rng, length, curve, n_fwd, n_bwd, width, limit, crosswalk_at=cross_at, bay=bay,
+                            median=median)
     ids = m.info["ids"]
     k = int(rng.integers(n_fwd))
     if stype == "traversing_pickup_dropoff":
@@ -198,7 +210,9 @@ def _road_cut_in(rng, m, stype, ego, k, lc_to, ego_c, limit, vehicles):
 def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
     ref, nrm, w = m.info["ref"], m.info["nrm"], m.info["width"]
     n_fwd, n_bwd = m.info["n_fwd"], m.info["n_bwd"]
-    right_edge, left_edge = -n_fwd * w, n_bwd * w
+    half_median = 0.5 * m.info.get("median", 0.0)
+    sharp = m.info.get("curve") == "sharp"
+    right_edge, left_edge = -(half_median + n_fwd * w), half_median + n_bwd * w
     peds, statics = [], []
 
     def at(sig, off):
@@ -255,13 +269,17 @@ def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
     for _ in range(int(rng.integers(0, 5))):
         sig = ego_c + rng.uniform(-30, 150)
         off = (right_edge - rng.uniform(2.5, 4.0)) if rng.random() < 0.5 else (left_edge + rng.uniform(2.5, 4.0))
-        a, b = at(sig, off), at(sig + 30, off)
+        # a walker follows a straight chord: on a sharp curve a short one (8 m: 0.2 m sagitta at
+        # R 35 m, where 30 m would cut 3.2 m toward the road)
+        a, b = at(sig, off), at(sig + (8.0 if sharp else 30.0), off)
         if rng.random() < 0.5:
             a, b = b, a
         peds.append(PedSpec(tuple(a), tuple(b), speed=rng.uniform(0.8, 1.6), mode="walk"))
     for _ in range(int(rng.integers(0, 4))):
         sig = ego_c + rng.uniform(-20, 200)
         off = right_edge - rng.uniform(1.5, 3.5) if "bay" not in m.info else left_edge + rng.uniform(1.5, 3.5)
+        if sharp:  # kerb-side objects sit further out: the straight TTC projection of the ego leaves the curve
+            off -= SHARP_CURVE_KERB_EXTRA
         p = at(sig, off)
         if rng.random() < 0.5:
             p2 = at(sig + 1, off)
