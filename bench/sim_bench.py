@@ -123,7 +123,7 @@ def main(argv=None):
         from care_jax.sim.planners import LearnedPlanner
         from care_jax import datatypes
 
-        cfg = variant_config("plantf")
+        cfg = variant_config("plantf", "paper")
         model = build_model(cfg, map_groups=1)
         n = args.learned_scenarios
         worlds = make_worlds(n)

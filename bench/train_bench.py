@@ -83,7 +83,7 @@ def timed_with_ceiling(fn, mm: Matmul, reps: int, gflop_per_call: float):
 
 
 def case_config(name: str, cap: int, fpn: str, batch: int):
-    c = variant_config(name)
+    c = variant_config(name, "paper")
     c.train.batch_size = batch
     c.train.augment = False
     c.model.map_capacity = cap

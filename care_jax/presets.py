@@ -54,7 +54,11 @@ VARIANTS = {
     "car": ("mdca", False, True),
     "care": ("mdca", True, True),
 }
-PRESETS = ("", "smoke", "study", "cpu")
+PRESETS = ("", "paper", "smoke", "study", "cpu")
+# What a variant without a preset name trains (`python train.py --config configs/care.py`, `care-train
+# --config care`): the CPU recipe that is shown to drive (checkpoints/care, issue 13). "paper" gives
+# the paper's sizes (default_config), which has not been trained to the end here.
+DEFAULT_PRESET = "cpu"
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -76,14 +80,17 @@ def get_config(spec: str | None = None) -> ml_collections.ConfigDict:
 
 
 def variant_config(variant: str, arg: str | None = None) -> ml_collections.ConfigDict:
-    """The config of one paper variant; `arg` = None/'' (full run), 'smoke' (tiny, a few minutes on 2 CPU
-    cores) or 'study' (the reduced budget of experiments/, a few minutes on one CPU core)."""
+    """The config of one paper variant; `arg` = None/'' (DEFAULT_PRESET: the CPU recipe, `cpu`),
+    'paper' (the paper's sizes, every section at its dataclass defaults), 'smoke' (tiny, a few
+    minutes on 2 CPU cores), 'study' (the reduced budget of experiments/) or 'cpu' (the default)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
     c = default_config()
     c.variant = variant
     c.model.ego_encoder, c.loss.risk, c.loss.alm = VARIANTS[variant]
     if arg in (None, ""):
+        arg = DEFAULT_PRESET
+    if arg == "paper":
         return c
     if arg == "smoke":
         return apply_smoke(c)
@@ -91,7 +98,7 @@ def variant_config(variant: str, arg: str | None = None) -> ml_collections.Confi
         return apply_study(c)
     if arg == "cpu":
         return apply_cpu(c)
-    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected '', 'smoke', 'study' or 'cpu'")
+    raise ValueError(f"unknown config preset {arg!r} for {variant}; expected one of {PRESETS}")
 
 
 def apply_smoke(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
@@ -140,16 +147,17 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """The recipe of the shipped checkpoint (checkpoints/care/, issue 13): the study's 3-layer model
-    at width 32, 4,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
+    at width 32, 12,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
     1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), the body-circle
     risk geometry, and PlanTF's state dropout on MDCA's v / a / steer tokens (not in the paper:
     without it the planner keeps its current speed, docs/training.md). It is the scaling curve's
-    point w32-s4000 with `--set model.mdca_state_dropout=0.75` (tests/test_scaling.py checks the two
-    configs are equal): 31 min on one CPU core of the shared 2-core machine."""
+    point w32-s12000 with `--set model.mdca_state_dropout=0.75` (tests/test_scaling.py checks the
+    two configs are equal): 57 min on one CPU core of the 2-core machine, the other core busy
+    (NR-CLS 69.8 on test-random against 40.4 after 4,000 steps)."""
     c = apply_study(c)  # width 32, warm-up 50 and log every 50 come from there
     c.model.mdca_state_dropout = 0.75
-    c.train.num_steps = 4000
-    c.train.eval_every = 500
+    c.train.num_steps = 12000
+    c.train.eval_every = 1500
     c.data.num_scenes = 8000
     c.data.frames_per_scene = 0
     c.data.min_future_steps = 10

@@ -1,6 +1,9 @@
-"""The base_risk variant (care_jax.presets.VARIANTS): `--config configs/base_risk.py` (paper sizes),
-`configs/base_risk.py:smoke` (a tiny run, a few minutes on 2 CPU cores; BENCHMARKS.md, start-up) or `configs/base_risk.py:study` (the study's
-reduced budget). Outside the repository the preset name `base_risk[:smoke]` does the same."""
+"""The base_risk variant (care_jax.presets.VARIANTS): `--config configs/base_risk.py` (the default preset,
+`cpu`: the CPU recipe of checkpoints/care, width 32, 12,000 steps; about 1 h on one CPU core plus the
+dataset build), `configs/base_risk.py:paper` (the paper's sizes: d 128, 4 layers, 20 epochs),
+`configs/base_risk.py:smoke` (a tiny run, a few minutes on 2 CPU cores; BENCHMARKS.md, start-up) or
+`configs/base_risk.py:study` (the study's reduced budget). Outside the repository the preset name
+`base_risk[:preset]` does the same."""
 
 from care_jax.presets import variant_config
 

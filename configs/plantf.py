@@ -1,6 +1,9 @@
-"""The plantf variant (care_jax.presets.VARIANTS): `--config configs/plantf.py` (paper sizes),
-`configs/plantf.py:smoke` (a tiny run, a few minutes on 2 CPU cores; BENCHMARKS.md, start-up) or `configs/plantf.py:study` (the study's
-reduced budget). Outside the repository the preset name `plantf[:smoke]` does the same."""
+"""The plantf variant (care_jax.presets.VARIANTS): `--config configs/plantf.py` (the default preset,
+`cpu`: the CPU recipe of checkpoints/care, width 32, 12,000 steps; about 1 h on one CPU core plus the
+dataset build), `configs/plantf.py:paper` (the paper's sizes: d 128, 4 layers, 20 epochs),
+`configs/plantf.py:smoke` (a tiny run, a few minutes on 2 CPU cores; BENCHMARKS.md, start-up) or
+`configs/plantf.py:study` (the study's reduced budget). Outside the repository the preset name
+`plantf[:preset]` does the same."""
 
 from care_jax.presets import variant_config
 

@@ -8,7 +8,7 @@ from care_jax.presets import variant_config
 
 
 def tiny_config(variant="care"):
-    c = variant_config(variant)
+    c = variant_config(variant, "paper")
     c.features.num_agents = 4
     c.features.max_polylines = 6
     c.features.future_steps = 16

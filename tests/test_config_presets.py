@@ -89,3 +89,14 @@ def test_compile_cache_settings(monkeypatch, tmp_path):
     assert compile_cache.cache_dir() == tmp_path and compile_cache.cache_dir(enabled=False) is None
     monkeypatch.delenv(compile_cache.ENV)
     assert compile_cache.cache_dir() == Path("~/.cache/care_jax/jax").expanduser()
+
+
+def test_a_variant_without_preset_trains_the_cpu_recipe_and_paper_keeps_the_paper_sizes():
+    """`python train.py --config configs/care.py` is the recipe shown to drive (issue 13: the
+    shipped checkpoint's `cpu` preset); the paper's sizes stay one preset away."""
+    assert presets.variant_config("care").to_dict() == presets.variant_config("care", "cpu").to_dict()
+    paper = presets.variant_config("care", "paper")
+    assert paper.model.dim == 128 and paper.model.encoder_depth == 4 and paper.train.epochs == 20
+    for name in presets.SECTIONS:
+        if name != "model" and name != "loss":  # the variant sets the ego encoder and the loss switches
+            assert paper[name].to_dict() == presets.default_config()[name].to_dict(), name

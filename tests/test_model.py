@@ -182,7 +182,7 @@ def test_full_size_parameter_count():
     c = tiny_config("plantf")
     from care_jax.presets import variant_config
 
-    c = variant_config("plantf")
+    c = variant_config("plantf", "paper")
     x = tiny_batch(c, batch=1)
     params = jax.eval_shape(lambda: build_model(c).init({"params": jax.random.key(0)}, x, train=False))["params"]
     n = sum(int(np.prod(p.shape)) for p in jax.tree.leaves(params))

@@ -278,13 +278,13 @@ def test_schedule_starts_the_longest_training_first_on_several_slots(tmp_path):
 
 
 def test_the_cpu_preset_is_the_curves_largest_point():
-    """checkpoints/care/ is the curve's point w32-s4000 with state dropout on MDCA (`--set
+    """checkpoints/care/ is the curve's point w32-s12000 with state dropout on MDCA (`--set
     risk.geometry=circles --set data.min_future_steps=10 --set model.mdca_state_dropout=0.75`);
     `configs/care.py:cpu` must train exactly that run."""
     from care_jax.presets import variant_config
 
     curve = scaling.Curve(overrides=("risk.geometry=circles", "data.min_future_steps=10", "model.mdca_state_dropout=0.75"))
-    point = scaling.Point(32, 4000, curve)
+    point = scaling.Point(32, 12000, curve)
     cfg = variant_config("care", "study")
     scaling.apply_overrides(cfg, ("seed=0", "data.shuffle_seed=0") + point.overrides())
     assert cfg.to_dict() == variant_config("care", "cpu").to_dict()

@@ -63,7 +63,7 @@ def test_every_run_config_is_valid_and_each_ablation_changes_the_preset(run):
 def test_the_cpu_preset_is_the_study_default_and_its_defaults_are_what_the_tables_say():
     cfg = variant_config("care", "cpu")
     assert STUDY.preset == "cpu" and cfg.model.dim == 32 and cfg.risk.geometry == "circles"
-    assert cfg.model.mdca_state_dropout == 0.75 and cfg.train.num_steps == 4000
+    assert cfg.model.mdca_state_dropout == 0.75 and cfg.train.num_steps == 12000
     assert cfg.loss.mode_score == "expert_ade" and cfg.loss.alm_margin == 0.12 and cfg.loss.alm
 
 

@@ -6,10 +6,10 @@
     care-train --config car --config.train.batch_size=64 --workdir runs/car-bs64
 
 --config is a config file `path.py[:preset]` (a get_config([preset]) in it) or a preset name
-`variant[:preset]` (variants base, base_risk, plantf, car, care; presets smoke, study); default
-`care`. Any field can then be overridden with --config.<section>.<field>=<value>.
+`variant[:preset]` (variants base, base_risk, plantf, car, care; presets cpu (the default: the
+recipe of checkpoints/care), paper, smoke, study); default `care`. Any field can then be overridden with --config.<section>.<field>=<value>.
 
-The run directory (default runs/<variant>[-smoke]) holds config.json, checkpoints/, best/,
+The run directory (default runs/<variant>[-smoke|-paper]) holds config.json, checkpoints/, best/,
 metrics.jsonl and tb/. Re-running the same command resumes from the latest checkpoint; a
 workdir holding a different config is refused. SIGTERM saves a checkpoint and exits.
 Compiled programs are cached in ~/.cache/care_jax/jax (--nocompile_cache or --no-compile-cache,
@@ -62,7 +62,7 @@ def _define_flags(config, argv: list[str]) -> None:
 
 
 def _define_run_flags() -> None:
-    flags.DEFINE_string("workdir", None, "run directory (default runs/<variant>[-smoke])")
+    flags.DEFINE_string("workdir", None, "run directory (default runs/<variant>[-smoke|-paper])")
     flags.DEFINE_bool("resume", False, "require an existing checkpoint in --workdir (resume is automatic anyway)")
     flags.DEFINE_bool("progress", True, "show a tqdm progress bar")
     flags.DEFINE_bool("compile_cache", True, "persistent compilation cache (see care_jax/compile_cache.py)")
@@ -95,7 +95,8 @@ def _train(spec: str, argv) -> None:
     except ConfigError as e:
         raise SystemExit(f"error: {e}") from None
     maybe_initialize_distributed()
-    workdir = FLAGS.workdir or f"runs/{config.variant}{'-smoke' if ':smoke' in spec else ''}"
+    preset = spec.rpartition(":")[2] if ":" in spec else ""
+    workdir = FLAGS.workdir or f"runs/{config.variant}{f'-{preset}' if preset in ('smoke', 'paper') else ''}"
     if FLAGS.resume:
         if ckpt.latest_complete_step(ckpt.manager(Path(workdir) / ckpt.PERIODIC, config.train.keep)) is None:
             raise SystemExit(f"--resume: no checkpoint found in {workdir}/{ckpt.PERIODIC}")

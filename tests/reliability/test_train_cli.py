@@ -23,7 +23,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 
 TINY = [  # tests/helpers.py tiny_config, as command-line overrides
-    "--config=configs/care.py", "--config.features.num_agents=4", "--config.features.max_polylines=6",
+    "--config=configs/care.py:paper", "--config.features.num_agents=4", "--config.features.max_polylines=6",
     "--config.features.future_steps=16", "--config.model.dim=16", "--config.model.encoder_depth=1",
     "--config.model.num_heads=2", "--config.model.ego_heads=2", "--config.model.num_modes=3",
     "--config.model.nat_depths=(1,1,1)", "--config.model.nat_heads=(1,1,2)", "--config.train.batch_size=4",
