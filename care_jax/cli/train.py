@@ -1,6 +1,6 @@
 """Train a planner (`care-train`, or `python train.py` in the repository).
 
-    care-train --config care                        # paper sizes, default dataset (a preset name)
+    care-train --config care                        # the CPU recipe of checkpoints/care (= care:cpu; care:paper = the paper sizes)
     care-train --config care:smoke                  # tiny run (a few minutes on 2 CPU cores; BENCHMARKS.md, start-up)
     python train.py --config configs/care.py:smoke  # the same, from the repository's config file
     care-train --config car --config.train.batch_size=64 --workdir runs/car-bs64
