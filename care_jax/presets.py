@@ -152,7 +152,7 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     risk geometry, and PlanTF's state dropout on MDCA's v / a / steer tokens (not in the paper:
     without it the planner keeps its current speed, docs/training.md). It is the scaling curve's
     point w32-s12000 with `--set model.mdca_state_dropout=0.75` (tests/test_scaling.py checks the
-    two configs are equal): 57 min on one CPU core of the 2-core machine, the other core busy
+    two configs are equal): 55 min (3,275 s) of training on one CPU core of the 2-core machine, the other core busy
     (NR-CLS 69.8 on test-random against 40.4 after 4,000 steps)."""
     c = apply_study(c)  # width 32, warm-up 50 and log every 50 come from there
     c.model.mdca_state_dropout = 0.75

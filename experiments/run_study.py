@@ -24,7 +24,7 @@ attempts), the wall time of every invocation in <runs>/study_wall.json.
     python experiments/run_study.py --dry-run                # print the commands of what is left
 
 Expected wall time at the default (`cpu` preset, 12,000 steps, 23 training runs, 30 evaluations,
-8 tail-risk simulations, 2 jobs): an estimate. Training: ~57 min per run on one core (the measured
+8 tail-risk simulations, 2 jobs): an estimate. Training: ~55 min per run on one core (the measured
 shipped run, care_jax/presets.py) -> ~22 core-hours; evaluation: ~10 core-hours (a 140-scenario
 test-random evaluation takes 2-4.5 min on one core, and each run scores ~700 scenarios); so about
 16 h on 2 cores. `--set train.num_steps=4000` (the first shipped recipe, NR-CLS 40 instead of 70)

@@ -2,7 +2,7 @@
 `checkpoints/care/`): its config.json, its best checkpoint only, its training log, and a
 MANIFEST.json with the size and sha256 of every file.
 
-    python experiments/ship_checkpoint.py experiments/runs/scaling-sde/w32-s4000 checkpoints/care
+    python experiments/ship_checkpoint.py experiments/runs/scaling-sde/w32-s12000 checkpoints/care
     python eval.py --ckpt checkpoints/care          # reads it like any run directory
 
 The copy is written to a temporary folder beside the destination, loaded back with

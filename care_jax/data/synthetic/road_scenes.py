@@ -210,8 +210,8 @@ def _road_cut_in(rng, m, stype, ego, k, lc_to, ego_c, limit, vehicles):
 def road_peds_statics(rng, m, opts, stype, ego_c, k, vehicles):
     ref, nrm, w = m.info["ref"], m.info["nrm"], m.info["width"]
     n_fwd, n_bwd = m.info["n_fwd"], m.info["n_bwd"]
-    half_median = 0.5 * m.info.get("median", 0.0)
-    sharp = m.info.get("curve") == "sharp"
+    half_median = 0.5 * m.info["median"]
+    sharp = m.info["curve"] == "sharp"
     right_edge, left_edge = -(half_median + n_fwd * w), half_median + n_bwd * w
     peds, statics = [], []
 
