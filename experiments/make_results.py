@@ -20,7 +20,6 @@ rendered, so every figure and table can be regenerated with this one command.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -30,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from experiments import results_edition1  # noqa: E402
 from experiments import study as study_lib  # noqa: E402
-from experiments import study_collect, study_figures  # noqa: E402
+from experiments import study_archive, study_collect, study_figures  # noqa: E402
 from experiments import study_tables as tables  # noqa: E402
 
 SUMMARY = study_lib.RESULTS_DIR / "summary.json"
@@ -38,16 +37,6 @@ RESULTS_MD = study_lib.ROOT / "RESULTS.md"
 DISCUSSION = study_lib.ROOT / "experiments" / "discussion.md"
 EDITION1_NOTE = ("> The second edition (issue 17, `python experiments/run_study.py`) has not been run yet: this page "
                  "is the first edition's, also kept at `experiments/results/edition1/RESULTS.md`.\n")
-
-
-def load_study(runs: Path) -> study_lib.Study:
-    """The recipe the runs were made with (<runs>/study.json), else the default one."""
-    f = runs / "study.json"
-    if not f.exists():
-        return study_lib.Study()
-    data = json.loads(f.read_text())
-    fields = {f.name for f in dataclasses.fields(study_lib.Study)}
-    return study_lib.Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in fields})
 
 
 def _hours(s) -> str:
@@ -160,8 +149,10 @@ def main(argv=None) -> int:
     if results_edition1.SUMMARY.exists():
         results_edition1.render(json.loads(results_edition1.SUMMARY.read_text()))
     runs = args.runs_dir.resolve()
+    if not (runs / "study.json").exists() and (study_archive.ARCHIVE_DIR / "study.json").exists():
+        runs = study_archive.ARCHIVE_DIR  # a fresh clone: the outputs the repository keeps
     if not args.render and (runs / "study.json").exists():
-        study_collect.write(study_collect.collect(load_study(runs), runs), SUMMARY)
+        study_collect.write(study_collect.collect(study_lib.load_study(runs), runs), SUMMARY)
     if SUMMARY.exists():
         render(json.loads(SUMMARY.read_text()))
     elif results_edition1.SUMMARY.exists():

@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from experiments import scaling  # noqa: E402  (its process handling and wall-time record)
 from experiments import study as study_lib  # noqa: E402
+from experiments import study_archive  # noqa: E402
 
 PY = sys.executable
 run_child = scaling.run_child  # module attribute, so that tests can fake the commands
@@ -210,7 +211,8 @@ def train(study, runs: Path, run: study_lib.Run, env: dict, core, dry: bool) -> 
     (folder / "STUDY_DONE").write_text(f"{time.time() - t0:.0f} s\n")
 
 
-def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Queue, dry: bool) -> str:
+def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Queue, dry: bool,
+        archive: Path | None = None) -> str:
     core = cores.get()
     try:
         t0 = time.time()
@@ -225,15 +227,19 @@ def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Que
             if not tail_done(runs, tr):
                 run_logged(tail_cmd(study, runs, tr), folder / "study.log", env, core, dry, folder / "wall.json",
                            f"tail:{tr.name}_s")
+        if not dry and archive is not None:
+            study_archive.save(runs, jb, archive)
         return f"{jb.name}: done in {time.time() - t0:.0f} s"
     finally:
         cores.put(core)
 
 
-def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool) -> list[str]:
-    """Every job of `todo` on `jobs` pinned slots (experiments/scaling.run_pool); the names of the failed ones."""
-    return scaling.run_pool([(j.name, lambda cores, j=j: job(study, runs, j, real, env, cores, dry)) for j in todo],
-                            jobs, dry)
+def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool,
+             archive: Path | None = None) -> list[str]:
+    """Every job of `todo` on `jobs` pinned slots (experiments/scaling.run_pool), each saved into
+    `archive` when it completes; the names of the failed ones."""
+    return scaling.run_pool([(j.name, lambda cores, j=j: job(study, runs, j, real, env, cores, dry, archive))
+                             for j in todo], jobs, dry)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -254,6 +260,11 @@ def parse_args(argv=None):
     ap.add_argument("--seeds", default=",".join(map(str, study_lib.Study.seeds)), help="seeds of the main runs")
     ap.add_argument("--ablation-seeds", default=",".join(map(str, study_lib.Study.ablation_seeds)),
                     help="seeds of the ablation runs")
+    ap.add_argument("--archive", type=Path, default=None,
+                    help="the committed light outputs: restored before, each complete job saved into it "
+                         "(experiments/study_archive.py; default: experiments/results/study2_runs for the "
+                         "default --runs-dir, none for another)")
+    ap.add_argument("--no-archive", action="store_true", help="neither restore nor save the archive")
     ap.add_argument("--no-results", action="store_true", help="skip make_results.py at the end")
     ap.add_argument("--dry-run", action="store_true", help="print the commands of what is left to do")
     return ap.parse_args(argv)
@@ -301,6 +312,10 @@ def main(argv=None) -> int:
     known = {r.name for r in study_lib.all_runs(study)} | {study_lib.REFERENCE}
     if set(args.only) - known:
         raise SystemExit(f"run_study: unknown run name(s) {sorted(set(args.only) - known)}; known: {sorted(known)}")
+    archive = args.archive or (study_archive.ARCHIVE_DIR if runs == study_lib.RUNS_DIR.resolve() else None)
+    archive = None if args.no_archive or archive is None else archive.resolve()
+    if archive is not None and not args.dry_run and (n := study_archive.restore(runs, archive)):
+        print(f"run_study: restored {n} files of finished jobs from {archive}", flush=True)
     recorded = merge_study(runs, study)
     jobs = select_jobs(study, args)
     todo = [j for j in jobs if not job_done(runs, j)]
@@ -317,12 +332,15 @@ def main(argv=None) -> int:
     old = [signal.signal(s, scaling.stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
     t0 = time.time()
     try:
-        failed = run_jobs(study, runs, schedule(study, runs, todo, args.jobs), real, env, args.jobs, args.dry_run)
+        failed = run_jobs(study, runs, schedule(study, runs, todo, args.jobs), real, env, args.jobs, args.dry_run,
+                          archive)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old[0])
             signal.signal(signal.SIGINT, old[1])
             scaling.add_wall(runs / "study_wall.json", "run_study_s", time.time() - t0)
+            if archive is not None:
+                study_archive.save_study_files(runs, archive)
     if failed:
         print(f"run_study: {len(failed)} job(s) failed: {failed}; re-run the same command to retry", file=sys.stderr)
         return 1

@@ -16,6 +16,7 @@ experiments/results/edition1/ (experiments/results_edition1.py).
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from pathlib import Path
 
@@ -173,6 +174,16 @@ def real_split_dirs() -> list[str]:
     if root is None:
         return []
     return [str(root / s) for s in REAL_SPLITS if (root / s).is_dir()]
+
+
+def load_study(runs: Path) -> Study:
+    """The recipe a runs folder was made with (<runs>/study.json), else the default one."""
+    f = Path(runs) / "study.json"
+    if not f.exists():
+        return Study()
+    data = json.loads(f.read_text())
+    fields = {f.name for f in dataclasses.fields(Study)}
+    return Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in fields})
 
 
 def run_by_name(study: Study, name: str) -> Run:

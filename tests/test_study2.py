@@ -2,6 +2,7 @@
 and its resumption, with the commands faked (nothing trains or evaluates here)."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from care_jax.evaluation import splits
 from care_jax.presets import check_config, variant_config
 from experiments import run_study, scaling
 from experiments import study as study_lib
+from experiments import study_archive
 
 STUDY = study_lib.Study()
 
@@ -203,6 +205,35 @@ def test_a_runs_folder_keeps_one_recipe(tmp_path, fake):
         run_study.main(["--runs-dir", str(tmp_path), "--set", "train.num_steps=5"] + ARGS)
     assert run_study.main(["--runs-dir", str(tmp_path), "--seeds", "0,1,2,3"] + ARGS) == 0  # seeds may grow
     assert json.loads((tmp_path / "study.json").read_text())["seeds"] == [0, 1, 2, 3]
+
+
+def test_complete_jobs_are_archived_and_a_fresh_runs_folder_resumes_from_the_archive(tmp_path, fake, monkeypatch):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    monkeypatch.setattr(study_lib, "RUNS_DIR", runs)  # the default runs folder has the default archive
+    monkeypatch.setattr(study_archive, "ARCHIVE_DIR", archive)
+    fake.fail_on = "--out=" + str(runs / "eval" / "care-s0-risksel")
+    assert run_study.main(ARGS) == 1
+    assert (archive / "eval" / "reference" / "metrics.json").exists()  # the complete job is kept
+    assert not (archive / "care-s0").exists() and (archive / "study.json").exists()  # the failed one is not
+    assert json.loads((archive / "study_wall.json").read_text())["run_study_s_attempts"] == 1
+    fake.fail_on = None
+    assert run_study.main(ARGS) == 0
+    assert (archive / "care-s0" / "STUDY_DONE").exists() and (archive / "tail_risk" / "care-s0.npz").exists()
+    assert (archive / "eval" / "care-s0-risksel" / "clearance.npz").exists()
+
+    shutil.rmtree(runs)  # a fresh machine: only the repository's archive is left
+    fake.calls.clear()
+    assert run_study.main(ARGS) == 0
+    assert fake.calls == []  # every job was restored as done: nothing runs again
+    assert (runs / "eval" / "care-s0" / "metrics.json").exists()
+    assert study_lib.load_study(archive).preset == "cpu"
+    assert json.loads((runs / "study_wall.json").read_text())["run_study_s_attempts"] == 3
+
+
+def test_another_runs_folder_is_not_archived_by_default(tmp_path, fake, monkeypatch):
+    monkeypatch.setattr(study_archive, "ARCHIVE_DIR", tmp_path / "archive")
+    assert run_study.main(["--runs-dir", str(tmp_path / "runs")] + ARGS) == 0
+    assert not (tmp_path / "archive").exists()
 
 
 def test_sigterm_is_passed_on_to_the_running_commands(monkeypatch):

@@ -95,7 +95,7 @@ def fabricate(runs, offsets=OFFSETS, n=28, steps=20):
 @pytest.fixture
 def summary(tmp_path):
     fabricate(tmp_path / "runs")
-    return study_collect.collect(make_results.load_study(tmp_path / "runs"), tmp_path / "runs")
+    return study_collect.collect(study_lib.load_study(tmp_path / "runs"), tmp_path / "runs")
 
 
 def test_paired_difference_is_exact_when_the_effect_is_constant(summary):
@@ -156,7 +156,7 @@ def test_combine_needs_every_difference_for_holds():
 def test_claims_follow_the_sign_of_the_effect(tmp_path, care_minus_car, want):
     offsets = dict(OFFSETS, care=OFFSETS["car"] + care_minus_car)
     fabricate(tmp_path / "runs", offsets)
-    s = study_collect.collect(make_results.load_study(tmp_path / "runs"), tmp_path / "runs")
+    s = study_collect.collect(study_lib.load_study(tmp_path / "runs"), tmp_path / "runs")
     verdicts = {c["name"]: c for c in study_claims.evaluate(s)}
     best = verdicts["CARE best overall"]
     assert best["verdict"] == want

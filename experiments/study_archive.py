@@ -1,0 +1,121 @@
+"""The study's light outputs, kept in the repository so that a study longer than one machine's life
+accumulates: `experiments/results/study2_runs/` mirrors the layout of the runs folder
+(experiments/runs/study2) but holds only what the results need: per training run its metrics.jsonl,
+wall.json, config.json and STUDY_DONE; per evaluation its metrics.json and clearance.npz; the
+tail-risk simulations; study.json and study_wall.json. No checkpoints.
+
+experiments/run_study.py restores the archive into its runs folder before it looks at what is done
+(a file already in the runs folder wins) and saves each job when the job is complete, so a fresh
+clone resumes the study where the last machine stopped, less any half-finished job.
+`experiments/make_results.py` collects from the archive when the runs folder is absent.
+
+    python experiments/study_archive.py save      # every complete job of experiments/runs/study2
+    python experiments/study_archive.py restore   # the archive into experiments/runs/study2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from experiments import study as study_lib  # noqa: E402
+
+ARCHIVE_DIR = study_lib.RESULTS_DIR / "study2_runs"
+RUN_FILES = ("metrics.jsonl", "wall.json", "config.json", "STUDY_DONE")
+EVAL_FILES = ("metrics.json", "clearance.npz", "wall.json")
+STUDY_FILES = ("study.json", "study_wall.json")
+MANIFEST = "ARCHIVED.jsonl"  # one line per saved job: its name, files, time and the code's commit
+
+
+def job_files(job) -> list[Path]:
+    """Paths (relative to the runs folder) of the light outputs of one run_study Job."""
+    rel = []
+    if job.run is not None:
+        rel += [Path(job.run.name) / f for f in RUN_FILES]
+    rel += [Path("eval") / ev.name / f for ev in job.evals for f in EVAL_FILES]
+    if job.run is None:
+        rel.append(Path("eval") / study_lib.REFERENCE / "wall.json")
+    rel += [Path("tail_risk") / f"{tr.name}.npz" for tr in job.tails]
+    return rel
+
+
+def _copy(src: Path, dst: Path) -> None:
+    """Atomic: a stop mid-copy leaves the old file (or none), never half of one."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=study_lib.ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _save(runs: Path, rels, archive: Path) -> list[Path]:
+    saved = []
+    for rel in rels:
+        if (runs / rel).is_file():
+            _copy(runs / rel, archive / rel)
+            saved.append(rel)
+    return saved
+
+
+def save_study_files(runs: Path, archive: Path = ARCHIVE_DIR) -> list[Path]:
+    """study.json (the recipe) and study_wall.json (the wall time of every invocation)."""
+    return _save(runs, [Path(f) for f in STUDY_FILES], archive)
+
+
+def save(runs: Path, job, archive: Path = ARCHIVE_DIR) -> list[Path]:
+    """Copy the job's light outputs (those that exist) and the study files into `archive`."""
+    saved = _save(runs, job_files(job), archive) + save_study_files(runs, archive)
+    with open(archive / MANIFEST, "a") as f:
+        f.write(json.dumps({"job": job.name, "commit": _commit(), "files": len(saved)}) + "\n")
+    return saved
+
+
+def restore(runs: Path, archive: Path = ARCHIVE_DIR) -> int:
+    """Copy every archived file that the runs folder lacks; the number copied."""
+    if not archive.is_dir():
+        return 0
+    n = 0
+    for src in sorted(archive.rglob("*")):
+        rel = src.relative_to(archive)
+        if not src.is_file() or rel.name == MANIFEST or src.name.endswith(".tmp") or (runs / rel).exists():
+            continue
+        _copy(src, runs / rel)
+        n += 1
+    return n
+
+
+def main(argv=None) -> int:
+    from experiments import run_study
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("action", choices=("save", "restore"))
+    ap.add_argument("--runs-dir", type=Path, default=study_lib.RUNS_DIR)
+    ap.add_argument("--archive", type=Path, default=ARCHIVE_DIR)
+    args = ap.parse_args(argv)
+    runs = args.runs_dir.resolve()
+    if args.action == "restore":
+        print(f"restored {restore(runs, args.archive)} files from {args.archive} into {runs}")
+        return 0
+    study = study_lib.load_study(runs)
+    done = [j for j in run_study.select_jobs(study, run_study.parse_args([])) if run_study.job_done(runs, j)]
+    for j in done:
+        save(runs, j, args.archive)
+    print(f"saved {len(done)} complete job(s) into {args.archive}: {[j.name for j in done]}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
