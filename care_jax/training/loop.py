@@ -35,7 +35,7 @@ from care_jax.training import checkpoint as ckpt
 from care_jax.training.batches import RandomBatchSource
 from care_jax.training.config import TrainConfig
 from care_jax.training.losses import LossConfig, compute_loss, risk_config
-from care_jax.training.state import TrainState, create_train_state, make_optimizer, total_steps
+from care_jax.training.state import TrainState, create_train_state, global_norm, make_optimizer, total_steps
 
 log = logging.getLogger("care_jax.train")
 
@@ -99,7 +99,7 @@ def make_train_step(model, tx, config, augment: Callable | None = None):
             return total, metrics
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        gnorm = optax.global_norm(grads)
+        gnorm = global_norm(grads)  # the same expression as the clip's: XLA computes it once
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)

@@ -65,11 +65,40 @@ def lr_schedule(train_cfg, num_train: int):
     return fn
 
 
+def global_norm(tree) -> jax.Array:
+    """sqrt of the sum of squares of every leaf, as optax.global_norm, but over ONE concatenated
+    vector: per-leaf reductions cost ~3 XLA CPU kernels per leaf (223 leaves at the paper's size),
+    and compiling them took half of the optimizer update's compile time (bench/results/model.md)."""
+    leaves = [x.ravel().astype(jnp.float32) for x in jax.tree.leaves(tree)]
+    if not leaves:
+        return jnp.zeros((), jnp.float32)
+    v = jnp.concatenate(leaves)
+    return jnp.sqrt(jnp.vdot(v, v))
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """optax.clip_by_global_norm with `global_norm` above and one multiply per leaf (optax divides
+    per leaf inside a select: one more kernel each); the same (empty) state, so checkpoints written
+    with optax's transformation restore unchanged."""
+
+    def init(params):
+        del params
+        return optax.EmptyState()
+
+    def update(updates, state, params=None):
+        del params
+        norm = global_norm(updates)
+        scale = jnp.where(norm < max_norm, 1.0, max_norm / norm)
+        return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(train_cfg, num_train: int, params) -> tuple[optax.GradientTransformation, Any]:
     sched = lr_schedule(train_cfg, num_train)
     parts = []
     if train_cfg.grad_clip and train_cfg.grad_clip > 0:
-        parts.append(optax.clip_by_global_norm(float(train_cfg.grad_clip)))
+        parts.append(clip_by_global_norm(float(train_cfg.grad_clip)))
     parts.append(optax.adamw(sched, b1=train_cfg.b1, b2=train_cfg.b2, weight_decay=float(train_cfg.weight_decay),
                              mask=decay_mask(params)))
     return optax.chain(*parts), sched
