@@ -149,8 +149,8 @@ def main(argv=None) -> int:
     if results_edition1.SUMMARY.exists():
         results_edition1.render(json.loads(results_edition1.SUMMARY.read_text()))
     runs = args.runs_dir.resolve()
-    if not (runs / "study.json").exists() and (study_archive.ARCHIVE_DIR / "study.json").exists():
-        runs = study_archive.ARCHIVE_DIR  # a fresh clone: the outputs the repository keeps
+    if runs == study_lib.RUNS_DIR.resolve() and not args.render:
+        study_archive.restore(runs)  # a fresh clone: the finished jobs the repository keeps
     if not args.render and (runs / "study.json").exists():
         study_collect.write(study_collect.collect(study_lib.load_study(runs), runs), SUMMARY)
     if SUMMARY.exists():

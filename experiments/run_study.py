@@ -132,7 +132,9 @@ def train_done(runs: Path, run: study_lib.Run) -> bool:
 
 
 def eval_done(runs: Path, ev: study_lib.Eval) -> bool:
-    return (ev.out(runs) / "metrics.json").exists() and (ev.out(runs) / "clearance.npz").exists()
+    """eval.py writes clearance.npz after metrics.json; one restored from the archive has none."""
+    out = ev.out(runs)
+    return (out / "metrics.json").exists() and ((out / "clearance.npz").exists() or (out / study_archive.RESTORED).exists())
 
 
 def tail_done(runs: Path, tr: study_lib.TailRisk) -> bool:

@@ -16,6 +16,7 @@ clone resumes the study where the last machine stopped, less any half-finished j
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import shutil
 import subprocess
@@ -28,9 +29,11 @@ from experiments import study as study_lib  # noqa: E402
 
 ARCHIVE_DIR = study_lib.RESULTS_DIR / "study2_runs"
 RUN_FILES = ("metrics.jsonl", "wall.json", "config.json", "STUDY_DONE")
-EVAL_FILES = ("metrics.json", "clearance.npz", "wall.json")
+EVAL_FILES = ("metrics.json", "wall.json")
+GZIPPED = ("metrics.json",)  # kept as NAME.gz in the archive
+RESTORED = "RESTORED"  # marks an evaluation folder restored from the archive (it has no clearance.npz)
 STUDY_FILES = ("study.json", "study_wall.json")
-MANIFEST = "ARCHIVED.jsonl"  # one line per saved job: its name, files, time and the code's commit
+MANIFEST = "ARCHIVED.jsonl"  # one line per save: the job, the number of files, the commit checked out then
 
 
 def job_files(job) -> list[Path]:
@@ -46,11 +49,23 @@ def job_files(job) -> list[Path]:
 
 
 def _copy(src: Path, dst: Path) -> None:
-    """Atomic: a stop mid-copy leaves the old file (or none), never half of one."""
+    """Atomic: a stop mid-copy leaves the old file (or none), never half of one. Gzips into a .gz
+    destination and un-gzips from a .gz source."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copyfile(src, tmp)
+    if dst.suffix == ".gz":
+        with open(src, "rb") as f, gzip.GzipFile(tmp, "wb", mtime=0) as g:
+            shutil.copyfileobj(f, g)
+    elif src.suffix == ".gz":
+        with gzip.open(src, "rb") as f, open(tmp, "wb") as g:
+            shutil.copyfileobj(f, g)
+    else:
+        shutil.copyfile(src, tmp)
     tmp.replace(dst)
+
+
+def _archived(rel: Path) -> Path:
+    return rel.with_name(rel.name + ".gz") if rel.name in GZIPPED else rel
 
 
 def _commit() -> str:
@@ -65,7 +80,7 @@ def _save(runs: Path, rels, archive: Path) -> list[Path]:
     saved = []
     for rel in rels:
         if (runs / rel).is_file():
-            _copy(runs / rel, archive / rel)
+            _copy(runs / rel, archive / _archived(rel))
             saved.append(rel)
     return saved
 
@@ -79,7 +94,7 @@ def save(runs: Path, job, archive: Path = ARCHIVE_DIR) -> list[Path]:
     """Copy the job's light outputs (those that exist) and the study files into `archive`."""
     saved = _save(runs, job_files(job), archive) + save_study_files(runs, archive)
     with open(archive / MANIFEST, "a") as f:
-        f.write(json.dumps({"job": job.name, "commit": _commit(), "files": len(saved)}) + "\n")
+        f.write(json.dumps({"job": job.name, "saved_at_commit": _commit(), "files": len(saved)}) + "\n")
     return saved
 
 
@@ -90,9 +105,13 @@ def restore(runs: Path, archive: Path = ARCHIVE_DIR) -> int:
     n = 0
     for src in sorted(archive.rglob("*")):
         rel = src.relative_to(archive)
+        if rel.suffix == ".gz":
+            rel = rel.with_suffix("")
         if not src.is_file() or rel.name == MANIFEST or src.name.endswith(".tmp") or (runs / rel).exists():
             continue
         _copy(src, runs / rel)
+        if rel.name == "metrics.json" and rel.parts[0] == "eval":
+            (runs / rel.parent / RESTORED).write_text(f"restored from {archive}\n")
         n += 1
     return n
 

@@ -213,19 +213,20 @@ def test_complete_jobs_are_archived_and_a_fresh_runs_folder_resumes_from_the_arc
     monkeypatch.setattr(study_archive, "ARCHIVE_DIR", archive)
     fake.fail_on = "--out=" + str(runs / "eval" / "care-s0-risksel")
     assert run_study.main(ARGS) == 1
-    assert (archive / "eval" / "reference" / "metrics.json").exists()  # the complete job is kept
+    assert (archive / "eval" / "reference" / "metrics.json.gz").exists()  # the complete job is kept
     assert not (archive / "care-s0").exists() and (archive / "study.json").exists()  # the failed one is not
     assert json.loads((archive / "study_wall.json").read_text())["run_study_s_attempts"] == 1
     fake.fail_on = None
     assert run_study.main(ARGS) == 0
     assert (archive / "care-s0" / "STUDY_DONE").exists() and (archive / "tail_risk" / "care-s0.npz").exists()
-    assert (archive / "eval" / "care-s0-risksel" / "clearance.npz").exists()
+    assert (archive / "eval" / "care-s0-risksel" / "metrics.json.gz").exists()
+    assert not (archive / "eval" / "care-s0-risksel" / "clearance.npz").exists()  # not needed by the results
 
     shutil.rmtree(runs)  # a fresh machine: only the repository's archive is left
     fake.calls.clear()
     assert run_study.main(ARGS) == 0
     assert fake.calls == []  # every job was restored as done: nothing runs again
-    assert (runs / "eval" / "care-s0" / "metrics.json").exists()
+    assert (runs / "eval" / "care-s0" / "metrics.json").read_text() == "{}"  # un-gzipped
     assert study_lib.load_study(archive).preset == "cpu"
     assert json.loads((runs / "study_wall.json").read_text())["run_study_s_attempts"] == 3
 
