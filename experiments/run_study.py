@@ -17,19 +17,21 @@ running commands (train.py saves a checkpoint), nothing new starts, and the same
 Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
 attempts), the wall time of every invocation in <runs>/study_wall.json.
 
-    python experiments/run_study.py                          # everything (about 16 h on 2 cores, see below)
+    python experiments/run_study.py                          # everything (about 13 h on 2 cores, see below)
     python experiments/run_study.py --only care-s0           # one run (and its evaluations)
     python experiments/run_study.py --group main             # the 15 main runs only
     python experiments/run_study.py --set train.num_steps=2000 --runs-dir experiments/runs/study2-short
     python experiments/run_study.py --dry-run                # print the commands of what is left
 
 Expected wall time at the default (`cpu` preset, 12,000 steps, 23 training runs, 30 evaluations,
-8 tail-risk simulations, 2 jobs): an estimate. Training: ~55 min per run on one core (the measured
-shipped run, care_jax/presets.py) -> ~22 core-hours; evaluation: ~10 core-hours (a 140-scenario
-test-random evaluation takes 2-4.5 min on one core, and each run scores ~700 scenarios); so about
-16 h on 2 cores. `--set train.num_steps=4000` (the first shipped recipe, NR-CLS 40 instead of 70)
-cuts the training part to a third (use its own --runs-dir). The measured figures land in
-RESULTS.md ("What was run").
+8 tail-risk simulations, 2 jobs), from the first two jobs (2026-12-20, 2 cores, each job on its own
+core): a CAR or CARE job 77 min (training 57 min, the main evaluation 10.5 min, the risk-aware mode
+choice 8 min, the tail-risk simulation 1.5 min), so about 67 min for a main run of another variant
+and ~62 min for an ablation (two splits in closed loop): ~26 core-hours, about 13 h on 2 cores.
+`--set train.num_steps=4000` (the first shipped recipe, NR-CLS 40 instead of 70) cuts the training
+part to a third (use its own --runs-dir). Finished jobs are saved into the committed archive
+(experiments/study_archive.py), so the study can span several machines. The measured figures land
+in RESULTS.md ("What was run").
 """
 
 from __future__ import annotations
