@@ -318,7 +318,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"run_study: unknown run name(s) {sorted(set(args.only) - known)}; known: {sorted(known)}")
     archive = args.archive or (study_archive.ARCHIVE_DIR if runs == study_lib.RUNS_DIR.resolve() else None)
     archive = None if args.no_archive or archive is None else archive.resolve()
-    if archive is not None and not args.dry_run and (n := study_archive.restore(runs, archive)):
+    if archive is not None and (n := study_archive.restore(runs, archive)):  # also for --dry-run: what is left
         print(f"run_study: restored {n} files of finished jobs from {archive}", flush=True)
     recorded = merge_study(runs, study)
     jobs = select_jobs(study, args)
