@@ -68,7 +68,7 @@ def lr_schedule(train_cfg, num_train: int):
 def global_norm(tree) -> jax.Array:
     """sqrt of the sum of squares of every leaf, as optax.global_norm, but over ONE concatenated
     vector: per-leaf reductions cost ~3 XLA CPU kernels per leaf (223 leaves at the paper's size),
-    and compiling them took half of the optimizer update's compile time (bench/results/model.md)."""
+    and compiling them took half of the optimizer update's compile time (BENCHMARKS.md, 2026-12-20)."""
     leaves = [x.ravel().astype(jnp.float32) for x in jax.tree.leaves(tree)]
     if not leaves:
         return jnp.zeros((), jnp.float32)
