@@ -10,10 +10,12 @@ First edition: experiments/results/edition1/summary.json -> its figures and
 experiments/results/edition1/RESULTS.md (experiments/results_edition1.py), every time. Until the
 second edition has a summary, RESULTS.md is the first edition's page.
 
-With the runs absent (a fresh clone), `collect` is skipped and the committed summaries are
-rendered, so every figure and table can be regenerated with this one command.
+On a fresh clone the committed archive of finished jobs (experiments/study_archive.py) is first
+restored into the runs folder and collected; with neither runs nor archive, `collect` is skipped
+and the committed summaries are rendered, so every figure and table can be regenerated with this
+one command.
 
-    python experiments/make_results.py                  # collect (if runs exist) + render
+    python experiments/make_results.py                  # restore + collect (if runs exist) + render
     python experiments/make_results.py --render         # render only, from the summaries
 """
 

@@ -1,13 +1,15 @@
 """The study's light outputs, kept in the repository so that a study longer than one machine's life
 accumulates: `experiments/results/study2_runs/` mirrors the layout of the runs folder
 (experiments/runs/study2) but holds only what the results need: per training run its metrics.jsonl,
-wall.json, config.json and STUDY_DONE; per evaluation its metrics.json and clearance.npz; the
-tail-risk simulations; study.json and study_wall.json. No checkpoints.
+wall.json, config.json and STUDY_DONE; per evaluation its metrics.json, gzipped (2.8 MB -> 0.4 MB
+for a main run; the per-step clearance.npz is left out, the tail-risk files carry those series);
+the tail-risk simulations; study.json and study_wall.json. No checkpoints: about 1.2 MB per CAR or
+CARE job.
 
 experiments/run_study.py restores the archive into its runs folder before it looks at what is done
 (a file already in the runs folder wins) and saves each job when the job is complete, so a fresh
 clone resumes the study where the last machine stopped, less any half-finished job.
-`experiments/make_results.py` collects from the archive when the runs folder is absent.
+`experiments/make_results.py` restores it too before it collects.
 
     python experiments/study_archive.py save      # every complete job of experiments/runs/study2
     python experiments/study_archive.py restore   # the archive into experiments/runs/study2
@@ -41,9 +43,7 @@ def job_files(job) -> list[Path]:
     rel = []
     if job.run is not None:
         rel += [Path(job.run.name) / f for f in RUN_FILES]
-    rel += [Path("eval") / ev.name / f for ev in job.evals for f in EVAL_FILES]
-    if job.run is None:
-        rel.append(Path("eval") / study_lib.REFERENCE / "wall.json")
+    rel += [Path("eval") / ev.name / f for ev in job.evals for f in EVAL_FILES]  # wall.json: the reference job's
     rel += [Path("tail_risk") / f"{tr.name}.npz" for tr in job.tails]
     return rel
 
