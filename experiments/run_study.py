@@ -17,17 +17,21 @@ running commands (train.py saves a checkpoint), nothing new starts, and the same
 Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
 attempts), the wall time of every invocation in <runs>/study_wall.json.
 
-    python experiments/run_study.py                          # everything (about 13 h on 2 cores, see below)
+    python experiments/run_study.py                          # everything (about 14 h on 2 cores, see below)
     python experiments/run_study.py --only care-s0           # one run (and its evaluations)
     python experiments/run_study.py --group main             # the 15 main runs only
+    python experiments/run_study.py --time-budget 150        # start only what should end within 150 min
     python experiments/run_study.py --set train.num_steps=2000 --runs-dir experiments/runs/study2-short
-    python experiments/run_study.py --dry-run                # print the commands of what is left
+    python experiments/run_study.py --dry-run                # the commands of what is left, each job's estimate
 
 Expected wall time at the default (`cpu` preset, 12,000 steps, 23 training runs, 30 evaluations,
-8 tail-risk simulations, 2 jobs), from the first two jobs (2026-12-20, 2 cores, each job on its own
-core): a CAR or CARE job 77 min (training 57 min, the main evaluation 10.5 min, the risk-aware mode
-choice 8 min, the tail-risk simulation 1.5 min), so about 67 min for a main run of another variant
-and ~62 min for an ablation (two splits in closed loop): ~26 core-hours, about 13 h on 2 cores.
+8 tail-risk simulations, 2 jobs), from the seed-0 jobs (2026-12-20, 2 cores, each job on its own
+core): a CARE job 92 min (training 72 min, the main evaluation 9 min, the risk-aware mode choice
+8 min, the tail-risk simulation 1.5 min), CAR 76 min, Base+Risk 66, Base 61, PlanTF 58 and about
+78 min for an ablation (CARE training, two splits in closed loop): ~28 core-hours, about 14 h on 2
+cores. `--dry-run` prints each job's estimate from the finished jobs of its kind (their wall.json),
+and `--time-budget` uses it to start only the jobs that should end in time (on a machine lent for a
+fixed time a job that does not finish loses its checkpoints with the machine).
 `--set train.num_steps=4000` (the first shipped recipe, NR-CLS 40 instead of 70) cuts the training
 part to a third (use its own --runs-dir). Finished jobs are saved into the committed archive
 (experiments/study_archive.py), so the study can span several machines. The measured figures land
@@ -43,6 +47,7 @@ import os
 import queue
 import shutil
 import signal
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -176,6 +181,55 @@ def schedule(study: study_lib.Study, runs: Path, todo: list, jobs: int) -> list:
     return sorted(todo, key=lambda j: -job_cost(study, runs, j))
 
 
+def _eval_kind(ev: study_lib.Eval) -> tuple:
+    return ("eval", ev.splits, ev.modes, ev.select, ev.real)
+
+
+def _tail_kind(tr: study_lib.TailRisk) -> tuple:
+    return ("tail", tr.split, tr.planner)
+
+
+def wall_samples(runs: Path, jobs: list) -> dict:
+    """Seconds each command took in the finished jobs of `jobs` (their <run>/wall.json), by kind:
+    a training by variant, an evaluation by its splits, modes and mode choice, a tail-risk simulation
+    by its split and planner."""
+    out: dict = {}
+    for jb in jobs:
+        if jb.run is None or not job_done(runs, jb):
+            continue
+        f = jb.run.workdir(runs) / "wall.json"
+        wall = json.loads(f.read_text()) if f.exists() else {}
+        parts = [(("train", jb.run.variant), "train_s")] + [(_eval_kind(e), f"eval:{e.name}_s") for e in jb.evals]
+        for kind, key in parts + [(_tail_kind(t), f"tail:{t.name}_s") for t in jb.tails]:
+            if key in wall:
+                out.setdefault(kind, []).append(float(wall[key]))
+    return out
+
+
+def job_estimate_s(study: study_lib.Study, runs: Path, jb: Job, samples: dict) -> float | None:
+    """Seconds what is left of `jb` should take: the median of the same kind of command in the
+    finished jobs (`wall_samples`), a half-done training scaled by the steps it has left, an
+    evaluation or simulation of a kind never finished as the slowest kind of its sort that was; None
+    where the run's variant never finished training (the reference job is never estimated)."""
+    if jb.run is None:
+        return None
+    median = {kind: statistics.median(v) for kind, v in samples.items()}
+
+    def cost(kind: tuple) -> float | None:
+        same_sort = [m for k, m in median.items() if k[0] == kind[0]]
+        return median.get(kind, max(same_sort, default=None))
+
+    parts = []
+    if not train_done(runs, jb.run):
+        if ("train", jb.run.variant) not in median:
+            return None
+        left = 1.0 - max(0, last_step(jb.run.workdir(runs))) / run_config(study, jb.run).train.num_steps
+        parts.append(max(0.0, left) * median[("train", jb.run.variant)])
+    parts += [cost(_eval_kind(e)) for e in jb.evals if not eval_done(runs, e)]
+    parts += [cost(_tail_kind(t)) for t in jb.tails if not tail_done(runs, t)]
+    return None if any(c is None for c in parts) else float(sum(parts))
+
+
 # ---------------------------------------------------------------------------------------------
 # running
 # ---------------------------------------------------------------------------------------------
@@ -215,11 +269,32 @@ def train(study, runs: Path, run: study_lib.Run, env: dict, core, dry: bool) -> 
     (folder / "STUDY_DONE").write_text(f"{time.time() - t0:.0f} s\n")
 
 
+@dataclasses.dataclass
+class Budget:
+    """--time-budget: a job starts only if its estimate (`job_estimate_s`) ends by `deadline`
+    (time.time() seconds; None: no limit); the names of those held back land in `held`."""
+    deadline: float | None
+    samples: dict
+    held: list = dataclasses.field(default_factory=list)
+
+    def refuses(self, study, runs: Path, jb: Job) -> str | None:
+        est = job_estimate_s(study, runs, jb, self.samples)
+        if self.deadline is None or est is None or time.time() + est <= self.deadline:
+            return None
+        self.held.append(jb.name)
+        return (f"{jb.name}: not started: it needs about {est / 60:.0f} min and "
+                f"{max(0.0, self.deadline - time.time()) / 60:.0f} min of --time-budget are left")
+
+
 def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Queue, dry: bool,
-        archive: Path | None = None) -> str:
+        archive: Path | None = None, budget: Budget | None = None) -> str:
     core = cores.get()
     try:
         t0 = time.time()
+        if dry and budget is not None and (est := job_estimate_s(study, runs, jb, budget.samples)) is not None:
+            sys.stdout.write(f"# {jb.name}: about {est / 60:.0f} min (the finished jobs of its kind)\n")
+        if budget is not None and not dry and (why := budget.refuses(study, runs, jb)):
+            return why
         folder = jb.run.workdir(runs) if jb.run is not None else runs / "eval" / study_lib.REFERENCE
         if jb.run is not None and not train_done(runs, jb.run):
             train(study, runs, jb.run, env, core, dry)
@@ -239,10 +314,10 @@ def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Que
 
 
 def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool,
-             archive: Path | None = None) -> list[str]:
+             archive: Path | None = None, budget: Budget | None = None) -> list[str]:
     """Every job of `todo` on `jobs` pinned slots (experiments/scaling.run_pool), each saved into
-    `archive` when it completes; the names of the failed ones."""
-    return scaling.run_pool([(j.name, lambda cores, j=j: job(study, runs, j, real, env, cores, dry, archive))
+    `archive` when it completes, none started that `budget` refuses; the names of the failed ones."""
+    return scaling.run_pool([(j.name, lambda cores, j=j: job(study, runs, j, real, env, cores, dry, archive, budget))
                              for j in todo], jobs, dry)
 
 
@@ -270,6 +345,10 @@ def parse_args(argv=None):
                          "default --runs-dir, none for another)")
     ap.add_argument("--no-archive", action="store_true", help="neither restore nor save the archive")
     ap.add_argument("--no-results", action="store_true", help="skip make_results.py at the end")
+    ap.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                    help="start a job only if it should end within MINUTES of this command's start, by the "
+                         "wall time of the finished jobs of its kind (a job of a kind never finished starts); "
+                         "for a machine lent for a fixed time, where an unfinished job's checkpoints are lost")
     ap.add_argument("--dry-run", action="store_true", help="print the commands of what is left to do")
     return ap.parse_args(argv)
 
@@ -307,6 +386,7 @@ def select_jobs(study: study_lib.Study, args) -> list[Job]:
 
 
 def main(argv=None) -> int:
+    started = time.time()  # --time-budget counts from here: the dataset build is part of it
     args = parse_args(argv)
     ints = lambda text: tuple(int(x) for x in text.split(",") if x.strip())  # noqa: E731
     study = study_lib.Study(preset=args.preset, seeds=ints(args.seeds), ablation_seeds=ints(args.ablation_seeds),
@@ -335,9 +415,11 @@ def main(argv=None) -> int:
     env = scaling.subprocess_env()
     old = [signal.signal(s, scaling.stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
     t0 = time.time()
+    budget = Budget(None if args.time_budget is None else started + 60 * args.time_budget,
+                    wall_samples(runs, select_jobs(study, argparse.Namespace(group="all", only=[]))))
     try:
         failed = run_jobs(study, runs, schedule(study, runs, todo, args.jobs), real, env, args.jobs, args.dry_run,
-                          archive)
+                          archive, budget)
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old[0])
@@ -352,6 +434,9 @@ def main(argv=None) -> int:
     if failed:
         print(f"run_study: {len(failed)} job(s) failed: {failed}; re-run the same command to retry", file=sys.stderr)
         return 1
+    if budget.held:
+        print(f"run_study: {len(budget.held)} job(s) not started, they would not end within --time-budget "
+              f"{args.time_budget:g} min: {budget.held}; re-run to do them", file=sys.stderr)
     if not args.no_results and not args.dry_run:
         return run_child([PY, str(study_lib.ROOT / "experiments" / "make_results.py"), f"--runs-dir={runs}"],
                          None, env)

@@ -275,3 +275,34 @@ def test_longest_job_starts_first(tmp_path):
     # every job that still trains ties: seed-major order, even where one has more evaluations (care, tail risk)
     jobs = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "base-s0", "--only", "care-s0"]))
     assert [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 2)] == ["base-s0", "care-s0"]
+
+
+def test_time_budget_starts_only_jobs_that_should_end_in_time(tmp_path, fake, capsys):
+    base = ["--runs-dir", str(tmp_path), "--jobs", "1", "--no-results"]
+    assert run_study.main(base + ["--only", "care-s0"]) == 0  # one finished CARE job to estimate from
+    wall = {"train_s": 3600.0, "eval:care-s0_s": 600.0, "eval:care-s0-risksel_s": 480.0, "tail:care-s0_s": 90.0}
+    (tmp_path / "care-s0" / "wall.json").write_text(json.dumps(wall))
+    samples = run_study.wall_samples(tmp_path, run_study.select_jobs(STUDY, run_study.parse_args([])))
+    care1 = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "care-s1"]))[0]
+    assert run_study.job_estimate_s(STUDY, tmp_path, care1, samples) == pytest.approx(4770.0)
+    (tmp_path / "care-s1").mkdir()  # half trained: half the training is left, all of the rest
+    (tmp_path / "care-s1" / "metrics.jsonl").write_text(json.dumps({"step": 6000}) + "\n")
+    assert run_study.job_estimate_s(STUDY, tmp_path, care1, samples) == pytest.approx(1800.0 + 1170.0)
+    car0 = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "car-s0"]))[0]
+    assert run_study.job_estimate_s(STUDY, tmp_path, car0, samples) is None  # no finished CAR training
+    nll = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "care-nll-s0"]))[0]
+    assert run_study.job_estimate_s(STUDY, tmp_path, nll, samples) == pytest.approx(3600.0 + 600.0)  # its eval
+    # (two splits) never ran: costed as the slowest evaluation that did
+
+    assert run_study.main(base + ["--only", "care-s1", "--dry-run"]) == 0
+    assert "# care-s1: about 50 min" in capsys.readouterr().out
+    fake.calls.clear()
+    assert run_study.main(base + ["--only", "care-s1", "--only", "car-s0", "--time-budget", "30"]) == 0
+    trained = [c for c in fake.calls if "train.py" in c]
+    assert len(trained) == 1 and any("car-s0" in c for c in trained[0])  # unknown cost: it starts
+    err = capsys.readouterr().err
+    assert "1 job(s) not started" in err and "care-s1" in err and "--time-budget 30 min" in err
+    assert not (tmp_path / "care-s1" / "STUDY_DONE").exists()
+    fake.calls.clear()
+    assert run_study.main(base + ["--only", "care-s1", "--time-budget", "60"]) == 0  # 50 min left fit
+    assert fake.count("train.py") == 1 and (tmp_path / "care-s1" / "STUDY_DONE").exists()
