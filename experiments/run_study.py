@@ -31,7 +31,9 @@ core): a CARE job 92 min (training 72 min, the main evaluation 9 min, the risk-a
 78 min for an ablation (CARE training, two splits in closed loop): ~28 core-hours, about 14 h on 2
 cores. `--dry-run` prints each job's estimate from the finished jobs of its kind (their wall.json),
 and `--time-budget` uses it to start only the jobs that should end in time (on a machine lent for a
-fixed time a job that does not finish loses its checkpoints with the machine).
+fixed time a job that does not finish loses its checkpoints with the machine). The estimates are the
+speed of the machines that ran those jobs; machines here differ by up to 2x (the 2026-12-21 one
+trained at half the seed-0 jobs' speed), so leave a margin or watch the first steps' rate.
 `--set train.num_steps=4000` (the first shipped recipe, NR-CLS 40 instead of 70) cuts the training
 part to a third (use its own --runs-dir). Finished jobs are saved into the committed archive
 (experiments/study_archive.py), so the study can span several machines. The measured figures land
