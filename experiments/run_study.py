@@ -191,8 +191,8 @@ def _tail_kind(tr: study_lib.TailRisk) -> tuple:
     return ("tail", tr.split, tr.planner)
 
 
-def wall_samples(runs: Path, jobs: list) -> dict:
-    """Seconds each command took in the finished jobs of `jobs` (their <run>/wall.json), by kind:
+def wall_medians(runs: Path, jobs: list) -> dict:
+    """Median seconds a command took in the finished jobs of `jobs` (their <run>/wall.json), by kind:
     a training by variant, an evaluation by its splits, modes and mode choice, a tail-risk simulation
     by its split and planner."""
     out: dict = {}
@@ -205,17 +205,16 @@ def wall_samples(runs: Path, jobs: list) -> dict:
         for kind, key in parts + [(_tail_kind(t), f"tail:{t.name}_s") for t in jb.tails]:
             if key in wall:
                 out.setdefault(kind, []).append(float(wall[key]))
-    return out
+    return {kind: statistics.median(v) for kind, v in out.items()}
 
 
-def job_estimate_s(study: study_lib.Study, runs: Path, jb: Job, samples: dict) -> float | None:
+def job_estimate_s(study: study_lib.Study, runs: Path, jb: Job, median: dict) -> float | None:
     """Seconds what is left of `jb` should take: the median of the same kind of command in the
-    finished jobs (`wall_samples`), a half-done training scaled by the steps it has left, an
+    finished jobs (`wall_medians`), a half-done training scaled by the steps it has left, an
     evaluation or simulation of a kind never finished as the slowest kind of its sort that was; None
     where the run's variant never finished training (the reference job is never estimated)."""
     if jb.run is None:
         return None
-    median = {kind: statistics.median(v) for kind, v in samples.items()}
 
     def cost(kind: tuple) -> float | None:
         same_sort = [m for k, m in median.items() if k[0] == kind[0]]
@@ -276,11 +275,11 @@ class Budget:
     """--time-budget: a job starts only if its estimate (`job_estimate_s`) ends by `deadline`
     (time.time() seconds; None: no limit); the names of those held back land in `held`."""
     deadline: float | None
-    samples: dict
+    medians: dict  # wall_medians
     held: list = dataclasses.field(default_factory=list)
 
     def refuses(self, study, runs: Path, jb: Job) -> str | None:
-        est = job_estimate_s(study, runs, jb, self.samples)
+        est = job_estimate_s(study, runs, jb, self.medians)
         if self.deadline is None or est is None or time.time() + est <= self.deadline:
             return None
         self.held.append(jb.name)
@@ -293,7 +292,7 @@ def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Que
     core = cores.get()
     try:
         t0 = time.time()
-        if dry and budget is not None and (est := job_estimate_s(study, runs, jb, budget.samples)) is not None:
+        if dry and budget is not None and (est := job_estimate_s(study, runs, jb, budget.medians)) is not None:
             sys.stdout.write(f"# {jb.name}: about {est / 60:.0f} min (the finished jobs of its kind)\n")
         if budget is not None and not dry and (why := budget.refuses(study, runs, jb)):
             return why
@@ -349,7 +348,7 @@ def parse_args(argv=None):
     ap.add_argument("--no-results", action="store_true", help="skip make_results.py at the end")
     ap.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
                     help="start a job only if it should end within MINUTES of this command's start, by the "
-                         "wall time of the finished jobs of its kind (a job of a kind never finished starts); "
+                         "wall time of the finished jobs of its kind (a job whose variant never finished training starts); "
                          "for a machine lent for a fixed time, where an unfinished job's checkpoints are lost")
     ap.add_argument("--dry-run", action="store_true", help="print the commands of what is left to do")
     return ap.parse_args(argv)
@@ -418,7 +417,7 @@ def main(argv=None) -> int:
     old = [signal.signal(s, scaling.stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
     t0 = time.time()
     budget = Budget(None if args.time_budget is None else started + 60 * args.time_budget,
-                    wall_samples(runs, select_jobs(study, argparse.Namespace(group="all", only=[]))))
+                    wall_medians(runs, select_jobs(study, argparse.Namespace(group="all", only=[]))))
     try:
         failed = run_jobs(study, runs, schedule(study, runs, todo, args.jobs), real, env, args.jobs, args.dry_run,
                           archive, budget)

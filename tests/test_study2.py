@@ -282,16 +282,16 @@ def test_time_budget_starts_only_jobs_that_should_end_in_time(tmp_path, fake, ca
     assert run_study.main(base + ["--only", "care-s0"]) == 0  # one finished CARE job to estimate from
     wall = {"train_s": 3600.0, "eval:care-s0_s": 600.0, "eval:care-s0-risksel_s": 480.0, "tail:care-s0_s": 90.0}
     (tmp_path / "care-s0" / "wall.json").write_text(json.dumps(wall))
-    samples = run_study.wall_samples(tmp_path, run_study.select_jobs(STUDY, run_study.parse_args([])))
+    medians = run_study.wall_medians(tmp_path, run_study.select_jobs(STUDY, run_study.parse_args([])))
     care1 = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "care-s1"]))[0]
-    assert run_study.job_estimate_s(STUDY, tmp_path, care1, samples) == pytest.approx(4770.0)
+    assert run_study.job_estimate_s(STUDY, tmp_path, care1, medians) == pytest.approx(4770.0)
     (tmp_path / "care-s1").mkdir()  # half trained: half the training is left, all of the rest
     (tmp_path / "care-s1" / "metrics.jsonl").write_text(json.dumps({"step": 6000}) + "\n")
-    assert run_study.job_estimate_s(STUDY, tmp_path, care1, samples) == pytest.approx(1800.0 + 1170.0)
+    assert run_study.job_estimate_s(STUDY, tmp_path, care1, medians) == pytest.approx(1800.0 + 1170.0)
     car0 = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "car-s0"]))[0]
-    assert run_study.job_estimate_s(STUDY, tmp_path, car0, samples) is None  # no finished CAR training
+    assert run_study.job_estimate_s(STUDY, tmp_path, car0, medians) is None  # no finished CAR training
     nll = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "care-nll-s0"]))[0]
-    assert run_study.job_estimate_s(STUDY, tmp_path, nll, samples) == pytest.approx(3600.0 + 600.0)  # its eval
+    assert run_study.job_estimate_s(STUDY, tmp_path, nll, medians) == pytest.approx(3600.0 + 600.0)  # its eval
     # (two splits) never ran: costed as the slowest evaluation that did
 
     assert run_study.main(base + ["--only", "care-s1", "--dry-run"]) == 0
