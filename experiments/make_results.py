@@ -155,6 +155,7 @@ def main(argv=None) -> int:
     runs = args.runs_dir.resolve()
     if runs == study_lib.RUNS_DIR.resolve() and not args.render:
         study_archive.restore(runs)  # a fresh clone: the finished jobs the repository keeps
+        study_archive.restore_partial(runs)  # and the half-done ones (their training logs)
     if not args.render and (runs / "study.json").exists():
         study_collect.write(study_collect.collect(study_lib.load_study(runs), runs), SUMMARY)
     if SUMMARY.exists():

@@ -30,14 +30,16 @@ core): a CARE job 92 min (training 72 min, the main evaluation 9 min, the risk-a
 8 min, the tail-risk simulation 1.5 min), CAR 76 min, Base+Risk 66, Base 61, PlanTF 58 and about
 78 min for an ablation (CARE training, two splits in closed loop): ~28 core-hours, about 14 h on 2
 cores. `--dry-run` prints each job's estimate from the finished jobs of its kind (their wall.json),
-and `--time-budget` uses it to start only the jobs that should end in time (on a machine lent for a
-fixed time a job that does not finish loses its checkpoints with the machine). The estimates are the
+and `--time-budget` uses it to start only the jobs that should end in time. The estimates are the
 speed of the machines that ran those jobs; machines here differ by up to 2x (the 2026-12-21 one
 trained at half the seed-0 jobs' speed), so leave a margin or watch the first steps' rate.
 `--set train.num_steps=4000` (the first shipped recipe, NR-CLS 40 instead of 70) cuts the training
 part to a third (use its own --runs-dir). Finished jobs are saved into the committed archive
-(experiments/study_archive.py), so the study can span several machines. The measured figures land
-in RESULTS.md ("What was run").
+(experiments/study_archive.py), so the study can span several machines; a job that a stop (SIGTERM)
+ends half-done is kept too (its latest and best checkpoints, ~6 MB, in
+experiments/results/study2_runs_partial/), so a job longer than a machine's life goes on on the next
+one: stop with SIGTERM and commit that folder. The measured figures land in RESULTS.md ("What was
+run").
 """
 
 from __future__ import annotations
@@ -141,9 +143,7 @@ def train_done(runs: Path, run: study_lib.Run) -> bool:
 
 
 def eval_done(runs: Path, ev: study_lib.Eval) -> bool:
-    """eval.py writes clearance.npz after metrics.json; one restored from the archive has none."""
-    out = ev.out(runs)
-    return (out / "metrics.json").exists() and ((out / "clearance.npz").exists() or (out / study_archive.RESTORED).exists())
+    return study_archive.eval_complete(ev.out(runs))
 
 
 def tail_done(runs: Path, tr: study_lib.TailRisk) -> bool:
@@ -289,6 +289,8 @@ class Budget:
 
 def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Queue, dry: bool,
         archive: Path | None = None, budget: Budget | None = None) -> str:
+    """One job on a free core. With `archive`: saved there when complete, or kept half-done
+    (study_archive.save_partial) when a stop or a failure ends it."""
     core = cores.get()
     try:
         t0 = time.time()
@@ -296,22 +298,33 @@ def job(study, runs: Path, jb: Job, real: list[str], env: dict, cores: queue.Que
             sys.stdout.write(f"# {jb.name}: about {est / 60:.0f} min (the finished jobs of its kind)\n")
         if budget is not None and not dry and (why := budget.refuses(study, runs, jb)):
             return why
-        folder = jb.run.workdir(runs) if jb.run is not None else runs / "eval" / study_lib.REFERENCE
-        if jb.run is not None and not train_done(runs, jb.run):
-            train(study, runs, jb.run, env, core, dry)
-        for ev in jb.evals:
-            if not eval_done(runs, ev):
-                run_logged(eval_cmd(study, runs, ev, real), folder / "study.log", env, core, dry, folder / "wall.json",
-                           f"eval:{ev.name}_s")
-        for tr in jb.tails:
-            if not tail_done(runs, tr):
-                run_logged(tail_cmd(study, runs, tr), folder / "study.log", env, core, dry, folder / "wall.json",
-                           f"tail:{tr.name}_s")
+        try:
+            run_parts(study, runs, jb, real, env, core, dry)
+        except BaseException:
+            if not dry and archive is not None:
+                study_archive.save_partial(runs, jb, study_archive.partial_for(archive), archive)
+            raise
         if not dry and archive is not None:
             study_archive.save(runs, jb, archive)
+            study_archive.drop_partial(jb, study_archive.partial_for(archive))
         return f"{jb.name}: done in {time.time() - t0:.0f} s"
     finally:
         cores.put(core)
+
+
+def run_parts(study, runs: Path, jb: Job, real: list[str], env: dict, core, dry: bool) -> None:
+    """The job's training, evaluations and tail-risk simulations that are not done yet."""
+    folder = jb.run.workdir(runs) if jb.run is not None else runs / "eval" / study_lib.REFERENCE
+    if jb.run is not None and not train_done(runs, jb.run):
+        train(study, runs, jb.run, env, core, dry)
+    for ev in jb.evals:
+        if not eval_done(runs, ev):
+            run_logged(eval_cmd(study, runs, ev, real), folder / "study.log", env, core, dry, folder / "wall.json",
+                       f"eval:{ev.name}_s")
+    for tr in jb.tails:
+        if not tail_done(runs, tr):
+            run_logged(tail_cmd(study, runs, tr), folder / "study.log", env, core, dry, folder / "wall.json",
+                       f"tail:{tr.name}_s")
 
 
 def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool,
@@ -401,6 +414,8 @@ def main(argv=None) -> int:
     archive = None if args.no_archive or archive is None else archive.resolve()
     if archive is not None and (n := study_archive.restore(runs, archive)):  # also for --dry-run: what is left
         print(f"run_study: restored {n} files of finished jobs from {archive}", flush=True)
+    if archive is not None and (half := study_archive.restore_partial(runs, study_archive.partial_for(archive))):
+        print(f"run_study: restored the half-done job(s) {half} from {study_archive.partial_for(archive)}", flush=True)
     recorded = merge_study(runs, study)
     jobs = select_jobs(study, args)
     todo = [j for j in jobs if not job_done(runs, j)]

@@ -8,11 +8,21 @@ CARE job.
 
 experiments/run_study.py restores the archive into its runs folder before it looks at what is done
 (a file already in the runs folder wins) and saves each job when the job is complete, so a fresh
-clone resumes the study where the last machine stopped, less any half-finished job.
-`experiments/make_results.py` restores it too before it collects.
+clone resumes the study where the last machine stopped. `experiments/make_results.py` restores it
+too before it collects.
 
-    python experiments/study_archive.py save      # every complete job of experiments/runs/study2
-    python experiments/study_archive.py restore   # the archive into experiments/runs/study2
+A job longer than one machine's life (a CARE job on a slow machine takes more than a session) is
+kept half-done in `experiments/results/study2_runs_partial/<job>/` (same layout): its run's latest
+complete periodic checkpoint and its best one (about 3 MB each at the `cpu` preset), the run's
+light files; its finished evaluations go straight into the archive (they are final). run_study
+saves it when a stop (SIGTERM) or a failure ends the job and deletes it when the job completes; a
+fresh machine restores it when its own runs folder holds less of that run (train.py then resumes
+from the checkpoint). Each save adds its checkpoints to the repository's history: save a partial
+job once per session, at the stop.
+
+    python experiments/study_archive.py save          # every complete job of experiments/runs/study2
+    python experiments/study_archive.py save-partial  # every started, unfinished one
+    python experiments/study_archive.py restore       # archive + partial jobs into experiments/runs/study2
 """
 
 from __future__ import annotations
@@ -27,15 +37,29 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from care_jax.inference import BEST, COMMIT_FILE, PERIODIC  # noqa: E402
 from experiments import study as study_lib  # noqa: E402
 
 ARCHIVE_DIR = study_lib.RESULTS_DIR / "study2_runs"
+
+
+def partial_for(archive: Path) -> Path:
+    """Where the half-done jobs of `archive` are kept."""
+    return archive.with_name(archive.name + "_partial")
+
+
+PARTIAL_DIR = partial_for(ARCHIVE_DIR)
 RUN_FILES = ("metrics.jsonl", "wall.json", "config.json", "STUDY_DONE")
 EVAL_FILES = ("metrics.json", "wall.json")
 GZIPPED = ("metrics.json",)  # kept as NAME.gz in the archive
 RESTORED = "RESTORED"  # marks an evaluation folder restored from the archive (it has no clearance.npz)
 STUDY_FILES = ("study.json", "study_wall.json")
 MANIFEST = "ARCHIVED.jsonl"  # one line per save: the job, the number of files, the commit checked out then
+
+
+def eval_complete(out: Path) -> bool:
+    """eval.py writes clearance.npz after metrics.json; one restored from the archive has none."""
+    return (out / "metrics.json").exists() and ((out / "clearance.npz").exists() or (out / RESTORED).exists())
 
 
 def job_files(job) -> list[Path]:
@@ -116,20 +140,118 @@ def restore(runs: Path, archive: Path = ARCHIVE_DIR) -> int:
     return n
 
 
+# ---------------------------------------------------------------------------------------------
+# half-done jobs
+# ---------------------------------------------------------------------------------------------
+
+
+def complete_step_dirs(folder: Path) -> dict[int, Path]:
+    """{step: directory} of the checkpoints in `folder` that orbax finished writing."""
+    if not folder.is_dir():
+        return {}
+    return {int(d.name): d for d in folder.iterdir() if d.name.isdigit() and (d / COMMIT_FILE).is_file()}
+
+
+def progress(run_dir: Path) -> tuple[bool, int, int]:
+    """How far a run folder got: (training done, latest complete periodic checkpoint step, best
+    checkpoint step; -1 for none); the tuples order as progress does."""
+    return ((run_dir / "STUDY_DONE").exists(), max(complete_step_dirs(run_dir / PERIODIC), default=-1),
+            max(complete_step_dirs(run_dir / BEST), default=-1))
+
+
+def _copy_tree(src: Path, dst: Path) -> None:
+    """Atomic per directory: copied beside the checkpoint manager's folder (where orbax does not look
+    for steps), then renamed into it."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.parent.parent / f".{dst.parent.name}-{dst.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.replace(dst)
+
+
+def save_partial(runs: Path, job, partial: Path = PARTIAL_DIR, archive: Path = ARCHIVE_DIR) -> list[Path]:
+    """Keep an unfinished job: its finished evaluations into `archive`; into `partial/<job>/` its run's
+    light files, its best checkpoint and (while it trains) its latest periodic one. Replaces an earlier
+    save of the job unless that one got further; nothing without a checkpoint. The paths kept in
+    `partial` (relative to the runs folder)."""
+    done = [ev for ev in job.evals if eval_complete(ev.out(runs))]
+    if done:
+        _save(runs, [Path("eval") / ev.name / f for ev in done for f in EVAL_FILES], archive)
+    if job.run is None:
+        return []
+    run_dir = runs / job.run.name
+    here = progress(run_dir)
+    dst = partial / job.name
+    if here[1:] == (-1, -1) or progress(dst / job.run.name) > here:
+        return []
+    tmp = partial / f".{job.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    kept = []
+    for f in RUN_FILES:
+        if (run_dir / f).is_file():
+            _copy(run_dir / f, tmp / job.run.name / f)
+            kept.append(Path(job.run.name) / f)
+    trees = [(BEST, here[2])] if here[2] >= 0 else []
+    if not here[0] and here[1] >= 0:
+        trees.append((PERIODIC, here[1]))
+    for sub, step in trees:
+        shutil.copytree(run_dir / sub / str(step), tmp / job.run.name / sub / str(step))
+        kept.append(Path(job.run.name) / sub / str(step))
+    shutil.rmtree(dst, ignore_errors=True)  # a stop between these two lines loses only this save
+    tmp.replace(dst)
+    return kept
+
+
+def drop_partial(job, partial: Path = PARTIAL_DIR) -> None:
+    """A completed job's half-done save is no longer needed (its results are in the archive)."""
+    shutil.rmtree(partial / job.name, ignore_errors=True)
+
+
+def restore_partial(runs: Path, partial: Path = PARTIAL_DIR) -> list[str]:
+    """Copy each saved half-done job into the runs folder where that got less far (its run folder's
+    light files are replaced, the checkpoints added); the names of the jobs restored."""
+    if not partial.is_dir():
+        return []
+    restored = []
+    for job_dir in sorted(d for d in partial.iterdir() if d.is_dir() and not d.name.startswith(".")):
+        for saved in (d for d in job_dir.iterdir() if d.is_dir()):
+            if progress(saved) <= progress(runs / saved.name):
+                continue
+            for f in RUN_FILES:
+                if (saved / f).is_file():
+                    _copy(saved / f, runs / saved.name / f)
+            for sub in (PERIODIC, BEST):
+                for step, src in complete_step_dirs(saved / sub).items():
+                    if not (runs / saved.name / sub / str(step) / COMMIT_FILE).is_file():
+                        _copy_tree(src, runs / saved.name / sub / str(step))
+            restored.append(job_dir.name)
+    return restored
+
+
 def main(argv=None) -> int:
     from experiments import run_study
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("action", choices=("save", "restore"))
+    ap.add_argument("action", choices=("save", "save-partial", "restore"))
     ap.add_argument("--runs-dir", type=Path, default=study_lib.RUNS_DIR)
     ap.add_argument("--archive", type=Path, default=ARCHIVE_DIR)
+    ap.add_argument("--partial", type=Path, default=PARTIAL_DIR)
     args = ap.parse_args(argv)
     runs = args.runs_dir.resolve()
     if args.action == "restore":
-        print(f"restored {restore(runs, args.archive)} files from {args.archive} into {runs}")
+        n = restore(runs, args.archive)
+        print(f"restored {n} files from {args.archive} and the half-done jobs "
+              f"{restore_partial(runs, args.partial)} from {args.partial} into {runs}")
         return 0
     study = study_lib.load_study(runs)
-    done = [j for j in run_study.select_jobs(study, run_study.parse_args([])) if run_study.job_done(runs, j)]
+    jobs = run_study.select_jobs(study, run_study.parse_args([]))
+    if args.action == "save-partial":
+        kept = {j.name: save_partial(runs, j, args.partial, args.archive) for j in jobs if not run_study.job_done(runs, j)}
+        kept = {k: v for k, v in kept.items() if v}
+        print(f"saved {len(kept)} half-done job(s) into {args.partial}: {sorted(kept)}")
+        return 0
+    done = [j for j in jobs if run_study.job_done(runs, j)]
     for j in done:
         save(runs, j, args.archive)
     print(f"saved {len(done)} complete job(s) into {args.archive}: {[j.name for j in done]}")

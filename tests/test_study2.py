@@ -121,6 +121,7 @@ class FakeCommands:
 
     def __init__(self, steps=10**9, fail_on=None):
         self.calls, self.steps, self.fail_on = [], steps, fail_on
+        self.resumed_from = []  # per train.py call: the checkpoint steps its workdir held when it started
 
     def __call__(self, cmd, log, env):
         self.calls.append(cmd)
@@ -130,7 +131,11 @@ class FakeCommands:
         if "train.py" in cmd:
             wd = Path(arg("--workdir="))
             wd.mkdir(parents=True, exist_ok=True)
+            self.resumed_from.append(sorted(study_archive.complete_step_dirs(wd / "checkpoints")))
             (wd / "metrics.jsonl").write_text(json.dumps({"step": self.steps, "split": "train"}) + "\n")
+            step = min(self.steps, 12000)
+            fake_checkpoint(wd / "checkpoints" / str(step))  # a stop saves one, so does the last step
+            fake_checkpoint(wd / "best" / str(step // 2))
         elif "eval.py" in cmd:
             out = Path(arg("--out="))
             out.mkdir(parents=True, exist_ok=True)
@@ -144,6 +149,12 @@ class FakeCommands:
 
     def count(self, prog):
         return sum(any(c == prog or c.endswith("/" + prog) for c in cmd) for cmd in self.calls)
+
+
+def fake_checkpoint(folder: Path, payload: bytes = b"weights") -> None:
+    (folder / "state").mkdir(parents=True, exist_ok=True)
+    (folder / "state" / "data").write_bytes(payload)
+    (folder / "_CHECKPOINT_METADATA").write_text("{}")  # orbax's commit marker
 
 
 @pytest.fixture
@@ -229,6 +240,94 @@ def test_complete_jobs_are_archived_and_a_fresh_runs_folder_resumes_from_the_arc
     assert (runs / "eval" / "care-s0" / "metrics.json").read_text() == "{}"  # un-gzipped
     assert study_lib.load_study(archive).preset == "cpu"
     assert json.loads((runs / "study_wall.json").read_text())["run_study_s_attempts"] == 3
+
+
+def test_a_stopped_job_is_kept_half_done_and_a_fresh_machine_resumes_it_mid_training(tmp_path, fake, monkeypatch):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    partial = study_archive.partial_for(archive)
+    monkeypatch.setattr(study_lib, "RUNS_DIR", runs)
+    monkeypatch.setattr(study_archive, "ARCHIVE_DIR", archive)
+    fake.steps = 10  # stopped at step 10
+    assert run_study.main(ARGS) == 1
+    kept = partial / "care-s0" / "care-s0"
+    assert sorted(study_archive.complete_step_dirs(kept / "checkpoints")) == [10]
+    assert sorted(study_archive.complete_step_dirs(kept / "best")) == [5]
+    assert (kept / "checkpoints" / "10" / "state" / "data").read_bytes() == b"weights"
+    assert json.loads((kept / "wall.json").read_text())["train_s_attempts"] == 1
+    assert not (kept / "STUDY_DONE").exists() and not (archive / "care-s0").exists()
+    assert not list(partial.glob(".*"))  # no temporary folder left
+
+    shutil.rmtree(runs)  # a fresh machine
+    fake.steps, fake.resumed_from = 10**9, []
+    assert run_study.main(ARGS) == 0
+    assert fake.resumed_from == [[10]]  # train.py found the saved checkpoint
+    assert json.loads((runs / "care-s0" / "wall.json").read_text())["train_s_attempts"] == 2  # the attempts add up
+    assert (archive / "care-s0" / "STUDY_DONE").exists()
+    assert not (partial / "care-s0").exists()  # complete: the half-done save is dropped
+
+
+def test_a_job_stopped_after_training_keeps_its_best_checkpoint_and_archives_its_finished_evaluations(
+        tmp_path, fake, monkeypatch):
+    runs, archive = tmp_path / "runs", tmp_path / "archive"
+    partial = study_archive.partial_for(archive)
+    monkeypatch.setattr(study_lib, "RUNS_DIR", runs)
+    monkeypatch.setattr(study_archive, "ARCHIVE_DIR", archive)
+    fake.fail_on = "--out=" + str(runs / "eval" / "care-s0-risksel")
+    assert run_study.main(ARGS) == 1
+    kept = partial / "care-s0" / "care-s0"
+    assert (kept / "STUDY_DONE").exists() and sorted(study_archive.complete_step_dirs(kept / "best")) == [6000]
+    assert not (kept / "checkpoints").exists()  # training is done: only the best checkpoint is evaluated
+    assert (archive / "eval" / "care-s0" / "metrics.json.gz").exists()  # final: straight into the archive
+    assert not (archive / "eval" / "care-s0-risksel").exists()
+
+    shutil.rmtree(runs)
+    fake.fail_on, fake.calls = None, []
+    assert run_study.main(ARGS) == 0
+    assert fake.count("train.py") == 0 and fake.count("eval.py") == 1  # only the risk-aware choice was left
+    assert (runs / "care-s0" / "best" / "6000" / "_CHECKPOINT_METADATA").exists()
+
+
+def _job(name="care-s0"):
+    return next(j for j in run_study.select_jobs(STUDY, run_study.parse_args([])) if j.name == name)
+
+
+def test_a_half_done_save_never_replaces_one_that_got_further_and_restore_never_rewinds(tmp_path):
+    runs, partial, archive = tmp_path / "runs", tmp_path / "partial", tmp_path / "archive"
+    run = runs / "care-s0"
+    fake_checkpoint(run / "checkpoints" / "300", b"new")
+    fake_checkpoint(run / "best" / "200")
+    (run / "metrics.jsonl").write_text('{"step": 300}\n')
+    assert study_archive.save_partial(runs, _job(), partial, archive)
+    assert study_archive.progress(partial / "care-s0" / "care-s0") == (False, 300, 200)
+
+    shutil.rmtree(runs)  # another machine that got less far: step 100
+    fake_checkpoint(run / "checkpoints" / "100", b"old")
+    (run / "metrics.jsonl").write_text('{"step": 100}\n')
+    assert study_archive.save_partial(runs, _job(), partial, archive) == []
+    assert study_archive.progress(partial / "care-s0" / "care-s0") == (False, 300, 200)
+    assert study_archive.restore_partial(runs, partial) == ["care-s0"]  # it gets the further state
+    assert sorted(study_archive.complete_step_dirs(run / "checkpoints")) == [100, 300]
+    assert json.loads((run / "metrics.jsonl").read_text())["step"] == 300
+
+    fake_checkpoint(run / "checkpoints" / "400")  # now the runs folder is ahead: nothing is restored
+    (run / "metrics.jsonl").write_text('{"step": 400}\n')
+    assert study_archive.restore_partial(runs, partial) == []
+    assert json.loads((run / "metrics.jsonl").read_text())["step"] == 400
+
+
+def test_an_incomplete_checkpoint_is_neither_saved_nor_restored(tmp_path):
+    runs, partial = tmp_path / "runs", tmp_path / "partial"
+    (runs / "care-s0" / "checkpoints" / "500" / "state").mkdir(parents=True)  # no commit marker: half written
+    assert study_archive.progress(runs / "care-s0") == (False, -1, -1)
+    assert study_archive.save_partial(runs, _job(), partial, tmp_path / "archive") == []
+    assert not partial.exists()
+    saved = partial / "care-s0" / "care-s0"
+    fake_checkpoint(saved / "checkpoints" / "200")
+    (saved / "checkpoints" / "300" / "state").mkdir(parents=True)  # a save cut short
+    assert study_archive.restore_partial(runs, partial) == ["care-s0"]
+    assert sorted(study_archive.complete_step_dirs(runs / "care-s0" / "checkpoints")) == [200]
+    assert not (runs / "care-s0" / "checkpoints" / "300").exists()
+    assert not list((runs / "care-s0").glob(".*"))
 
 
 def test_another_runs_folder_is_not_archived_by_default(tmp_path, fake, monkeypatch):
