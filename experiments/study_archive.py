@@ -14,7 +14,7 @@ too before it collects.
 A job longer than one machine's life (a CARE job on a slow machine takes more than a session) is
 kept half-done in `experiments/results/study2_runs_partial/<job>/` (same layout): its run's latest
 complete periodic checkpoint and its best one (about 3 MB each at the `cpu` preset), the run's
-light files; its finished evaluations go straight into the archive (they are final). run_study
+light files; its finished evaluations and tail-risk files go straight into the archive (final). run_study
 saves it when a stop (SIGTERM) or a failure ends the job and deletes it when the job completes; a
 fresh machine restores it when its own runs folder holds less of that run (train.py then resumes
 from the checkpoint). Each save adds its checkpoints to the repository's history: save a partial
@@ -171,13 +171,13 @@ def _copy_tree(src: Path, dst: Path) -> None:
 
 
 def save_partial(runs: Path, job, partial: Path = PARTIAL_DIR, archive: Path = ARCHIVE_DIR) -> list[Path]:
-    """Keep an unfinished job: its finished evaluations into `archive`; into `partial/<job>/` its run's
-    light files, its best checkpoint and (while it trains) its latest periodic one. Replaces an earlier
-    save of the job unless that one got further; nothing without a checkpoint. The paths kept in
-    `partial` (relative to the runs folder)."""
-    done = [ev for ev in job.evals if eval_complete(ev.out(runs))]
-    if done:
-        _save(runs, [Path("eval") / ev.name / f for ev in done for f in EVAL_FILES], archive)
+    """Keep an unfinished job: its finished evaluations and tail-risk files into `archive`; into
+    `partial/<job>/` its run's light files, its best checkpoint and (while it trains) its latest
+    periodic one. Replaces an earlier save of the job unless that one got further; nothing without a
+    checkpoint. The paths kept in `partial` (relative to the runs folder)."""
+    final = [Path("eval") / ev.name / f for ev in job.evals if eval_complete(ev.out(runs)) for f in EVAL_FILES]
+    final += [Path("tail_risk") / f"{tr.name}.npz" for tr in job.tails]  # written atomically (or absent)
+    _save(runs, final, archive)
     if job.run is None:
         return []
     run_dir = runs / job.run.name

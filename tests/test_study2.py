@@ -297,7 +297,10 @@ def test_a_half_done_save_never_replaces_one_that_got_further_and_restore_never_
     fake_checkpoint(run / "checkpoints" / "300", b"new")
     fake_checkpoint(run / "best" / "200")
     (run / "metrics.jsonl").write_text('{"step": 300}\n')
+    (runs / "tail_risk").mkdir()
+    (runs / "tail_risk" / "care-s0.npz").write_bytes(b"tail")
     assert study_archive.save_partial(runs, _job(), partial, archive)
+    assert (archive / "tail_risk" / "care-s0.npz").read_bytes() == b"tail"  # final: into the archive
     assert study_archive.progress(partial / "care-s0" / "care-s0") == (False, 300, 200)
 
     shutil.rmtree(runs)  # another machine that got less far: step 100
