@@ -23,6 +23,7 @@ attempts), the wall time of every invocation in <runs>/study_wall.json.
     python experiments/run_study.py --time-budget 150        # start only what should end within 150 min
     python experiments/run_study.py --set train.num_steps=2000 --runs-dir experiments/runs/study2-short
     python experiments/run_study.py --dry-run                # the commands of what is left, each job's estimate
+    python experiments/run_study.py --status                 # how far each unfinished job got, time left
 
 Expected wall time at the default (`cpu` preset, 12,000 steps, 23 training runs, 30 evaluations,
 8 tail-risk simulations, 2 jobs), from the seed-0 jobs (2026-12-20, 2 cores, each job on its own
@@ -155,6 +156,33 @@ def last_step(workdir: Path) -> int:
     f = workdir / "metrics.jsonl"
     steps = [json.loads(line).get("step", -1) for line in f.read_text().splitlines() if line.strip()] if f.exists() else []
     return max(steps, default=-1)
+
+
+def recent_steps_per_min(workdir: Path, batch_size: int, last: int = 5) -> float | None:
+    """Training speed from the last `last` train rows of metrics.jsonl (train.py logs samples/s)."""
+    f = workdir / "metrics.jsonl"
+    rows = [json.loads(line) for line in f.read_text().splitlines() if line.strip()] if f.exists() else []
+    sps = [r["samples_per_s"] for r in rows if r.get("split") == "train" and r.get("samples_per_s")][-last:]
+    return 60.0 * sum(sps) / len(sps) / batch_size if sps else None
+
+
+def status_line(study: study_lib.Study, runs: Path, jb: Job) -> str:
+    """How far an unfinished job got: its training step and rate, its evaluations."""
+    parts = []
+    if jb.run is not None and not (jb.run.workdir(runs) / "metrics.jsonl").exists():
+        return f"{jb.name}: not started"
+    if jb.run is not None and train_done(runs, jb.run):
+        parts.append("trained")
+    elif jb.run is not None:
+        tc = run_config(study, jb.run).train
+        got = max(last_step(jb.run.workdir(runs)), 0)
+        rate = recent_steps_per_min(jb.run.workdir(runs), tc.batch_size)
+        parts.append(f"training step {got}/{tc.num_steps}" + (
+            f" ({rate:.0f} steps/min lately, about {(tc.num_steps - got) / rate:.0f} min of training left)" if rate else ""))
+    parts.append(f"{sum(eval_done(runs, e) for e in jb.evals)}/{len(jb.evals)} evaluations")
+    if jb.tails:
+        parts.append(f"{sum(tail_done(runs, t) for t in jb.tails)}/{len(jb.tails)} tail-risk simulations")
+    return f"{jb.name}: " + ", ".join(parts)
 
 
 def job_done(runs: Path, job: Job) -> bool:
@@ -362,8 +390,10 @@ def parse_args(argv=None):
     ap.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
                     help="start a job only if it should end within MINUTES of this command's start, by the "
                          "wall time of the finished jobs of its kind (a job whose variant never finished training starts); "
-                         "for a machine lent for a fixed time, where an unfinished job's checkpoints are lost")
+                         "for a machine lent for a fixed time")
     ap.add_argument("--dry-run", action="store_true", help="print the commands of what is left to do")
+    ap.add_argument("--status", action="store_true",
+                    help="print how far each unfinished job got (training step, recent rate, time left) and exit")
     return ap.parse_args(argv)
 
 
@@ -421,6 +451,9 @@ def main(argv=None) -> int:
     todo = [j for j in jobs if not job_done(runs, j)]
     real = study_lib.real_split_dirs()
     print(f"run_study: {len(todo)} of {len(jobs)} jobs to do, {args.jobs} at a time, in {runs}", flush=True)
+    if args.status:
+        print("\n".join(status_line(study, runs, j) for j in todo))
+        return 0
     if not real:
         print("run_study: ../shared/data not found: the real-scene splits are skipped", file=sys.stderr)
     if not args.dry_run:

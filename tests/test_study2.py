@@ -200,6 +200,23 @@ def test_a_stopped_training_is_not_done_and_is_resumed(tmp_path, fake):
     assert json.loads((tmp_path / "care-s0" / "wall.json").read_text())["train_s_attempts"] == 2
 
 
+def test_status_says_how_far_each_unfinished_job_got(tmp_path, fake, capsys):
+    fake.steps = 3000
+    args = ["--runs-dir", str(tmp_path)] + ARGS
+    assert run_study.main(args) == 1
+    with open(tmp_path / "care-s0" / "metrics.jsonl", "a") as f:  # 32 samples a step: 64/s is 120 steps/min
+        for sps in (60.0, 68.0):
+            f.write(json.dumps({"step": 3000, "split": "train", "samples_per_s": sps}) + "\n")
+        f.write(json.dumps({"step": 3000, "split": "val", "samples_per_s": 1.0}) + "\n")  # not a training row
+    capsys.readouterr()
+    assert run_study.main(args + ["--status", "--only", "care-s1"]) == 0
+    out = capsys.readouterr().out
+    assert "care-s0: training step 3000/12000 (120 steps/min lately, about 75 min of training left), " \
+           "0/2 evaluations, 0/1 tail-risk simulations" in out
+    assert "care-s1: not started" in out and "reference" not in out  # the references are done
+    assert fake.count("train.py") == 1  # --status runs nothing
+
+
 def test_a_failed_command_is_reported_and_retried(tmp_path, fake):
     fake.fail_on = "--out=" + str(tmp_path / "eval" / "care-s0")
     args = ["--runs-dir", str(tmp_path)] + ARGS
