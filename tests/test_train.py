@@ -3,6 +3,7 @@ multiplier in the state, config refusal, schedule and weight-decay mask, load_pl
 
 import json
 import os
+import shutil
 import signal
 
 import jax
@@ -83,6 +84,48 @@ def test_straight_run_equals_preempted_and_resumed_run(trainer, tmp_path):
     _, _, params = inference.load_planner(tmp_path / "a" / ckpt.PERIODIC / str(c.train.num_steps))
     for x, y in zip(jax.tree.leaves(params), _leaves(a["state"])):
         np.testing.assert_array_equal(np.asarray(x), y)
+
+
+def _log_rows(workdir):
+    """(step, split) per metrics.jsonl row, with the values of validation rows (a train row after a
+    resume averages fewer steps than the straight run's, so its values differ)."""
+    rows = [json.loads(line) for line in open(workdir / "metrics.jsonl")]
+    return [(r["step"], r["split"], r if r["split"] == "val" else None) for r in rows]
+
+
+def test_a_run_resumed_from_an_older_checkpoint_logs_each_step_once(trainer, tmp_path):
+    # a machine lost after step 6 was logged but before its checkpoint (or a half-done job restored
+    # from the archive's older checkpoint) resumes from step 3 and logs 4..6 again: the rows past
+    # step 3 from the first attempt must go, not appear twice
+    c = _cfg()
+    _run(c, tmp_path / "a", trainer)
+    _run(c, tmp_path / "b", trainer)
+    periodic = tmp_path / "b" / ckpt.PERIODIC
+    assert sorted(int(p.name) for p in periodic.iterdir() if p.name.isdigit()) == [3, 6]
+    shutil.rmtree(periodic / "6")
+    b = _run(c, tmp_path / "b", trainer)
+    assert b["status"] == "done" and b["step"] == c.train.num_steps
+    assert _log_rows(tmp_path / "b") == _log_rows(tmp_path / "a")
+    # a fresh start (resume=False) in the same folder replaces the old log instead of appending to it
+    _run(c, tmp_path / "b", trainer, resume=False)
+    assert _log_rows(tmp_path / "b") == _log_rows(tmp_path / "a")
+
+
+def test_trim_log_keeps_rows_through_the_start_step_and_drops_a_torn_last_line(tmp_path):
+    from care_jax.training.loop import trim_log
+
+    f = tmp_path / "metrics.jsonl"
+    rows = [{"step": s, "split": "train"} for s in (0, 2, 4, 6)]
+    text = "".join(json.dumps(r) + "\n" for r in rows) + '{"step": 8, "spl'
+    f.write_text(text)
+    trim_log(f, 4)
+    assert [json.loads(line)["step"] for line in f.read_text().splitlines()] == [0, 2, 4]
+    trim_log(f, 10)  # nothing past step 10: unchanged
+    assert [json.loads(line)["step"] for line in f.read_text().splitlines()] == [0, 2, 4]
+    trim_log(f, 0)
+    assert f.read_text() == ""
+    trim_log(tmp_path / "absent.jsonl", 3)  # no log yet: nothing to do
+    assert not (tmp_path / "absent.jsonl").exists()
 
 
 def test_alm_multiplier_update_and_nonfinite_skip(trainer):

@@ -222,12 +222,40 @@ def _random_sources(config):
 # ----------------------------------------------------------------------------------------------
 
 
+def trim_log(path: Path, start_step: int) -> None:
+    """Drop the rows of a JSONL log that training will write again: those past `start_step` (a run
+    stopped without a checkpoint at its last step, or resumed from an older one, logged steps it
+    repeats) and all of them when it starts from step 0. A row that does not parse (the last line of
+    a killed process) goes too. Atomic: the kept rows are written beside the log, then renamed."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines()
+
+    def kept(line: str) -> bool:
+        try:
+            return start_step > 0 and int(json.loads(line)["step"]) <= start_step
+        except (ValueError, KeyError, TypeError):
+            return False
+
+    keep = [line for line in lines if kept(line)]
+    if len(keep) == len(lines):
+        return
+    log.info("%s: dropped %d row(s) past step %d (training resumes there)", path, len(lines) - len(keep), start_step)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(line + "\n" for line in keep))
+    tmp.replace(path)
+
+
 class Logger:
-    def __init__(self, workdir: Path, enabled: bool = True):
+    """metrics.jsonl and TensorBoard events of a run that starts (or resumes) at `start_step`: rows
+    and events past it, from an earlier attempt, are dropped so each step is logged once."""
+
+    def __init__(self, workdir: Path, enabled: bool = True, start_step: int = 0):
         self.enabled = enabled
         self.tb = None
         if enabled:
-            self.tb = SummaryWriter(str(workdir / "tb"))
+            trim_log(workdir / "metrics.jsonl", start_step)
+            self.tb = SummaryWriter(str(workdir / "tb"), purge_step=start_step + 1 if start_step > 0 else 0)
             self.jsonl = open(workdir / "metrics.jsonl", "a")
 
     def write(self, step: int, split: str, metrics: dict) -> None:
@@ -391,7 +419,7 @@ def train_and_evaluate(config, workdir: str | Path, train_source=None, val_batch
     trainer = trainer or Trainer(config, num_train, first, mesh=mesh)
     run = _Run(config, workdir, trainer, train_source, val_batches, num_train, main)
     run.restore(resume, source_state0)
-    run.logger = Logger(workdir, enabled=main)
+    run.logger = Logger(workdir, enabled=main, start_step=int(run.state.step))
     preempt = _Preempt()
     old_handler = signal.signal(signal.SIGTERM, preempt) if threading.current_thread() is threading.main_thread() else None
     bar = tqdm(total=run.n_steps, initial=int(run.state.step), dynamic_ncols=True, desc=config.variant) \
