@@ -51,6 +51,8 @@ def what_was_run(summary: dict) -> list[str]:
     n_abl = sum(1 for t in tr.values() if t["group"] == "ablation" and t.get("done"))
     sps = sorted(t["samples_per_s"] for t in tr.values() if t.get("samples_per_s"))
     over = ", ".join(f"`{o}`" for o in st.get("overrides", [])) or "none"
+    lost = (f"; another {_hours(wall['lost_s'])} went into stopped or failed evaluation attempts that were run again"
+            if wall.get("lost_s") else "")
     return [
         "## What was run\n",
         f"- Recipe: the `{st['preset']}` preset of `care_jax/presets.py` for every run; study-wide overrides: {over}.",
@@ -64,7 +66,7 @@ def what_was_run(summary: dict) -> list[str]:
         f"- Wall time: {_hours(wall.get('run_study_s'))} for the whole study (run_study.py, summed over its "
         f"invocations), of which the commands took {_hours(wall.get('train_s'))} of training, "
         f"{_hours(wall.get('eval_s'))} of evaluation and {_hours(wall.get('tail_s'))} of tail-risk simulation "
-        f"(core-hours, one core per command); median training throughput "
+        f"(core-hours, one core per command{lost}); median training throughput "
         f"{sps[len(sps) // 2] if sps else float('nan'):.0f} samples/s.",
         "",
         "Reproduce (resumable: re-running skips what is done, train.py resumes a stopped run): "

@@ -264,7 +264,14 @@ def job_estimate_s(study: study_lib.Study, runs: Path, jb: Job, median: dict) ->
 # ---------------------------------------------------------------------------------------------
 
 
-def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool, wall: Path, key: str) -> None:
+LOST_KEY = "lost_s"  # wall.json: seconds of stopped or failed attempts of commands that start over
+
+
+def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool, wall: Path, key: str,
+               starts_over: bool = False) -> None:
+    """Run `cmd` into `log` and add its seconds to wall.json[key]. A command that `starts_over`
+    (eval.py, tail_risk_eval.py: a stopped attempt keeps nothing) adds a stopped or failed attempt's
+    seconds to wall.json[LOST_KEY] instead, so that key holds the attempt that finished."""
     if core is not None and shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core)] + cmd
     if dry:
@@ -273,14 +280,14 @@ def run_logged(cmd: list[str], log: Path, env: dict, core: int | None, dry: bool
     if scaling.STOPPING.is_set():
         raise RuntimeError("stopped before it started")
     log.parent.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
+    t0, rc = time.time(), None
     try:
         with open(log, "a") as f:
             f.write(f"\n$ {' '.join(cmd)}\n")
             f.flush()
             rc = run_child(cmd, f, env)
     finally:
-        scaling.add_wall(wall, key, time.time() - t0)
+        scaling.add_wall(wall, LOST_KEY if starts_over and rc != 0 else key, time.time() - t0)
     if rc != 0:
         raise RuntimeError(f"command failed (exit {rc}); see {log}:\n  {' '.join(cmd)}")
 
@@ -348,11 +355,11 @@ def run_parts(study, runs: Path, jb: Job, real: list[str], env: dict, core, dry:
     for ev in jb.evals:
         if not eval_done(runs, ev):
             run_logged(eval_cmd(study, runs, ev, real), folder / "study.log", env, core, dry, folder / "wall.json",
-                       f"eval:{ev.name}_s")
+                       f"eval:{ev.name}_s", starts_over=True)
     for tr in jb.tails:
         if not tail_done(runs, tr):
             run_logged(tail_cmd(study, runs, tr), folder / "study.log", env, core, dry, folder / "wall.json",
-                       f"tail:{tr.name}_s")
+                       f"tail:{tr.name}_s", starts_over=True)
 
 
 def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, jobs: int, dry: bool,

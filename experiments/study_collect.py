@@ -11,7 +11,7 @@ summary = {
   "tail_risk": {name: {"arm", "seed", "splits": {split: {"ids", "per_scenario": {"r_cls": {
                 "plan_var_mean", "plan_cvar_mean", "plan_cvar_max": [per id]}}}}}},
   "tail_risk_curves": {arm: {"var" / "cvar": {"mean", "lo", "hi"} per step, "ecdf": {...}, "n_seeds", ...}},
-  "wall": {"run_study_s": ..., "train_s": ..., "eval_s": ..., "tail_s": ...},
+  "wall": {"run_study_s": ..., "train_s": ..., "eval_s": ..., "tail_s": ..., "lost_s": ...},
 }
 Reference planners are entries "ref:<planner>" with arm "ref:<planner>" and seed None.
 """
@@ -153,8 +153,9 @@ def collect_tail_risk(study: study_lib.Study, runs: Path) -> tuple[dict, dict]:
 
 
 def total_wall(runs: Path, training: dict) -> dict:
-    """Seconds: of every run_study invocation, and summed over the commands of every job."""
-    out = {"train_s": 0.0, "eval_s": 0.0, "tail_s": 0.0}
+    """Seconds: of every run_study invocation, and summed over the commands of every job (lost_s:
+    the stopped or failed evaluation and tail-risk attempts that were run again)."""
+    out = {"train_s": 0.0, "eval_s": 0.0, "tail_s": 0.0, "lost_s": 0.0}
     walls = [t["wall"] for t in training.values()]
     ref = runs / "eval" / study_lib.REFERENCE / "wall.json"
     walls += [json.loads(ref.read_text())] if ref.exists() else []
@@ -162,7 +163,7 @@ def total_wall(runs: Path, training: dict) -> dict:
         for k, v in w.items():
             if k.endswith("_attempts"):
                 continue
-            out["train_s" if k == "train_s" else "tail_s" if k.startswith("tail:") else "eval_s"] += v
+            out[k if k in ("train_s", "lost_s") else "tail_s" if k.startswith("tail:") else "eval_s"] += v
     f = runs / "study_wall.json"
     out["run_study_s"] = json.loads(f.read_text()).get("run_study_s") if f.exists() else None
     return out

@@ -222,9 +222,15 @@ def test_a_failed_command_is_reported_and_retried(tmp_path, fake):
     args = ["--runs-dir", str(tmp_path)] + ARGS
     assert run_study.main(args) == 1
     assert (tmp_path / "care-s0" / "STUDY_DONE").exists()
+    wall = json.loads((tmp_path / "care-s0" / "wall.json").read_text())
+    # a failed evaluation starts over: its seconds are lost time, not the evaluation's
+    assert wall[run_study.LOST_KEY + "_attempts"] == 1 and "eval:care-s0_s" not in wall
     fake.fail_on, fake.calls = None, []
     assert run_study.main(args) == 0
     assert fake.count("train.py") == 0 and fake.count("eval.py") == 2
+    wall = json.loads((tmp_path / "care-s0" / "wall.json").read_text())
+    assert wall["eval:care-s0_s_attempts"] == 1 and wall[run_study.LOST_KEY + "_attempts"] == 1
+    assert wall["train_s_attempts"] == 1
 
 
 def test_a_runs_folder_keeps_one_recipe(tmp_path, fake):

@@ -76,7 +76,8 @@ def fabricate(runs, offsets=OFFSETS, n=28, steps=20):
                 {"step": 10, "split": "train", "samples_per_s": 40.0, "alm_lambda": 0.0}]
         (wd / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
         (wd / "STUDY_DONE").write_text("5 s\n")
-        (wd / "wall.json").write_text(json.dumps({"train_s": 3600.0, "eval:x_s": 600.0}))
+        (wd / "wall.json").write_text(json.dumps({"train_s": 3600.0, "eval:x_s": 600.0, "tail:x_s": 60.0,
+                                                  "lost_s": 36.0, "lost_s_attempts": 1}))
     (runs / "study_wall.json").write_text(json.dumps({"run_study_s": 7200.0}))
     tail_base = rng.uniform(0.5, 1.0, (n, steps))
     hard_ids = ids["test-hard"]
@@ -185,6 +186,10 @@ def test_make_results_writes_every_table_and_figure(tmp_path, monkeypatch):
     assert re.search(r"\| CARE: risk-aware - highest probability \| 3 \| \+1\.0 \[\+1\.0, \+1\.0\]", md)
     assert re.search(r"\| Base \| \+25\.0 \[[^]]*\] \| yes \| yes \|", md)  # above constant velocity
     assert "Waymo (real)" in md and "2.0 h for the whole study" in md
+    n = len(study_lib.all_runs(STUDY))  # each run's wall.json: 1 h training, 600 s eval, 60 s tail, 36 s lost
+    assert (f"{n:.1f} h of training, {n / 6:.1f} h of evaluation and {n / 60:.1f} h of tail-risk simulation "
+            f"(core-hours, one core per command; another {n / 100:.1f} h went into stopped or failed evaluation "
+            "attempts that were run again)") in md
     assert md.rstrip().endswith("hand-written")
     for f in ("scores.png", "training_curves.png", "tail_risk.png"):
         assert (tmp_path / "results" / f).stat().st_size > 5000
