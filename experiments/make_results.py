@@ -5,7 +5,8 @@ Second edition (issue 17):
            writes them) -> experiments/results/summary.json (experiments/study_collect.py);
   render   summary.json -> experiments/results/*.png and RESULTS.md: tables with 95% intervals,
            paired differences, the 2 x 2 factor table, the claims' verdicts, the ablations, and the
-           hand-written discussion of experiments/discussion.md.
+           hand-written discussion of experiments/discussion.md, whose `{{...}}` quotes are filled
+           in from the summary (experiments/study_quotes.py).
 First edition: experiments/results/edition1/summary.json -> its figures and
 experiments/results/edition1/RESULTS.md (experiments/results_edition1.py), every time. Until the
 second edition has a summary, RESULTS.md is the first edition's page.
@@ -31,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from experiments import results_edition1  # noqa: E402
 from experiments import study as study_lib  # noqa: E402
-from experiments import study_archive, study_collect, study_figures  # noqa: E402
+from experiments import study_archive, study_collect, study_figures, study_quotes  # noqa: E402
 from experiments import study_tables as tables  # noqa: E402
 
 SUMMARY = study_lib.RESULTS_DIR / "summary.json"
@@ -128,7 +129,10 @@ def page(summary: dict, rel) -> list[str]:
               "## Risk at inference time (`eval.py --select risk`; same checkpoints, x100)\n",
               tables.risksel_table(summary), ""]
     if DISCUSSION.exists():
-        parts.append(DISCUSSION.read_text())
+        try:
+            parts.append(study_quotes.fill(DISCUSSION.read_text(), summary, str(DISCUSSION)))
+        except study_quotes.QuoteError as e:
+            raise SystemExit(f"make_results: {e}") from None
     return parts
 
 

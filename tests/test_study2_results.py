@@ -230,3 +230,42 @@ def test_a_verdict_on_fewer_than_three_seeds_is_marked_provisional(monkeypatch):
     assert "| **one seed**: text | **holds** (provisional: 1 seed) | A - B, test-random R-CLS | + | 1 | +5.0" in md
     assert "| **three seeds**: text | **holds** | A - B" in md  # enough seeds: no mark
     assert "| **two seeds**: text | **undecided** | A - B" in md  # undecided needs no mark
+
+
+def test_discussion_quotes_are_filled_in_from_the_summary(summary):
+    from experiments import study_quotes as q
+
+    fill = lambda text: q.fill(text, summary)  # noqa: E731
+    assert fill("CARE - CAR: {{care - car | test-hard | r_cls}}.") == "CARE - CAR: +5.0 [+5.0, +5.0]."
+    assert fill("{{ care - car|test-hard|r_cls|no_at_fault_collisions }}") == "+5.0 [+5.0, +5.0]"
+    assert fill("{{car - care | fresh | nr_cls}}") == "-5.0 [-5.0, -5.0]"  # the fresh split's short name
+    o = OFFSETS
+    want = 100 * ((o["care"] - o["car"]) - (o["base_risk"] - o["base"]))
+    assert fill("{{factor interaction | test-random | r_cls}}") == f"{want:+.1f} [{want:+.1f}, {want:+.1f}]"
+    mean = q.quote(summary, "care | test-random | nr_cls")  # a mean: unsigned, with its spread
+    lo, hi = (float(x) for x in re.fullmatch(r"[\d.]+ \[([\d.]+), ([\d.]+)\]", mean).groups())
+    assert hi - lo > 1.0
+    assert re.fullmatch(r"[+-]0\.100 \[[+-]0\.100, [+-]0\.100\]",
+                        fill("{{care - car | test-hard | r_cls | plan_var_mean}}"))  # tail risk: raw, 3 digits
+    assert fill("{{verdict | CARE best overall}}") == "holds" and fill("{{seeds | care}}") == "3"
+    assert fill("{{care-nll - care | test-hard | r_cls}}") == "-3.0 [-3.0, -3.0]"  # an ablation, seed 0
+    assert fill("{{care-point - care | test-hard | r_cls}}") == q.NOT_RUN  # defined, not fabricated
+    assert fill("no quotes {here}") == "no quotes {here}"
+
+
+@pytest.mark.parametrize("text, match", [
+    ("line one\n{{cra - car | test-hard | r_cls}}", r"discussion.md:2: \{\{cra - car.*unknown arm 'cra'"),
+    ("{{care - car | test-hardest | r_cls}}", "unknown split 'test-hardest'"),
+    ("{{care - car | test-hard | rcls}}", "unknown mode 'rcls'"),
+    ("{{care - car | test-hard | r_cls | collisions}}", "unknown metric 'collisions'"),
+    ("{{factor size | test-hard | r_cls}}", "unknown factor 'size'"),
+    ("{{verdict | CARE is best}}", "with a claim of"),
+    ("{{seeds | care - car}}", "one arm"),
+    ("{{care - car - base | test-hard | r_cls}}", "expected 'a - b'"),
+    ("{{care - car | test-hard}}", "expected"),
+])
+def test_a_bad_discussion_quote_is_an_error_naming_it(summary, text, match):
+    from experiments import study_quotes as q
+
+    with pytest.raises(q.QuoteError, match=match):
+        q.fill(text, summary)

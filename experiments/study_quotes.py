@@ -1,0 +1,124 @@
+"""Numbers quoted in experiments/discussion.md, filled in from summary.json each time RESULTS.md is
+drawn, so the hand-written discussion cannot go stale as seeds and runs come in.
+
+A quote is `{{...}}` with fields separated by `|` (spaces around them are ignored):
+
+    {{care - car | test-hard | r_cls}}                 paired difference, x100: +4.0 [-2.2, +10.0]
+    {{care - plantf | test-hard | r_cls | comfortable}}  the same on a Table 2 sub-metric
+    {{care | test-random | nr_cls}}                    one arm's mean, x100: 63.6 [58.7, 68.6]
+    {{factor risk | test-hard | r_cls}}                2 x 2 effect: factor risk, mdca or interaction
+    {{care - car | test-hard | r_cls | plan_var_mean}} tail risk (plan_* keys): raw, 3 digits
+    {{verdict | CARE best overall}}                    a claim's verdict (experiments/study_claims.py)
+    {{seeds | care}}                                   how many seeds of an arm were evaluated
+
+An arm is a variant (base, base_risk, plantf, car, care), an ablation (care-nll, ...), a
+risk-aware choice (care+risksel) or a reference (ref:constant_velocity); a split is its summary key
+or one of the short names `fresh`, `waymo`, `nuscenes`. A quote whose arms have no data yet reads
+"(not run yet)"; a quote that names an unknown arm, split, mode, metric or claim is an error that
+names the quote and what was expected, so a typo never reaches RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import re
+
+from care_jax.metrics.registry import TABLE2
+from experiments import study as study_lib
+from experiments import study_claims, study_stats
+from experiments.study_tables import fmt
+
+QUOTE = re.compile(r"\{\{(.*?)\}\}", re.S)
+NOT_RUN = "(not run yet)"
+FACTOR_NAMES = {"risk": 0, "mdca": 1, "interaction": 2}  # study_stats.FACTORS, in order
+METRICS = ("score",) + tuple(k for _, k in TABLE2)
+TAIL_METRICS = ("plan_var_mean", "plan_cvar_mean", "plan_cvar_max")
+REAL_ALIASES = {"waymo": "womd_scenarionet", "nuscenes": "nuscenes_scenarionet"}
+
+
+class QuoteError(ValueError):
+    pass
+
+
+def known_arms(summary: dict) -> set[str]:
+    """Every arm the study defines (whether run yet or not) and every arm the summary holds."""
+    study = study_lib.Study()
+    arms = {e.arm for e in study_lib.evals(study) if e.arm} | {f"ref:{p}" for p in study_lib.REFERENCE_PLANNERS}
+    for section in ("evals", "tail_risk"):
+        arms |= {e.get("arm") for e in summary.get(section, {}).values() if e.get("arm")}
+    return arms
+
+
+def split_key(summary: dict, name: str) -> str:
+    splits = list(summary.get("study", {}).get("splits", []))
+    if name in splits:
+        return name
+    if name == "fresh":
+        fresh = [s for s in splits if s.startswith("synthetic:")]
+        if fresh:
+            return fresh[0]
+    if name in REAL_ALIASES and REAL_ALIASES[name] in splits:
+        return REAL_ALIASES[name]
+    raise QuoteError(f"unknown split {name!r}; expected one of {splits + ['fresh'] + sorted(REAL_ALIASES)}")
+
+
+def parse_contrast(summary: dict, text: str) -> tuple[dict, bool]:
+    """(weights, signed) of `a - b`, `a` or `factor <name>`."""
+    if text.startswith("factor "):
+        name = text[len("factor "):].strip()
+        if name not in FACTOR_NAMES:
+            raise QuoteError(f"unknown factor {name!r}; expected one of {sorted(FACTOR_NAMES)}")
+        return study_stats.FACTORS[FACTOR_NAMES[name]][1], True
+    arms = [a.strip() for a in text.split(" - ")]
+    if len(arms) > 2 or not all(arms):
+        raise QuoteError(f"expected 'a - b', 'a' or 'factor <name>', not {text!r}")
+    known = known_arms(summary)
+    for a in arms:
+        if a not in known:
+            raise QuoteError(f"unknown arm {a!r}; expected one of {sorted(known)}")
+    if len(arms) == 1:
+        return {arms[0]: 1.0}, False
+    return study_stats.difference(*arms), True
+
+
+def quote(summary: dict, body: str) -> str:
+    """The text of one quote (the part between the braces)."""
+    fields = [f.strip() for f in body.split("|")]
+    if fields[0] == "verdict":
+        claims = {c["name"]: c["verdict"] for c in study_claims.evaluate(summary)}
+        if len(fields) != 2 or fields[1] not in claims:
+            raise QuoteError(f"expected {{{{verdict | <claim>}}}} with a claim of {sorted(claims)}")
+        return claims[fields[1]]
+    if fields[0] == "seeds":
+        if len(fields) != 2:
+            raise QuoteError("expected {{seeds | <arm>}}")
+        weights, signed = parse_contrast(summary, fields[1])
+        if signed:
+            raise QuoteError("expected one arm in {{seeds | <arm>}}")
+        (arm,) = weights
+        return str(len([s for s in study_stats.arm_entries(summary.get("evals", {}), arm) if s is not None]))
+    if len(fields) not in (3, 4):
+        raise QuoteError("expected {{<contrast> | <split> | <mode>}} or {{<contrast> | <split> | <mode> | <metric>}}")
+    weights, signed = parse_contrast(summary, fields[0])
+    split = split_key(summary, fields[1])
+    if fields[2] not in study_lib.MODES:
+        raise QuoteError(f"unknown mode {fields[2]!r}; expected one of {list(study_lib.MODES)}")
+    key = fields[3] if len(fields) == 4 else "score"
+    if key not in METRICS + TAIL_METRICS:
+        raise QuoteError(f"unknown metric {key!r}; expected one of {list(METRICS + TAIL_METRICS)}")
+    tail = key in TAIL_METRICS
+    res = study_stats.contrast(summary.get("tail_risk" if tail else "evals", {}), weights, split, fields[2], key)
+    if res is None:
+        return NOT_RUN
+    return fmt(res, scale=1.0 if tail else 100.0, digits=3 if tail else 1, signed=signed)
+
+
+def fill(text: str, summary: dict, where: str = "experiments/discussion.md") -> str:
+    """`text` with every quote replaced by its value; QuoteError names `where`, the line and the quote."""
+    def one(m: re.Match) -> str:
+        try:
+            return quote(summary, m.group(1).strip())
+        except QuoteError as e:
+            line = text.count("\n", 0, m.start()) + 1
+            raise QuoteError(f"{where}:{line}: {m.group(0)}: {e}") from None
+
+    return QUOTE.sub(one, text)
