@@ -12,7 +12,7 @@ picks up where it was):
   4. python experiments/make_results.py: summary.json, figures and RESULTS.md.
 
 Jobs (train, then the evaluations of one run) go to `--jobs` worker slots, each pinned to its own
-CPU core when taskset is available, the longest job first. SIGTERM / Ctrl-C is passed on to the
+CPU core when taskset is available: half-done jobs first, then the longest. SIGTERM / Ctrl-C is passed on to the
 running commands (train.py saves a checkpoint), nothing new starts, and the same command resumes.
 Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
 attempts), the wall time of every invocation in <runs>/study_wall.json.
@@ -203,12 +203,23 @@ def job_cost(study: study_lib.Study, runs: Path, job: Job) -> float:
     return 1e-3 * left  # below any training (>= 1 step)
 
 
+def job_started(runs: Path, job: Job) -> bool:
+    """Part of the job is done: a training checkpoint or the whole training, an evaluation or a
+    tail-risk simulation (what an earlier session, or machine, left half-done)."""
+    if job.run is not None and (train_done(runs, job.run)
+                                or study_archive.complete_step_dirs(job.run.workdir(runs) / "checkpoints")):
+        return True
+    return any(eval_done(runs, e) for e in job.evals) or any(tail_done(runs, t) for t in job.tails)
+
+
 def schedule(study: study_lib.Study, runs: Path, todo: list, jobs: int) -> list:
-    """Start order: longest first with several slots (the longest-processing-time rule: the longest
-    job does not start last and run alone at the end); stable, so seed-major order among equals."""
+    """Start order: the jobs an earlier session left half-done first (so their results land and a
+    session's end does not stop them again: a stopped evaluation starts over), then longest first
+    with several slots (the longest-processing-time rule: the longest job does not start last and
+    run alone at the end); stable, so seed-major order among equals."""
     if jobs <= 1:
         return list(todo)
-    return sorted(todo, key=lambda j: -job_cost(study, runs, j))
+    return sorted(todo, key=lambda j: (not job_started(runs, j), -job_cost(study, runs, j)))
 
 
 def _eval_kind(ev: study_lib.Eval) -> tuple:

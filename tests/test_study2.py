@@ -387,16 +387,22 @@ def test_a_stopped_study_says_so_and_how_to_resume(tmp_path, fake, monkeypatch, 
     assert "job(s) failed" not in err
 
 
-def test_longest_job_starts_first(tmp_path):
+def test_half_done_jobs_start_first_then_the_longest(tmp_path):
     jobs = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "car-s0", "--only", "care-s1",
-                                                              "--only", "reference"]))
+                                                              "--only", "base-s1", "--only", "reference"]))
+    assert [j.name for j in jobs] == ["car-s0", "base-s1", "care-s1", "reference"]
+    order = [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 2)]
+    assert order == ["car-s0", "base-s1", "care-s1", "reference"]  # nothing started: longest first, stable
     (tmp_path / "care-s1").mkdir()
     (tmp_path / "care-s1" / "STUDY_DONE").write_text("1 s\n")  # trained: only its evaluations remain
+    fake_checkpoint(tmp_path / "base-s1" / "checkpoints" / "3000")  # stopped mid-training
+    fake_checkpoint(tmp_path / "car-s0" / "best" / "500")  # a best checkpoint alone is no periodic one...
+    (tmp_path / "car-s0" / "checkpoints" / "700").mkdir(parents=True)  # ...nor is an incomplete one
     order = [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 2)]
-    assert order[0] == "car-s0" and order.index("care-s1") > 0
+    assert order == ["base-s1", "care-s1", "car-s0", "reference"]  # half-done first (longest first among them)
     assert [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 1)] == [j.name for j in jobs]
     costs = [run_study.job_cost(STUDY, tmp_path, j) for j in jobs]
-    assert np.argmax(costs) == 0 and costs[2] > costs[1] > 0  # the references (3 planners) before care-s1's evals
+    assert np.argmax(costs) == 0 and costs[3] > costs[2] > 0  # the references (3 planners) before care-s1's evals
     # every job that still trains ties: seed-major order, even where one has more evaluations (care, tail risk)
     jobs = run_study.select_jobs(STUDY, run_study.parse_args(["--only", "base-s0", "--only", "care-s0"]))
     assert [j.name for j in run_study.schedule(STUDY, tmp_path, jobs, 2)] == ["base-s0", "care-s0"]
