@@ -12,8 +12,9 @@ picks up where it was):
   4. python experiments/make_results.py: summary.json, figures and RESULTS.md.
 
 Jobs (train, then the evaluations of one run) go to `--jobs` worker slots, each pinned to its own
-CPU core when taskset is available: half-done jobs first, then the longest. SIGTERM / Ctrl-C is passed on to the
-running commands (train.py saves a checkpoint), nothing new starts, and the same command resumes.
+CPU core when taskset is available: half-done jobs first, then the longest. SIGTERM / Ctrl-C is
+passed on to the running commands (train.py saves a checkpoint), nothing new starts, and the same
+command resumes.
 Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
 attempts), the wall time of every invocation in <runs>/study_wall.json.
 
