@@ -186,6 +186,16 @@ def status_line(study: study_lib.Study, runs: Path, jb: Job) -> str:
     return f"{jb.name}: " + ", ".join(parts)
 
 
+def status_total(study: study_lib.Study, runs: Path, todo: list, medians: dict, slots: int) -> str:
+    """What is left in all: the summed estimates (`job_estimate_s`) of the unfinished jobs."""
+    est = [job_estimate_s(study, runs, j, medians) for j in todo]
+    known = sum(e for e in est if e is not None)
+    text = (f"left: about {known / 3600:.1f} h of commands (one core each), at least {known / 3600 / max(slots, 1):.1f} h "
+            f"on {slots} slot(s), by the wall times of the finished jobs of each kind")
+    unknown = [j.name for j, e in zip(todo, est) if e is None]
+    return text + (f"; not counted (no finished job of their kind): {', '.join(unknown)}" if unknown else "")
+
+
 def job_done(runs: Path, job: Job) -> bool:
     return ((job.run is None or train_done(runs, job.run)) and all(eval_done(runs, e) for e in job.evals)
             and all(tail_done(runs, t) for t in job.tails))
@@ -470,8 +480,10 @@ def main(argv=None) -> int:
     todo = [j for j in jobs if not job_done(runs, j)]
     real = study_lib.real_split_dirs()
     print(f"run_study: {len(todo)} of {len(jobs)} jobs to do, {args.jobs} at a time, in {runs}", flush=True)
+    all_jobs = select_jobs(study, argparse.Namespace(group="all", only=[]))
     if args.status:
         print("\n".join(status_line(study, runs, j) for j in todo))
+        print(status_total(study, runs, todo, wall_medians(runs, all_jobs), args.jobs))
         return 0
     if not real:
         print("run_study: ../shared/data not found: the real-scene splits are skipped", file=sys.stderr)
@@ -484,7 +496,7 @@ def main(argv=None) -> int:
     old = [signal.signal(s, scaling.stop_children) for s in (signal.SIGTERM, signal.SIGINT)] if not args.dry_run else None
     t0 = time.time()
     budget = Budget(None if args.time_budget is None else started + 60 * args.time_budget,
-                    wall_medians(runs, select_jobs(study, argparse.Namespace(group="all", only=[]))))
+                    wall_medians(runs, all_jobs))
     try:
         failed = run_jobs(study, runs, schedule(study, runs, todo, args.jobs), real, env, args.jobs, args.dry_run,
                           archive, budget)

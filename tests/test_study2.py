@@ -427,6 +427,9 @@ def test_time_budget_starts_only_jobs_that_should_end_in_time(tmp_path, fake, ca
 
     assert run_study.main(base + ["--only", "care-s1", "--dry-run"]) == 0
     assert "# care-s1: about 50 min" in capsys.readouterr().out
+    assert run_study.main(base + ["--only", "care-s1", "--only", "car-s0", "--status"]) == 0
+    assert ("left: about 0.8 h of commands (one core each), at least 0.8 h on 1 slot(s), by the wall times of the "
+            "finished jobs of each kind; not counted (no finished job of their kind): car-s0") in capsys.readouterr().out
     fake.calls.clear()
     assert run_study.main(base + ["--only", "care-s1", "--only", "car-s0", "--time-budget", "30"]) == 0
     trained = [c for c in fake.calls if "train.py" in c]
