@@ -79,10 +79,10 @@ def figure_tail_risk(summary: dict, path) -> None:
                 if len(seeds) > 1:
                     axes[1, j].fill_betweenx(probs, seeds.min(0), seeds.max(0), color=col, alpha=0.12)
     for j, q in enumerate(("VaR$_{0.9}$", "CVaR$_{0.9}$")):
-        axes[0, j].set(xlabel="simulation time (s)", ylabel=f"{q} of the executed plan's frame risk",
-                       title=f"per-step {q}: mean over scenarios and seeds, 95% band")
-        axes[1, j].set(xlabel=f"per-step {q}", ylabel="ECDF (steps of all scenarios and seeds)",
-                       title=f"ECDF of per-step {q} (band: min-max over seeds)")
+        axes[0, j].set(xlabel="simulation time (s)", ylabel=f"{q} of the executed plan's frame risk")
+        axes[0, j].set_title(f"per-step {q}: mean over scenarios and seeds, 95% band", fontsize=10)
+        axes[1, j].set(xlabel=f"per-step {q}", ylabel="ECDF (steps of all scenarios and seeds)")
+        axes[1, j].set_title(f"ECDF of per-step {q} (band: min-max over seeds)", fontsize=10)
         for a in axes[:, j]:
             a.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
@@ -104,7 +104,9 @@ def figure_training(summary: dict, path) -> None:
                     label=study_lib.VARIANT_TITLES[t["variant"]] if t["seed"] == min(summary["study"]["seeds"]) else None)
     for ax, k in zip(axes, ("validation task loss", "validation minADE (m)", "validation mode_best")):
         ax.set(xlabel="step", title=k)
-        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.3, which="both")
+    for ax in axes[:2]:  # the untrained step-0 values are ~10x the rest: a log axis keeps the end readable
+        ax.set_yscale("log")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
