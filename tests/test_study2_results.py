@@ -269,3 +269,12 @@ def test_a_bad_discussion_quote_is_an_error_naming_it(summary, text, match):
 
     with pytest.raises(q.QuoteError, match=match):
         q.fill(text, summary)
+
+
+def test_the_committed_discussion_renders_against_the_committed_summary():
+    from experiments import study_quotes as q
+
+    if not (make_results.SUMMARY.exists() and make_results.DISCUSSION.exists()):
+        pytest.skip("no committed summary or discussion")
+    out = q.fill(make_results.DISCUSSION.read_text(), json.loads(make_results.SUMMARY.read_text()))
+    assert "{{" not in out and "}}" not in out
