@@ -217,9 +217,10 @@ def job_cost(study: study_lib.Study, runs: Path, job: Job) -> float:
 def job_started(runs: Path, job: Job) -> bool:
     """Part of the job is done: a training checkpoint or the whole training, an evaluation or a
     tail-risk simulation (what an earlier session, or machine, left half-done)."""
-    if job.run is not None and (train_done(runs, job.run)
-                                or study_archive.complete_step_dirs(job.run.workdir(runs) / "checkpoints")):
-        return True
+    if job.run is not None:
+        trained, periodic, _ = study_archive.progress(job.run.workdir(runs))
+        if trained or periodic >= 0:
+            return True
     return any(eval_done(runs, e) for e in job.evals) or any(tail_done(runs, t) for t in job.tails)
 
 

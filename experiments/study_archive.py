@@ -17,8 +17,8 @@ complete periodic checkpoint and its best one (about 3 MB each at the `cpu` pres
 light files; its finished evaluations and tail-risk files go straight into the archive (final).
 run_study saves it when a stop (SIGTERM) or a failure ends the job and deletes it when the job
 completes; a fresh machine restores it when its own runs folder holds less of that run (train.py
-then resumes from the checkpoint). Each save adds its checkpoints to the repository's history: save a partial
-job once per session, at the stop.
+then resumes from the checkpoint). Each save adds its checkpoints to the repository's history:
+save a partial job once per session, at the stop.
 
     python experiments/study_archive.py save          # every complete job of experiments/runs/study2
     python experiments/study_archive.py save-partial  # every started, unfinished one

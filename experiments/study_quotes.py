@@ -80,11 +80,16 @@ def parse_contrast(summary: dict, text: str) -> tuple[dict, bool]:
     return study_stats.difference(*arms), True
 
 
-def quote(summary: dict, body: str) -> str:
-    """The text of one quote (the part between the braces)."""
+def claim_verdicts(summary: dict) -> dict:
+    return {c["name"]: c["verdict"] for c in study_claims.evaluate(summary)}
+
+
+def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
+    """The text of one quote (the part between the braces); `verdicts` (claim_verdicts), when
+    given, saves evaluating every claim again for each verdict quote."""
     fields = [f.strip() for f in body.split("|")]
     if fields[0] == "verdict":
-        claims = {c["name"]: c["verdict"] for c in study_claims.evaluate(summary)}
+        claims = claim_verdicts(summary) if verdicts is None else verdicts
         if len(fields) != 2 or fields[1] not in claims:
             raise QuoteError(f"expected {{{{verdict | <claim>}}}} with a claim of {sorted(claims)}")
         return claims[fields[1]]
@@ -114,9 +119,11 @@ def quote(summary: dict, body: str) -> str:
 
 def fill(text: str, summary: dict, where: str = "experiments/discussion.md") -> str:
     """`text` with every quote replaced by its value; QuoteError names `where`, the line and the quote."""
+    verdicts = claim_verdicts(summary) if re.search(r"\{\{\s*verdict\s*\|", text) else None
+
     def one(m: re.Match) -> str:
         try:
-            return quote(summary, m.group(1).strip())
+            return quote(summary, m.group(1).strip(), verdicts)
         except QuoteError as e:
             line = text.count("\n", 0, m.start()) + 1
             raise QuoteError(f"{where}:{line}: {m.group(0)}: {e}") from None
