@@ -27,6 +27,7 @@ from tqdm import tqdm
 from care_jax import xla_setup
 from care_jax.data import build as data_build
 from care_jax.data.augment import perturb
+from care_jax.data.dataset import atomic_write_bytes
 from care_jax.data.loader import Loader
 from care_jax.model import build_model
 from care_jax.presets import check_config
@@ -226,7 +227,7 @@ def trim_log(path: Path, start_step: int) -> None:
     """Drop the rows of a JSONL log that training will write again: those past `start_step` (a run
     stopped without a checkpoint at its last step, or resumed from an older one, logged steps it
     repeats) and all of them when it starts from step 0. A row that does not parse (the last line of
-    a killed process) goes too. Atomic: the kept rows are written beside the log, then renamed."""
+    a killed process) goes too. Written atomically."""
     if not path.exists():
         return
     lines = path.read_text().splitlines()
@@ -241,9 +242,7 @@ def trim_log(path: Path, start_step: int) -> None:
     if len(keep) == len(lines):
         return
     log.info("%s: dropped %d row(s) past step %d (training resumes there)", path, len(lines) - len(keep), start_step)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(line + "\n" for line in keep))
-    tmp.replace(path)
+    atomic_write_bytes(path, "".join(line + "\n" for line in keep).encode())
 
 
 class Logger:
