@@ -52,12 +52,15 @@ def what_was_run(summary: dict) -> list[str]:
     n_abl = sum(1 for t in tr.values() if t["group"] == "ablation" and t.get("done"))
     sps = sorted(t["samples_per_s"] for t in tr.values() if t.get("samples_per_s"))
     over = ", ".join(f"`{o}`" for o in st.get("overrides", [])) or "none"
+    extra = [x for x in st.get("pair_seeds", []) if x not in st["seeds"]]
+    pair = (f"; {' and '.join(study_lib.VARIANT_TITLES[v] for v in study_lib.PAIR_VARIANTS)} also seeds "
+            f"{', '.join(map(str, extra))}" if extra else "")
     lost = (f"; another {_hours(wall['lost_s'])} went into stopped or failed evaluation attempts that were run again"
             if wall.get("lost_s") else "")
     return [
         "## What was run\n",
         f"- Recipe: the `{st['preset']}` preset of `care_jax/presets.py` for every run; study-wide overrides: {over}.",
-        f"- {n_main} main runs (5 variants x seeds {', '.join(map(str, st['seeds']))}), {n_abl} CARE ablation runs "
+        f"- {n_main} main runs (5 variants x seeds {', '.join(map(str, st['seeds']))}{pair}), {n_abl} CARE ablation runs "
         f"(seeds {', '.join(map(str, st['ablation_seeds']))}), the risk-aware mode choice at inference for "
         f"{', '.join(study_lib.VARIANT_TITLES[v] for v in study_lib.RISKSEL_VARIANTS)}, three reference planners.",
         f"- Evaluation (`eval.py`, best validation checkpoint): {st['per_type']} scenarios per type of `test-random` and "

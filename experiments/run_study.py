@@ -18,19 +18,20 @@ command resumes.
 Logs: <runs>/<name>/study.log; seconds spent per command in <runs>/<name>/wall.json (summed over
 attempts), the wall time of every invocation in <runs>/study_wall.json.
 
-    python experiments/run_study.py                          # everything (about 14 h on 2 cores, see below)
+    python experiments/run_study.py                          # everything (about 17 h on 2 cores, see below)
     python experiments/run_study.py --only care-s0           # one run (and its evaluations)
-    python experiments/run_study.py --group main             # the 15 main runs only
+    python experiments/run_study.py --group main             # the 19 main runs only (5 x 3 seeds, CAR/CARE 2 more)
     python experiments/run_study.py --time-budget 150        # start only what should end within 150 min
     python experiments/run_study.py --set train.num_steps=2000 --runs-dir experiments/runs/study2-short
     python experiments/run_study.py --dry-run                # the commands of what is left, each job's estimate
     python experiments/run_study.py --status                 # how far each unfinished job got, time left
 
-Expected wall time at the default (`cpu` preset, 12,000 steps, 23 training runs, 30 evaluations,
-8 tail-risk simulations, 2 jobs), from the seed-0 jobs (2026-12-20, 2 cores, each job on its own
+Expected wall time at the default (`cpu` preset, 12,000 steps, 27 training runs: 5 variants x 3
+seeds, CAR and CARE 2 more seeds (`--pair-seeds`), 8 ablations; 38 evaluations, 12 tail-risk
+simulations, 2 jobs), from the seed-0 jobs (2026-12-20, 2 cores, each job on its own
 core): a CARE job 92 min (training 72 min, the main evaluation 9 min, the risk-aware mode choice
 8 min, the tail-risk simulation 1.5 min), CAR 76 min, Base+Risk 66, Base 61, PlanTF 58 and about
-78 min for an ablation (CARE training, two splits in closed loop): ~28 core-hours, about 14 h on 2
+78 min for an ablation (CARE training, two splits in closed loop): ~34 core-hours, about 17 h on 2
 cores. `--dry-run` prints each job's estimate from the finished jobs of its kind (their wall.json),
 and `--time-budget` uses it to start only the jobs that should end in time. The estimates are the
 speed of the machines that ran those jobs; machines here differ by up to 2x (the 2026-12-21 one
@@ -66,7 +67,7 @@ from experiments import study_archive  # noqa: E402
 
 PY = sys.executable
 run_child = scaling.run_child  # module attribute, so that tests can fake the commands
-GROW = ("seeds", "ablation_seeds")  # Study fields a later call may extend in the same runs folder
+GROW = ("seeds", "pair_seeds", "ablation_seeds")  # Study fields a later call may extend in the same runs folder
 
 
 @dataclasses.dataclass
@@ -409,6 +410,9 @@ def parse_args(argv=None):
     ap.add_argument("--runs-dir", type=Path, default=study_lib.RUNS_DIR, help="where the runs go")
     ap.add_argument("--per-type", type=int, default=study_lib.Study.per_type, help="built-in split scenarios per type")
     ap.add_argument("--seeds", default=",".join(map(str, study_lib.Study.seeds)), help="seeds of the main runs")
+    ap.add_argument("--pair-seeds", default=",".join(map(str, study_lib.Study.pair_seeds)),
+                    help=f"more seeds of {', '.join(study_lib.PAIR_VARIANTS)} only (after the main seeds, before "
+                         "the ablations; empty: none)")
     ap.add_argument("--ablation-seeds", default=",".join(map(str, study_lib.Study.ablation_seeds)),
                     help="seeds of the ablation runs")
     ap.add_argument("--archive", type=Path, default=None,
@@ -437,7 +441,7 @@ def merge_study(runs: Path, study: study_lib.Study) -> study_lib.Study:
     diff = [f"{k}: {old.get(k)!r} there, {norm(v)!r} now" for k, v in new.items() if k not in GROW and norm(v) != old.get(k)]
     if diff:
         raise SystemExit(f"run_study: {runs} holds another study ({'; '.join(diff)}); use another --runs-dir")
-    return dataclasses.replace(study, **{k: tuple(sorted(set(old[k]) | set(new[k]))) for k in GROW})
+    return dataclasses.replace(study, **{k: tuple(sorted(set(old.get(k, ())) | set(new[k]))) for k in GROW})
 
 
 def build_dataset(study: study_lib.Study) -> None:
@@ -463,7 +467,8 @@ def main(argv=None) -> int:
     started = time.time()  # --time-budget counts from here: the dataset build is part of it
     args = parse_args(argv)
     ints = lambda text: tuple(int(x) for x in text.split(",") if x.strip())  # noqa: E731
-    study = study_lib.Study(preset=args.preset, seeds=ints(args.seeds), ablation_seeds=ints(args.ablation_seeds),
+    study = study_lib.Study(preset=args.preset, seeds=ints(args.seeds), pair_seeds=ints(args.pair_seeds),
+                            ablation_seeds=ints(args.ablation_seeds),
                             per_type=args.per_type, overrides=tuple(args.set))
     check_overrides(study.overrides, "--set")
     runs = args.runs_dir.resolve()

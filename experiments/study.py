@@ -59,6 +59,10 @@ ABLATIONS = (
     ("care-alpha0.97", ("risk.alpha=0.97",), "CARE, alpha 0.97 (preset 0.9)"),
 )
 RISKSEL_VARIANTS = ("car", "care")  # scored again with the risk-aware mode choice (eval.py --select risk)
+# The pair most claims turn on (CARE - CAR: best overall, MDCA on top, the tail risk). Their seed-to-seed
+# spread (CARE's first two seeds 20 R-CLS points apart) outweighs the scenario spread, so they get
+# `pair_seeds` more seeds, scheduled after every variant's `seeds` and before the ablations.
+PAIR_VARIANTS = ("car", "care")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +71,7 @@ class Study:
 
     preset: str = "cpu"
     seeds: tuple = (0, 1, 2)
+    pair_seeds: tuple = (3, 4)  # more seeds of PAIR_VARIANTS only
     ablation_seeds: tuple = (0,)  # seeds as budget allows: add 1, 2 to extend
     per_type: int = 20  # scenarios per type of the built-in splits (x 14 types)
     fresh_count: int = 280
@@ -79,6 +84,15 @@ class Study:
 
     def config_spec(self, variant: str = "care") -> str:
         return f"configs/{variant}.py" + (f":{self.preset}" if self.preset else "")
+
+    def seeds_of(self, variant: str) -> tuple:
+        """The seeds a variant's main runs have: every variant `seeds`, the pair also `pair_seeds`."""
+        return self.all_seeds if variant in PAIR_VARIANTS else tuple(self.seeds)
+
+    @property
+    def all_seeds(self) -> tuple:
+        """`seeds`, then the pair's extra ones: the seed-major order of the runs."""
+        return tuple(self.seeds) + tuple(s for s in self.pair_seeds if s not in self.seeds)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,8 +138,10 @@ class TailRisk:
 
 
 def main_runs(study: Study) -> list[Run]:
-    # Seed-major order: a study stopped early has every variant at the same number of seeds.
-    return [Run(f"{v}-s{s}", v, s, arm=v, what=VARIANT_TITLES[v]) for s in study.seeds for v in VARIANTS]
+    # Seed-major order: a study stopped early has every variant at the same number of seeds (then
+    # the pair's extra seeds, also seed-major).
+    return [Run(f"{v}-s{s}", v, s, arm=v, what=VARIANT_TITLES[v]) for s in study.all_seeds for v in VARIANTS
+            if s in study.seeds_of(v)]
 
 
 def ablation_runs(study: Study) -> list[Run]:
@@ -149,13 +165,14 @@ def evals(study: Study) -> list[Eval]:
             out.append(Eval(r.name, r.name, SYNTHETIC_SPLITS, CLOSED_LOOP, real=False, arm=r.arm, what=r.what))
     out += [Eval(f"{v}-s{s}-risksel", f"{v}-s{s}", every, CLOSED_LOOP, "risk", arm=f"{v}+risksel",
                  what=f"{VARIANT_TITLES[v]}, risk-aware mode at inference")
-            for s in study.seeds for v in RISKSEL_VARIANTS]
+            for s in study.all_seeds for v in RISKSEL_VARIANTS if s in study.seeds_of(v)]
     out.append(Eval(REFERENCE, None, every, what="reference planners"))
     return out
 
 
 def tail_risks(study: Study) -> list[TailRisk]:
-    out = [TailRisk(f"{v}-s{s}", f"{v}-s{s}") for s in study.seeds for v in TAIL_RISK_VARIANTS]
+    out = [TailRisk(f"{v}-s{s}", f"{v}-s{s}") for s in study.all_seeds for v in TAIL_RISK_VARIANTS
+           if s in study.seeds_of(v)]
     return out + [TailRisk(f"ref:{p}", None, p) for p in TAIL_RISK_REFERENCES]
 
 

@@ -22,8 +22,15 @@ def test_run_list_has_five_variants_times_three_seeds_and_every_ablation():
     runs = study_lib.all_runs(STUDY)
     assert len({r.name for r in runs}) == len(runs)
     main = [r for r in runs if r.group == "main"]
-    assert {(r.variant, r.seed) for r in main} == {(v, s) for v in study_lib.VARIANTS for s in (0, 1, 2)}
+    pair = {(v, s) for v in ("car", "care") for s in (3, 4)}  # the pair CARE - CAR gets two more seeds
+    assert {(r.variant, r.seed) for r in main} == {(v, s) for v in study_lib.VARIANTS for s in (0, 1, 2)} | pair
     assert [r.seed for r in main[:5]] == [0] * 5  # seed-major: a study stopped early is balanced
+    # every variant's three seeds come before the pair's extra ones, and those before the ablations
+    assert [r.seed for r in main[:15]] == [s for s in (0, 1, 2) for _ in range(5)]
+    assert [r.name for r in runs[15:19]] == ["car-s3", "care-s3", "car-s4", "care-s4"]
+    assert all(r.group == "ablation" for r in runs[19:])
+    assert {t.run for t in study_lib.tail_risks(STUDY) if t.run} == {f"{v}-s{s}" for v in ("car", "care")
+                                                                     for s in range(5)}
     abl = {r.arm: r for r in runs if r.group == "ablation"}
     overrides = {o for r in abl.values() for o in r.overrides}
     for o in ("loss.mode_score=nll", "risk.geometry=point", "loss.alm_margin=0.0", "loss.alm=False"):
@@ -33,9 +40,19 @@ def test_run_list_has_five_variants_times_three_seeds_and_every_ablation():
     assert all(r.variant == "care" for r in abl.values())
     evs = study_lib.evals(STUDY)
     assert len({e.name for e in evs}) == len(evs)
-    assert {e.run for e in evs if e.select == "risk"} == {f"{v}-s{s}" for v in ("car", "care") for s in (0, 1, 2)}
+    assert {e.run for e in evs if e.select == "risk"} == {f"{v}-s{s}" for v in ("car", "care") for s in range(5)}
     with pytest.raises(KeyError, match="no study run"):
         study_lib.run_by_name(STUDY, "nope")
+
+
+def test_pair_seeds_overlapping_or_none():
+    none = study_lib.Study(pair_seeds=())
+    assert [r.name for r in study_lib.main_runs(none)] == [f"{v}-s{s}" for s in (0, 1, 2) for v in study_lib.VARIANTS]
+    # a pair seed that every variant has already is not run twice
+    both = study_lib.Study(seeds=(0, 1), pair_seeds=(1, 2))
+    assert both.seeds_of("care") == (0, 1, 2) and both.seeds_of("base") == (0, 1)
+    assert [r.name for r in study_lib.main_runs(both)][-2:] == ["car-s2", "care-s2"]
+    assert len(study_lib.main_runs(both)) == 12
 
 
 def _value(cfg, key):
@@ -239,6 +256,12 @@ def test_a_runs_folder_keeps_one_recipe(tmp_path, fake):
         run_study.main(["--runs-dir", str(tmp_path), "--set", "train.num_steps=5"] + ARGS)
     assert run_study.main(["--runs-dir", str(tmp_path), "--seeds", "0,1,2,3"] + ARGS) == 0  # seeds may grow
     assert json.loads((tmp_path / "study.json").read_text())["seeds"] == [0, 1, 2, 3]
+    # a folder recorded before pair seeds existed takes them on (the study folder of 2026-12-20 to 22)
+    rec = json.loads((tmp_path / "study.json").read_text())
+    del rec["pair_seeds"]
+    (tmp_path / "study.json").write_text(json.dumps(rec))
+    assert run_study.main(["--runs-dir", str(tmp_path), "--pair-seeds", "5"] + ARGS) == 0
+    assert json.loads((tmp_path / "study.json").read_text())["pair_seeds"] == [5]
 
 
 def test_complete_jobs_are_archived_and_a_fresh_runs_folder_resumes_from_the_archive(tmp_path, fake, monkeypatch):

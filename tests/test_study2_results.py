@@ -101,7 +101,10 @@ def summary(tmp_path):
 
 def test_paired_difference_is_exact_when_the_effect_is_constant(summary):
     res = study_stats.contrast(summary["evals"], study_stats.difference("care", "car"), "test-hard", "r_cls")
-    assert res["n_seeds"] == 3 and res["n_scenarios"] == 28
+    assert res["n_seeds"] == 5 and res["n_scenarios"] == 28  # CAR and CARE also have the pair seeds 3, 4
+    # a variant with 3 seeds pairs with CARE on the 3 seeds both have
+    assert study_stats.contrast(summary["evals"], study_stats.difference("care", "plantf"), "test-hard",
+                                "r_cls")["n_seeds"] == 3
     # paired per seed and scenario: no spread left but the summary's 4-digit rounding
     assert res["mean"] == pytest.approx(0.05, abs=2e-4)
     assert res["ci95"] == pytest.approx([0.05, 0.05], abs=2e-4)
@@ -178,12 +181,12 @@ def test_make_results_writes_every_table_and_figure(tmp_path, monkeypatch):
     (tmp_path / "discussion.md").write_text("## Discussion\n\nhand-written\n")
     assert make_results.main(["--runs-dir", str(tmp_path / "runs")]) == 0
     md = (tmp_path / "RESULTS.md").read_text()
-    assert re.search(r"\| CARE - CAR \| test-hard \| 3 x 28 \| \+5\.0 \[\+5\.0, \+5\.0\] \|", md)
+    assert re.search(r"\| CARE - CAR \| test-hard \| 5 x 28 \| \+5\.0 \[\+5\.0, \+5\.0\] \|", md)
     assert "| **CARE best overall**" in md and md.count("| **holds** |") == 5
-    assert "| CARE | 3 | " in md and "| Log replay (expert) | - | " in md
+    assert "| CARE | 5 | " in md and "| PlanTF (SDE) | 3 | " in md and "| Log replay (expert) | - | " in md
     assert re.search(r"\| interaction: [^|]*\| \+4\.0 \[\+4\.0, \+4\.0\]", md)
     assert re.search(r"\| CARE, paper-literal nll[^|]*\| 1 \| -3\.0 \[-3\.0, -3\.0\]", md)
-    assert re.search(r"\| CARE: risk-aware - highest probability \| 3 \| \+1\.0 \[\+1\.0, \+1\.0\]", md)
+    assert re.search(r"\| CARE: risk-aware - highest probability \| 5 \| \+1\.0 \[\+1\.0, \+1\.0\]", md)
     assert re.search(r"\| Base \| \+25\.0 \[[^]]*\] \| yes \| yes \|", md)  # above constant velocity
     assert "Waymo (real)" in md and "2.0 h for the whole study" in md
     n = len(study_lib.all_runs(STUDY))  # each run's wall.json: 1 h training, 600 s eval, 60 s tail, 36 s lost
@@ -247,7 +250,7 @@ def test_discussion_quotes_are_filled_in_from_the_summary(summary):
     assert hi - lo > 1.0
     assert re.fullmatch(r"[+-]0\.100 \[[+-]0\.100, [+-]0\.100\]",
                         fill("{{care - car | test-hard | r_cls | plan_var_mean}}"))  # tail risk: raw, 3 digits
-    assert fill("{{verdict | CARE best overall}}") == "holds" and fill("{{seeds | care}}") == "3"
+    assert fill("{{verdict | CARE best overall}}") == "holds" and fill("{{seeds | care}}") == "5"
     assert fill("{{care-nll - care | test-hard | r_cls}}") == "-3.0 [-3.0, -3.0]"  # an ablation, seed 0
     assert fill("{{care-point - care | test-hard | r_cls}}") == q.NOT_RUN  # defined, not fabricated
     assert fill("no quotes {here}") == "no quotes {here}"
