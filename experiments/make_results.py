@@ -120,6 +120,12 @@ def page(summary: dict, rel) -> list[str]:
               "## Learned variants against constant velocity (reported, not asserted)\n", tables.cv_check(summary), "",
               "## test-hard R-CLS by scenario type (mean over seeds, x100)\n", tables.per_type_table(summary), "",
               "## Per run\n", tables.per_run_table(summary), "", f"![training]({rel(d / 'training_curves.png')})\n",
+              "### Open-loop validation against closed loop\n",
+              "Does a run's final validation minADE (open loop, the training log's last validation row) predict "
+              "its closed-loop score? Within each ego-encoder family, over its evaluated main runs (every seed "
+              "of every variant in it); a slope is in score points per +0.1 m of minADE. A correlation over "
+              "runs, not a paired comparison: read it as a description of the seed spread, not as a claim.\n",
+              tables.val_table(summary), "", f"![validation against closed loop]({rel(d / 'val_vs_closed_loop.png')})\n",
               "## Tail risk over every hardest scenario (the paper's fig. 3-4)\n",
               f"Every {study_lib.TAIL_RISK_SPLIT} scenario is re-simulated in R-CLS (experiments/tail_risk_eval.py); at "
               "each step the executed plan's frame risks over its horizon, against what the agents then did, give a "
@@ -145,6 +151,7 @@ def render(summary: dict, md: Path = None) -> None:
     d.mkdir(parents=True, exist_ok=True)
     study_figures.figure_scores(summary, d / "scores.png")
     study_figures.figure_training(summary, d / "training_curves.png")
+    study_figures.figure_val_vs_closed_loop(summary, d / "val_vs_closed_loop.png")
     if summary.get("tail_risk_curves"):
         study_figures.figure_tail_risk(summary, d / "tail_risk.png")
     rel = lambda p: Path(os.path.relpath(p, md.parent)).as_posix()  # noqa: E731

@@ -7,7 +7,7 @@ import numpy as np
 
 from experiments import study as study_lib
 from experiments import study_stats
-from experiments.study_tables import MODE_TITLES, REF_TITLES, arm_title, present_splits, split_title
+from experiments.study_tables import MODE_TITLES, REF_TITLES, arm_title, present_splits, split_title, val_points
 
 COLORS = {"base": "tab:gray", "base_risk": "tab:olive", "plantf": "tab:blue", "car": "tab:orange", "care": "tab:red",
           "ref:log_replay": "black", "ref:rule_based": "tab:green", "ref:constant_velocity": "tab:purple"}
@@ -108,6 +108,26 @@ def figure_training(summary: dict, path) -> None:
     for ax in axes[:2]:  # the untrained step-0 values are ~10x the rest: a log axis keeps the end readable
         ax.set_yscale("log")
     axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def figure_val_vs_closed_loop(summary: dict, path) -> None:
+    """Each main run's final validation minADE against its R-CLS, one panel per synthetic split;
+    the number next to a point is the seed."""
+    plt = pyplot()
+    spl = study_lib.SYNTHETIC_SPLITS
+    fig, axes = plt.subplots(1, len(spl), figsize=(4.6 * len(spl), 3.8), squeeze=False)
+    variants = [v for _, _, vs in study_lib.ENCODER_FAMILIES for v in vs]
+    for ax, s in zip(axes[0], spl):
+        for name, v, seed, ade, score in val_points(summary, variants, s, "r_cls"):
+            ax.scatter(ade, score * 100, color=COLORS[v], s=22,
+                       label=study_lib.VARIANT_TITLES[v] if seed == min(summary["study"]["seeds"]) else None)
+            ax.annotate(str(seed), (ade, score * 100), fontsize=6, xytext=(3, 2), textcoords="offset points")
+        ax.set(xlabel="final validation minADE (m)", ylabel="R-CLS x100", title=split_title(s))
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

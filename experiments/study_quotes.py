@@ -10,6 +10,9 @@ A quote is `{{...}}` with fields separated by `|` (spaces around them are ignore
     {{care - car | test-hard | r_cls | plan_var_mean}} tail risk (plan_* keys): raw, 3 digits
     {{verdict | CARE best overall}}                    a claim's verdict (experiments/study_claims.py)
     {{seeds | care}}                                   how many seeds of an arm were evaluated
+    {{val-corr attention | test-random | r_cls}}       final validation minADE against a closed-loop
+                                                       score over one ego-encoder family's runs:
+                                                       r = -0.94 (Spearman -0.82, permutation p = 0.004, 10 runs)
 
 An arm is a variant (base, base_risk, plantf, car, care), an ablation (care-nll, ...), a
 risk-aware choice (care+risksel) or a reference (ref:constant_velocity); a split is its summary key
@@ -25,7 +28,7 @@ import re
 from care_jax.metrics.registry import TABLE2
 from experiments import study as study_lib
 from experiments import study_claims, study_stats
-from experiments.study_tables import fmt
+from experiments.study_tables import fmt, fmt_corr, val_correlation
 
 QUOTE = re.compile(r"\{\{(.*?)\}\}", re.S)
 NOT_RUN = "(not run yet)"
@@ -101,6 +104,14 @@ def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
             raise QuoteError("expected one arm in {{seeds | <arm>}}")
         (arm,) = weights
         return str(len([s for s in study_stats.arm_entries(summary.get("evals", {}), arm) if s is not None]))
+    if fields[0].startswith("val-corr"):
+        families = {k: vs for k, _, vs in study_lib.ENCODER_FAMILIES}
+        family = fields[0][len("val-corr"):].strip()
+        if len(fields) != 3 or family not in families:
+            raise QuoteError(f"expected {{{{val-corr <family> | <split> | <mode>}}}} with a family of {sorted(families)}")
+        if fields[2] not in study_lib.CLOSED_LOOP:
+            raise QuoteError(f"unknown mode {fields[2]!r}; expected one of {list(study_lib.CLOSED_LOOP)}")
+        return fmt_corr(val_correlation(summary, families[family], split_key(summary, fields[1]), fields[2]))
     if len(fields) not in (3, 4):
         raise QuoteError("expected {{<contrast> | <split> | <mode>}} or {{<contrast> | <split> | <mode> | <metric>}}")
     weights, signed = parse_contrast(summary, fields[0])

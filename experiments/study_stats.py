@@ -152,3 +152,45 @@ def combine(verdicts: list) -> str:
     if any(v == FAILS for v in verdicts):
         return FAILS
     return UNDECIDED
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks from 1, ties sharing their average rank (as Spearman's rho needs)."""
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x), np.float64)
+    r[order] = np.arange(1, len(x) + 1)
+    for v in np.unique(x):
+        tie = x == v
+        r[tie] = r[tie].mean()
+    return r
+
+
+def _pearson(x: np.ndarray, y: np.ndarray) -> float:
+    x, y = x - x.mean(), y - y.mean()
+    den = np.sqrt((x * x).sum() * (y * y).sum())
+    return float((x * y).sum() / den) if den > 0 else float("nan")
+
+
+def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
+    """Association of two per-run quantities: Pearson r, Spearman rho, the two-sided permutation
+    p-value of r (the share of relabellings of y with |r| at least the observed one; every one of
+    them for n <= 8, else `num` random ones, seeded) and the least-squares slope of y on x.
+    None for fewer than 3 runs or a constant x or y."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) != len(y):
+        raise ValueError(f"correlation: {len(x)} x values but {len(y)} y values")
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    r = _pearson(x, y)
+    if len(x) <= 8:
+        import itertools
+
+        perms = np.array(list(itertools.permutations(range(len(x)))))
+    else:
+        rng = np.random.default_rng(seed)
+        perms = np.stack([rng.permutation(len(x)) for _ in range(num)])
+    xc, yp = x - x.mean(), y[perms] - y.mean()
+    rs = (yp * xc).sum(1) / np.sqrt((xc * xc).sum() * (yp * yp).sum(1))
+    p = float(np.mean(np.abs(rs) >= abs(r) - 1e-12))
+    slope = float((xc * (y - y.mean())).sum() / (xc * xc).sum())
+    return {"n": len(x), "pearson": r, "spearman": _pearson(_ranks(x), _ranks(y)), "p": p, "slope": slope}

@@ -240,3 +240,46 @@ def tail_table(summary: dict) -> str:
         lines.append(f"| {arm_title(arm)} | {_n(res['plan_var_mean'])} | "
                      + " | ".join(fmt(res[k], scale=1.0, digits=3) for k in res) + " |")
     return "\n".join(lines)
+
+
+def val_points(summary: dict, variants, split: str, mode: str) -> list[tuple]:
+    """(run, variant, seed, final validation minADE, closed-loop score) of every evaluated main run
+    of `variants` that has a validation row and a score on `split`."""
+    out = []
+    for name, t in summary["training"].items():
+        e = summary["evals"].get(name)
+        v = (t.get("val_curve") or [{}])[-1]
+        if t.get("group") != "main" or t["variant"] not in variants or e is None or "min_ade" not in v:
+            continue
+        score = e["splits"].get(split, {}).get("overall", {}).get(mode, {}).get("score")
+        if score is not None:
+            out.append((name, t["variant"], t["seed"], v["min_ade"], score))
+    return out
+
+
+def val_correlation(summary: dict, variants, split: str, mode: str) -> dict | None:
+    pts = val_points(summary, variants, split, mode)
+    return study_stats.correlation([p[3] for p in pts], [p[4] for p in pts])
+
+
+def fmt_corr(c: dict | None) -> str:
+    if c is None:
+        return "(not run yet)"
+    return (f"r = {c['pearson']:+.2f} (Spearman {c['spearman']:+.2f}, permutation p = {c['p']:.3f}, "
+            f"{c['n']} runs)")
+
+
+def val_table(summary: dict) -> str:
+    """Within each ego-encoder family: does a run's final validation minADE (open loop, no
+    simulation) predict its closed-loop score across seeds and variants?"""
+    lines = ["| Ego encoder | split | score | runs | Pearson r | Spearman rho | permutation p | score x100 per +0.1 m minADE |",
+             "|---|---|---|---|---|---|---|---|"]
+    for _, title, variants in study_lib.ENCODER_FAMILIES:
+        for s in study_lib.SYNTHETIC_SPLITS:
+            for m in study_lib.CLOSED_LOOP:
+                c = val_correlation(summary, variants, s, m)
+                if c is None:
+                    continue
+                lines.append(f"| {title} | {s} | {MODE_TITLES[m]} | {c['n']} | {c['pearson']:+.2f} | "
+                             f"{c['spearman']:+.2f} | {c['p']:.3f} | {c['slope'] * 100 * 0.1:+.1f} |")
+    return "\n".join(lines)

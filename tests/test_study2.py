@@ -463,3 +463,12 @@ def test_time_budget_starts_only_jobs_that_should_end_in_time(tmp_path, fake, ca
     fake.calls.clear()
     assert run_study.main(base + ["--only", "care-s1", "--time-budget", "60"]) == 0  # 50 min left fit
     assert fake.count("train.py") == 1 and (tmp_path / "care-s1" / "STUDY_DONE").exists()
+
+
+def test_encoder_families_split_the_variants_by_their_ego_encoder():
+    from care_jax.presets import VARIANTS
+
+    listed = [v for _, _, vs in study_lib.ENCODER_FAMILIES for v in vs]
+    assert sorted(listed) == sorted(study_lib.VARIANTS)  # every variant in exactly one family
+    encoders = {k: {VARIANTS[v][0] for v in vs} for k, _, vs in study_lib.ENCODER_FAMILIES}
+    assert encoders == {"mlp": {"mlp"}, "attention": {"sde", "mdca"}}

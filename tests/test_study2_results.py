@@ -18,6 +18,7 @@ STUDY = study_lib.Study()
 TYPES = datatypes.SCENARIO_TYPES[:14]
 KEYS = ("score",) + tuple(k for _, k in TABLE2)
 OFFSETS = {"base": 0.0, "base_risk": 0.01, "plantf": -0.01, "car": 0.02, "care": 0.07}  # CARE = CAR + 0.05
+VAL_ADE = {"base": 0.8, "base_risk": 0.8, "plantf": 1.0, "car": 1.0, "care": 1.0}  # final validation minADE at seed 0
 
 
 def _split_block(ids, base, offset):
@@ -72,7 +73,8 @@ def fabricate(runs, offsets=OFFSETS, n=28, steps=20):
     for run in study_lib.all_runs(STUDY):
         wd = run.workdir(runs)
         wd.mkdir(parents=True, exist_ok=True)
-        rows = [{"step": 0, "split": "val", "min_ade": 3.0, "mode_best": 0.5, "task": 2.0},
+        ade = VAL_ADE[run.variant] - 0.1 * run.seed  # better seeds score higher (+0.1 x seed): r < 0
+        rows = [{"step": 0, "split": "val", "min_ade": ade, "mode_best": 0.5, "task": 2.0},
                 {"step": 10, "split": "train", "samples_per_s": 40.0, "alm_lambda": 0.0}]
         (wd / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
         (wd / "STUDY_DONE").write_text("5 s\n")
@@ -194,7 +196,8 @@ def test_make_results_writes_every_table_and_figure(tmp_path, monkeypatch):
             f"(core-hours, one core per command; another {n / 100:.1f} h went into stopped or failed evaluation "
             "attempts that were run again)") in md
     assert md.rstrip().endswith("hand-written")
-    for f in ("scores.png", "training_curves.png", "tail_risk.png"):
+    assert "### Open-loop validation against closed loop" in md and "| attention ego encoder" in md
+    for f in ("scores.png", "training_curves.png", "tail_risk.png", "val_vs_closed_loop.png"):
         assert (tmp_path / "results" / f).stat().st_size > 5000
     # the committed summary alone re-draws the page (a fresh clone: no runs)
     first = md
@@ -256,6 +259,56 @@ def test_discussion_quotes_are_filled_in_from_the_summary(summary):
     assert fill("no quotes {here}") == "no quotes {here}"
 
 
+def test_validation_minade_against_closed_loop_within_a_family(summary):
+    """The attention family's table row and quote are the correlation, over its runs, of the
+    fabricated final minADE (1.0 - 0.1 x seed) with each run's mean score (offset + 0.1 x seed)."""
+    from experiments import study_quotes as q
+    from experiments import study_tables
+
+    pts = study_tables.val_points(summary, ("plantf", "car", "care"), "test-hard", "r_cls")
+    assert sorted(p[0] for p in pts) == sorted(n for n, t in summary["training"].items()
+                                               if t["group"] == "main" and t["variant"] in ("plantf", "car", "care"))
+    x = np.array([p[3] for p in pts])
+    y = np.array([summary["evals"][p[0]]["splits"]["test-hard"]["overall"]["r_cls"]["score"] for p in pts])
+    np.testing.assert_allclose(x, [1.0 - 0.1 * summary["training"][p[0]]["seed"] for p in pts], atol=1e-9)
+    r = np.corrcoef(x, y)[0, 1]
+    assert r < -0.9
+    c = study_tables.val_correlation(summary, ("plantf", "car", "care"), "test-hard", "r_cls")
+    assert c["n"] == len(pts) and c["pearson"] == pytest.approx(r) and c["p"] < 0.01
+    assert c["slope"] == pytest.approx(np.polyfit(x, y, 1)[0])
+    assert q.fill("{{val-corr attention | test-hard | r_cls}}", summary) == (
+        f"r = {r:+.2f} (Spearman {c['spearman']:+.2f}, permutation p = {c['p']:.3f}, {len(pts)} runs)")
+    table = study_tables.val_table(summary)
+    assert f"| test-hard | R-CLS | {len(pts)} | {r:+.2f} |" in table and "MLP ego encoder" in table
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_correlation_matches_a_numpy_reference(seed):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=11)
+    y = 0.5 * x + rng.normal(size=11)
+    c = study_stats.correlation(x, y)
+    rank = lambda v: np.argsort(np.argsort(v)).astype(float)  # noqa: E731 (no ties in continuous data)
+    assert c["n"] == 11
+    assert c["pearson"] == pytest.approx(np.corrcoef(x, y)[0, 1])
+    assert c["spearman"] == pytest.approx(np.corrcoef(rank(x), rank(y))[0, 1])
+    assert c["slope"] == pytest.approx(np.polyfit(x, y, 1)[0])
+    assert 0.0 < c["p"] <= 1.0
+
+
+def test_correlation_permutation_p_is_exact_for_few_runs():
+    # 4 runs in the same order: of the 24 relabellings only it and its reverse reach |r| = 1
+    c = study_stats.correlation([1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 9.0])
+    assert c["spearman"] == pytest.approx(1.0) and c["p"] == pytest.approx(2 / 24)
+    # ties share their average rank: ranks (1, 2.5, 2.5, 4) against (1, 2, 3, 4)
+    tied = study_stats.correlation([1.0, 2.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0])
+    assert tied["spearman"] == pytest.approx(np.corrcoef([1, 2.5, 2.5, 4], [1, 2, 3, 4])[0, 1])
+    assert study_stats.correlation([1.0, 2.0], [1.0, 2.0]) is None  # too few runs
+    assert study_stats.correlation([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None  # constant x
+    with pytest.raises(ValueError, match="3 x values but 2 y values"):
+        study_stats.correlation([1.0, 2.0, 3.0], [1.0, 2.0])
+
+
 @pytest.mark.parametrize("text, match", [
     ("line one\n{{cra - car | test-hard | r_cls}}", r"discussion.md:2: \{\{cra - car.*unknown arm 'cra'"),
     ("{{care - car | test-hardest | r_cls}}", "unknown split 'test-hardest'"),
@@ -266,6 +319,8 @@ def test_discussion_quotes_are_filled_in_from_the_summary(summary):
     ("{{seeds | care - car}}", "one arm"),
     ("{{care - car - base | test-hard | r_cls}}", "expected 'a - b'"),
     ("{{care - car | test-hard}}", "expected"),
+    ("{{val-corr transformer | test-hard | r_cls}}", "with a family of"),
+    ("{{val-corr mlp | test-hard | ols}}", "unknown mode 'ols'"),
 ])
 def test_a_bad_discussion_quote_is_an_error_naming_it(summary, text, match):
     from experiments import study_quotes as q
