@@ -173,8 +173,8 @@ def _pearson(x: np.ndarray, y: np.ndarray) -> float:
 
 def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
     """Association of two per-run quantities: Pearson r, Spearman rho, the two-sided permutation
-    p-value of r (the share of relabellings of y with |r| at least the observed one; every one of
-    them for n <= 8, else `num` random ones, seeded) and the least-squares slope of y on x.
+    p-value of r (the share of relabellings of y with |r| at least the observed one: every one of
+    them for n <= 8, else `num` random ones, seeded, plus the observed one) and the least-squares slope of y on x.
     None for fewer than 3 runs or a constant x or y."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     if len(x) != len(y):
@@ -191,6 +191,9 @@ def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
         perms = np.stack([rng.permutation(len(x)) for _ in range(num)])
     xc, yp = x - x.mean(), y[perms] - y.mean()
     rs = (yp * xc).sum(1) / np.sqrt((xc * xc).sum() * (yp * yp).sum(1))
-    p = float(np.mean(np.abs(rs) >= abs(r) - 1e-12))
+    hits = int(np.sum(np.abs(rs) >= abs(r) - 1e-12))
+    # every relabelling: the exact p (the identity is among them); random ones: (hits + 1) / (num + 1),
+    # which counts the observed labelling too and so is never 0
+    p = hits / len(perms) if len(x) <= 8 else (hits + 1) / (num + 1)
     slope = float((xc * (y - y.mean())).sum() / (xc * xc).sum())
     return {"n": len(x), "pearson": r, "spearman": _pearson(_ranks(x), _ranks(y)), "p": p, "slope": slope}

@@ -262,10 +262,14 @@ def val_correlation(summary: dict, variants, split: str, mode: str) -> dict | No
     return study_stats.correlation([p[3] for p in pts], [p[4] for p in pts])
 
 
+def fmt_p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def fmt_corr(c: dict | None) -> str:
     if c is None:
         return "(not run yet)"
-    return (f"r = {c['pearson']:+.2f} (Spearman {c['spearman']:+.2f}, permutation p = {c['p']:.3f}, "
+    return (f"r = {c['pearson']:+.2f} (Spearman {c['spearman']:+.2f}, permutation p {'' if c['p'] < 0.001 else '= '}{fmt_p(c['p'])}, "
             f"{c['n']} runs)")
 
 
@@ -281,5 +285,5 @@ def val_table(summary: dict) -> str:
                 if c is None:
                     continue
                 lines.append(f"| {title} | {s} | {MODE_TITLES[m]} | {c['n']} | {c['pearson']:+.2f} | "
-                             f"{c['spearman']:+.2f} | {c['p']:.3f} | {c['slope'] * 100 * 0.1:+.1f} |")
+                             f"{c['spearman']:+.2f} | {fmt_p(c['p'])} | {c['slope'] * 100 * 0.1:+.1f} |")
     return "\n".join(lines)

@@ -276,8 +276,10 @@ def test_validation_minade_against_closed_loop_within_a_family(summary):
     c = study_tables.val_correlation(summary, ("plantf", "car", "care"), "test-hard", "r_cls")
     assert c["n"] == len(pts) and c["pearson"] == pytest.approx(r) and c["p"] < 0.01
     assert c["slope"] == pytest.approx(np.polyfit(x, y, 1)[0])
-    assert q.fill("{{val-corr attention | test-hard | r_cls}}", summary) == (
-        f"r = {r:+.2f} (Spearman {c['spearman']:+.2f}, permutation p = {c['p']:.3f}, {len(pts)} runs)")
+    assert q.fill("{{val-corr attention | test-hard | r_cls}}", summary) == study_tables.fmt_corr(c)
+    one = {"n": 10, "pearson": -0.9412, "spearman": -0.8167, "slope": -1.0}
+    assert study_tables.fmt_corr({**one, "p": 0.0041}) == "r = -0.94 (Spearman -0.82, permutation p = 0.004, 10 runs)"
+    assert study_tables.fmt_corr({**one, "p": 0.00005}) == "r = -0.94 (Spearman -0.82, permutation p < 0.001, 10 runs)"
     table = study_tables.val_table(summary)
     assert f"| test-hard | R-CLS | {len(pts)} | {r:+.2f} |" in table and "MLP ego encoder" in table
 
@@ -294,6 +296,8 @@ def test_correlation_matches_a_numpy_reference(seed):
     assert c["spearman"] == pytest.approx(np.corrcoef(rank(x), rank(y))[0, 1])
     assert c["slope"] == pytest.approx(np.polyfit(x, y, 1)[0])
     assert 0.0 < c["p"] <= 1.0
+    # 20,000 random relabellings: never 0, at least 1 / 20,001 even for a perfect fit
+    assert study_stats.correlation(x, 2 * x + 1)["p"] == pytest.approx(1 / 20001)
 
 
 def test_correlation_permutation_p_is_exact_for_few_runs():
