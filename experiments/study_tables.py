@@ -269,8 +269,8 @@ def fmt_p(p: float) -> str:
 def fmt_corr(c: dict | None) -> str:
     if c is None:
         return "(not run yet)"
-    return (f"r = {c['pearson']:+.2f} (Spearman {c['spearman']:+.2f}, permutation p {'' if c['p'] < 0.001 else '= '}{fmt_p(c['p'])}, "
-            f"{c['n']} runs)")
+    p = fmt_p(c["p"]) if c["p"] < 0.001 else f"= {fmt_p(c['p'])}"
+    return f"r = {c['pearson']:+.2f} (Spearman {c['spearman']:+.2f}, permutation p {p}, {c['n']} runs)"
 
 
 def val_table(summary: dict) -> str:
