@@ -17,6 +17,7 @@ variance by a factor of about 2/3, so read intervals of few seeds as a little op
 
 from __future__ import annotations
 
+import itertools
 import warnings
 
 import numpy as np
@@ -182,9 +183,8 @@ def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
     if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return None
     r = _pearson(x, y)
-    if len(x) <= 8:
-        import itertools
-
+    exact = len(x) <= 8
+    if exact:
         perms = np.array(list(itertools.permutations(range(len(x)))))
     else:
         rng = np.random.default_rng(seed)
@@ -194,6 +194,6 @@ def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
     hits = int(np.sum(np.abs(rs) >= abs(r) - 1e-12))
     # every relabelling: the exact p (the identity is among them); random ones: (hits + 1) / (num + 1),
     # which counts the observed labelling too and so is never 0
-    p = hits / len(perms) if len(x) <= 8 else (hits + 1) / (num + 1)
+    p = hits / len(perms) if exact else (hits + 1) / (num + 1)
     slope = float((xc * (y - y.mean())).sum() / (xc * xc).sum())
     return {"n": len(x), "pearson": r, "spearman": _pearson(_ranks(x), _ranks(y)), "p": p, "slope": slope}

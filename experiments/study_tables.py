@@ -30,6 +30,11 @@ def fmt(res: dict | None, scale: float = 100.0, digits: int = 1, signed: bool = 
     return f"{f(res['mean'])} [{f(lo)}, {f(hi)}]"
 
 
+def final_val(t: dict) -> dict:
+    """A run's last validation row of its training log ({} if it has none)."""
+    return (t.get("val_curve") or [{}])[-1]
+
+
 def present_splits(summary: dict, synthetic: bool | None = None) -> list[str]:
     have = {s for e in summary["evals"].values() for s in e["splits"]}
     spl = [s for s in summary["study"]["splits"] if s in have]
@@ -137,7 +142,7 @@ def cv_check(summary: dict, split: str = "test-random", mode: str = "nr_cls") ->
 
 
 def _val_mean(summary: dict, arm: str, key: str):
-    vals = [(t.get("val_curve") or [{}])[-1].get(key) for t in summary["training"].values() if t.get("arm") == arm]
+    vals = [final_val(t).get(key) for t in summary["training"].values() if t.get("arm") == arm]
     vals = [v for v in vals if v is not None]
     return f"{np.mean(vals):.3f}" if vals else "-"
 
@@ -199,7 +204,7 @@ def per_run_table(summary: dict) -> str:
         e = summary["evals"].get(name)
         if e is None or t.get("group") != "main":
             continue
-        v = (t.get("val_curve") or [{}])[-1]
+        v = final_val(t)
         cells = [f"{100 * e['splits'][s]['overall'][m]['score']:.1f}" if m in e["splits"].get(s, {}).get("overall", {})
                  else "-" for s, m in cols]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {v.get('min_ade', float('nan')):.2f} | "
@@ -248,7 +253,7 @@ def val_points(summary: dict, variants, split: str, mode: str) -> list[tuple]:
     out = []
     for name, t in summary["training"].items():
         e = summary["evals"].get(name)
-        v = (t.get("val_curve") or [{}])[-1]
+        v = final_val(t)
         if t.get("group") != "main" or t["variant"] not in variants or e is None or "min_ade" not in v:
             continue
         score = e["splits"].get(split, {}).get("overall", {}).get(mode, {}).get("score")
