@@ -134,7 +134,17 @@ def page(summary: dict, rel) -> list[str]:
               tables.tail_table(summary), ""]
     if summary.get("tail_risk_curves"):
         parts.append(f"![tail risk]({rel(d / 'tail_risk.png')})\n")
-    parts += ["## Ablations (CARE; differences to CARE at the same seeds, x100)\n", tables.ablation_table(summary), "",
+    parts += ["## Ablations (CARE; differences to CARE at the same seeds, x100)\n",
+              "A difference to CARE at the same seed is paired on the same scenarios, so its interval holds the "
+              "scenario spread only: it says whether the ablated run and that one CARE run differ, not whether "
+              "the ablation differs from CARE. Seed to seed, CARE itself moves by more than most of these "
+              "differences (\"Per run\").\n", tables.ablation_table(summary), "",
+              "### Single-seed ablations against CARE's seed spread (x100)\n",
+              "Each ablation's own R-CLS against the 95% prediction interval of one more CARE seed, from CARE's "
+              "per-seed means (mean +- t(k-1) sd sqrt(1 + 1/k) over its k seeds, on the same scenarios; "
+              "`study_stats.against_seed_spread`). A score outside the range is one that another CARE seed "
+              "would rarely give; inside, the ablation is not told apart from CARE at this budget.\n",
+              tables.ablation_spread_table(summary), "",
               "## Risk at inference time (`eval.py --select risk`; same checkpoints, x100)\n",
               tables.risksel_table(summary), ""]
     if DISCUSSION.exists():

@@ -13,6 +13,9 @@ A quote is `{{...}}` with fields separated by `|` (spaces around them are ignore
     {{val-corr attention | test-random | r_cls}}       final validation minADE against a closed-loop
                                                        score over one ego-encoder family's runs:
                                                        r = -0.94 (Spearman -0.82, permutation p = 0.004, 10 runs)
+    {{seed-range care-nll | test-hard | r_cls}}        an arm's own score against the 95% prediction
+                                                       interval of one more CARE seed: 43.1, inside
+                                                       CARE's one-seed range [22.4, 68.5] (4 seeds)
 
 An arm is a variant (base, base_risk, plantf, car, care), an ablation (care-nll, ...), a
 risk-aware choice (care+risksel) or a reference (ref:constant_velocity); a split is its summary key
@@ -28,7 +31,7 @@ import re
 from care_jax.metrics.registry import TABLE2
 from experiments import study as study_lib
 from experiments import study_claims, study_stats
-from experiments.study_tables import fmt, fmt_corr, val_correlation
+from experiments.study_tables import fmt, fmt_corr, fmt_seed_range, val_correlation
 
 QUOTE = re.compile(r"\{\{(.*?)\}\}", re.S)
 NOT_RUN = "(not run yet)"
@@ -112,6 +115,17 @@ def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
         if fields[2] not in study_lib.CLOSED_LOOP:
             raise QuoteError(f"unknown mode {fields[2]!r}; expected one of {list(study_lib.CLOSED_LOOP)}")
         return fmt_corr(val_correlation(summary, families[family], split_key(summary, fields[1]), fields[2]))
+    if fields[0].startswith("seed-range"):
+        if len(fields) != 3:
+            raise QuoteError("expected {{seed-range <arm> | <split> | <mode>}}")
+        weights, signed = parse_contrast(summary, fields[0][len("seed-range"):].strip())
+        if signed:
+            raise QuoteError("expected one arm in {{seed-range <arm> | <split> | <mode>}}")
+        if fields[2] not in study_lib.CLOSED_LOOP:
+            raise QuoteError(f"unknown mode {fields[2]!r}; expected one of {list(study_lib.CLOSED_LOOP)}")
+        (arm,) = weights
+        res = study_stats.against_seed_spread(summary.get("evals", {}), arm, "care", split_key(summary, fields[1]), fields[2])
+        return NOT_RUN if res is None else fmt_seed_range(res)
     if len(fields) not in (3, 4):
         raise QuoteError("expected {{<contrast> | <split> | <mode>}} or {{<contrast> | <split> | <mode> | <metric>}}")
     weights, signed = parse_contrast(summary, fields[0])

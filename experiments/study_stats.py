@@ -115,6 +115,50 @@ def contrast(source: dict, weights: dict, split: str, mode: str, key: str = "sco
             "n_scenarios": len(ids)}
 
 
+# Student's t quantile t_{0.975}(df) for df = 1..30 (two-sided 95%); beyond 30 the normal's 1.960.
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042)
+
+
+def t975(df: int) -> float:
+    if df < 1:
+        raise ValueError(f"t975: df must be >= 1, got {df}")
+    return T975[df - 1] if df <= len(T975) else 1.960
+
+
+def prediction_interval(values) -> list | None:
+    """Where one more draw should land, from k draws: mean +- t_{0.975}(k-1) sd sqrt(1 + 1/k), the 95%
+    prediction interval of a normal spread (sd with k - 1). None for fewer than 2 draws."""
+    v = np.asarray(values, np.float64)
+    if len(v) < 2:
+        return None
+    half = t975(len(v) - 1) * v.std(ddof=1) * np.sqrt(1.0 + 1.0 / len(v))
+    return [float(v.mean() - half), float(v.mean() + half)]
+
+
+def against_seed_spread(source: dict, arm: str, ref: str, split: str, mode: str, key: str = "score") -> dict | None:
+    """An arm run at few seeds (an ablation) against the seed-to-seed spread of `ref` (CARE): the
+    per-seed means of both over the scenarios they share, and the 95% prediction interval of one
+    more `ref` seed. A paired difference to `ref` at the same seed holds only the scenario spread;
+    this asks whether the arm's score is outside what another `ref` seed could give.
+    {"value", "seeds", "ref_seed_means", "ref_range"}; None without data."""
+    ma, mr = contrast_matrix(source, {arm: 1.0}, split, mode, key), contrast_matrix(source, {ref: 1.0}, split, mode, key)
+    if ma is None or mr is None:
+        return None
+    shared = sorted(set(ma[2]) & set(mr[2]))
+    if not shared:
+        return None
+
+    def seed_means(m):
+        col = {i: j for j, i in enumerate(m[2])}
+        return m[0][:, [col[i] for i in shared]].mean(1)
+
+    a, r = seed_means(ma), seed_means(mr)
+    return {"value": float(a.mean()), "seeds": len(a), "ref_seed_means": [float(x) for x in r],
+            "ref_range": prediction_interval(r)}
+
+
 def difference(a: str, b: str) -> dict:
     return {a: 1.0, b: -1.0}
 

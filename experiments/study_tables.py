@@ -141,8 +141,12 @@ def cv_check(summary: dict, split: str = "test-random", mode: str = "nr_cls") ->
     return "\n".join(lines)
 
 
-def _val_mean(summary: dict, arm: str, key: str):
-    vals = [final_val(t).get(key) for t in summary["training"].values() if t.get("arm") == arm]
+def _val_mean(summary: dict, arm: str, key: str, seeds=None):
+    """Mean final validation `key` over the arm's evaluated runs (at `seeds` where given): a run
+    still training has a log too, and its early validation rows would skew the mean."""
+    evaluated = set(study_stats.arm_entries(summary["evals"], arm))
+    vals = [final_val(t).get(key) for t in summary["training"].values()
+            if t.get("arm") == arm and t.get("seed") in evaluated and (seeds is None or t.get("seed") in seeds)]
     vals = [v for v in vals if v is not None]
     return f"{np.mean(vals):.3f}" if vals else "-"
 
@@ -153,8 +157,11 @@ def ablation_table(summary: dict) -> str:
     lines = ["| Run | seeds | " + " | ".join(f"{s} {MODE_TITLES[m]}: run - CARE" for s, m in cols)
              + " | test-hard R-CLS collisions: run - CARE | " + " | ".join(f"val {k}" for k in extra) + " |",
              "|" + "---|" * (len(cols) + len(extra) + 3)]
-    care = " | ".join(_val_mean(summary, "care", k) for k in extra)
-    lines.append(f"| CARE (the preset) | {n_seeds(summary, 'care')} | " + " | ".join("0" for _ in cols) + f" | 0 | {care} |")
+    # CARE's validation numbers at the ablations' seeds: the same seeds the differences pair on
+    seeds = set(summary.get("study", {}).get("ablation_seeds", ()))
+    care = " | ".join(_val_mean(summary, "care", k, seeds) for k in extra)
+    lines.append(f"| CARE (the preset), seeds {', '.join(map(str, sorted(seeds)))} | {len(seeds)} | "
+                 + " | ".join("0" for _ in cols) + f" | 0 | {care} |")
     for name, _, what in study_lib.ABLATIONS:
         diff = study_stats.difference(name, "care")
         if not study_stats.arm_entries(summary["evals"], name):
@@ -163,6 +170,43 @@ def ablation_table(summary: dict) -> str:
         coll = fmt(study_stats.contrast(summary["evals"], diff, "test-hard", "r_cls", "no_at_fault_collisions"), signed=True)
         lines.append(f"| {what} | {n_seeds(summary, name)} | " + " | ".join(cells) + f" | {coll} | "
                      + " | ".join(_val_mean(summary, name, k) for k in extra) + " |")
+    return "\n".join(lines)
+
+
+def fmt_seed_range(res: dict | None, ref: str = "care") -> str:
+    """`43.1, inside CARE's one-seed range [30.2, 62.0] (5 seeds)` (x100) of against_seed_spread."""
+    if res is None:
+        return "-"
+    lo, hi = res["ref_range"] or (None, None)
+    if lo is None:
+        return f"{100 * res['value']:.1f} ({arm_title(ref)} has too few seeds for a range)"
+    where = "inside" if lo <= res["value"] <= hi else "above" if res["value"] > hi else "below"
+    return (f"{100 * res['value']:.1f}, {where} {arm_title(ref)}'s one-seed range [{100 * lo:.1f}, {100 * hi:.1f}]"
+            f" ({len(res['ref_seed_means'])} seeds)")
+
+
+def ablation_spread_table(summary: dict) -> str:
+    """Each ablation's own score against the 95% prediction interval of one more CARE seed."""
+    cols = [(s, "r_cls") for s in study_lib.SYNTHETIC_SPLITS]
+    lines = ["| Run | seeds | " + " | ".join(f"{s} R-CLS | {s}: against CARE's one-seed 95% range" for s, _ in cols) + " |",
+             "|" + "---|" * (2 + 2 * len(cols))]
+    ev = summary["evals"]
+    for name, _, what in (("care", None, "CARE (the preset): its seed means"),) + study_lib.ABLATIONS:
+        if not study_stats.arm_entries(ev, name):
+            continue
+        cells = []
+        for s, m in cols:
+            res = study_stats.against_seed_spread(ev, name, "care", s, m)
+            if res is None:
+                cells += ["-", "-"]
+            elif name == "care":
+                cells += [", ".join(f"{100 * x:.1f}" for x in res["ref_seed_means"]),
+                          "[{:.1f}, {:.1f}]".format(*(100 * x for x in res["ref_range"])) if res["ref_range"] else "-"]
+            else:
+                lo, hi = res["ref_range"] or (None, None)
+                where = "-" if lo is None else "inside" if lo <= res["value"] <= hi else "outside"
+                cells += [f"{100 * res['value']:.1f}", where]
+        lines.append(f"| {what} | {n_seeds(summary, name)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -197,6 +197,7 @@ def test_make_results_writes_every_table_and_figure(tmp_path, monkeypatch):
             "attempts that were run again)") in md
     assert md.rstrip().endswith("hand-written")
     assert "### Open-loop validation against closed loop" in md and "| attention ego encoder" in md
+    assert "### Single-seed ablations against CARE's seed spread (x100)" in md
     for f in ("scores.png", "training_curves.png", "tail_risk.png", "val_vs_closed_loop.png"):
         assert (tmp_path / "results" / f).stat().st_size > 5000
     # the committed summary alone re-draws the page (a fresh clone: no runs)
@@ -325,6 +326,9 @@ def test_correlation_permutation_p_is_exact_for_few_runs():
     ("{{care - car | test-hard}}", "expected"),
     ("{{val-corr transformer | test-hard | r_cls}}", "with a family of"),
     ("{{val-corr mlp | test-hard | ols}}", "unknown mode 'ols'"),
+    ("{{seed-range care-nll - care | test-hard | r_cls}}", "one arm"),
+    ("{{seed-range care-nll | test-hard | ols}}", "unknown mode 'ols'"),
+    ("{{seed-range care-nl | test-hard | r_cls}}", "unknown arm 'care-nl'"),
 ])
 def test_a_bad_discussion_quote_is_an_error_naming_it(summary, text, match):
     from experiments import study_quotes as q
@@ -340,3 +344,64 @@ def test_the_committed_discussion_renders_against_the_committed_summary():
         pytest.skip("no committed summary or discussion")
     out = q.fill(make_results.DISCUSSION.read_text(), json.loads(make_results.SUMMARY.read_text()))
     assert "{{" not in out and "}}" not in out
+
+
+@pytest.mark.parametrize("df", [1, 2, 4, 9, 30])
+def test_t975_covers_95_percent_of_students_t(df):
+    """Against numpy's own Student t sampler, not the table the quantile comes from."""
+    x = np.random.default_rng(df).standard_t(df, 400_000)
+    assert np.mean(np.abs(x) <= study_stats.t975(df)) == pytest.approx(0.95, abs=0.002)
+
+
+def test_t975_rejects_zero_degrees_of_freedom():
+    with pytest.raises(ValueError, match="df must be >= 1"):
+        study_stats.t975(0)
+
+
+@pytest.mark.parametrize("k", [2, 4, 5])
+def test_prediction_interval_covers_one_more_draw_95_percent_of_the_time(k):
+    rng = np.random.default_rng(k)
+    draws = rng.normal(3.0, 2.0, (20_000, k + 1))
+    hits = 0
+    for row in draws:
+        lo, hi = study_stats.prediction_interval(row[:k])
+        hits += lo <= row[k] <= hi
+    assert hits / len(draws) == pytest.approx(0.95, abs=0.01)
+    assert study_stats.prediction_interval([1.0]) is None
+
+
+def test_an_ablation_is_placed_against_cares_seed_spread(summary):
+    """fabricate: CARE seed s scores base + 0.07 + 0.1 s on every scenario, care-nll (seed 0) 0.03
+    below CARE seed 0; the range is the t prediction interval of CARE's 5 seed means."""
+    from experiments import study_quotes, study_tables
+
+    ev = summary["evals"]
+    base = np.mean(list(study_stats.scenario_values(ev["care-s0"], "test-hard", "r_cls", "score").values())) - 0.07
+    care = base + 0.07 + 0.1 * np.arange(5)
+    half = 2.776 * care.std(ddof=1) * np.sqrt(1 + 1 / 5)  # t_0.975(4) from a printed table
+    res = study_stats.against_seed_spread(ev, "care-nll", "care", "test-hard", "r_cls")
+    assert res["seeds"] == 1 and res["value"] == pytest.approx(care[0] - 0.03)
+    assert res["ref_seed_means"] == pytest.approx(list(care))
+    assert res["ref_range"] == pytest.approx([care.mean() - half, care.mean() + half], abs=1e-4)
+    text = study_quotes.fill("{{seed-range care-nll | test-hard | r_cls}}", summary)
+    assert text == (f"{100 * (care[0] - 0.03):.1f}, inside CARE's one-seed range "
+                    f"[{100 * (care.mean() - half):.1f}, {100 * (care.mean() + half):.1f}] (5 seeds)")
+    assert study_quotes.fill("{{seed-range care-point | test-hard | r_cls}}", summary) == study_quotes.NOT_RUN
+    md = study_tables.ablation_spread_table(summary)
+    assert re.search(r"\| CARE, paper-literal nll[^|]*\| 1 \| [\d.]+ \| inside \| [\d.]+ \| inside \|", md)
+    assert "| CARE (the preset): its seed means | 5 | " in md
+
+
+def test_the_ablation_table_compares_validation_at_the_ablation_seeds_of_evaluated_runs(summary):
+    """CARE's validation minADE is 1.0 - 0.1 x seed (fabricate): at the ablation seed (0) it is 1.000,
+    not the mean over every seed, and a CARE run without an evaluation (still training, its log at
+    step 0) must not enter the mean. Both went wrong before: the row read the mean of every CARE log."""
+    from experiments import study_tables
+
+    def care_row():
+        return next(r for r in study_tables.ablation_table(summary).splitlines() if r.startswith("| CARE (the preset)"))
+
+    assert care_row().startswith("| CARE (the preset), seeds 0 | 1 | ") and care_row().split(" | ")[-5] == "1.000"
+    del summary["evals"]["care-s0"]  # seed 0 still training: no CARE run at the ablation seed is evaluated
+    summary["training"]["care-s0"]["val_curve"] = [{"step": 0, "min_ade": 18.0}]
+    assert care_row().split(" | ")[-5] == "-"
