@@ -60,7 +60,7 @@ def what_was_run(summary: dict) -> list[str]:
     return [
         "## What was run\n",
         f"- Recipe: the `{st['preset']}` preset of `care_jax/presets.py` for every run; study-wide overrides: {over}.",
-        f"- {n_main} main runs (5 variants x seeds {', '.join(map(str, st['seeds']))}{pair}), {n_abl} CARE ablation runs "
+        f"- {n_main} main runs (5 variants x seeds {', '.join(map(str, st['seeds']))}{pair}), {n_abl} CARE ablation run{'' if n_abl == 1 else 's'} "
         f"(seeds {', '.join(map(str, st['ablation_seeds']))}), the risk-aware mode choice at inference for "
         f"{', '.join(study_lib.VARIANT_TITLES[v] for v in study_lib.RISKSEL_VARIANTS)}, three reference planners.",
         f"- Evaluation (`eval.py`, best validation checkpoint): {st['per_type']} scenarios per type of `test-random` and "

@@ -173,14 +173,22 @@ def ablation_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def seed_range_place(res: dict) -> str | None:
+    """inside / above / below the reference's one-seed range (against_seed_spread); None without one."""
+    if not res["ref_range"]:
+        return None
+    lo, hi = res["ref_range"]
+    return "inside" if lo <= res["value"] <= hi else "above" if res["value"] > hi else "below"
+
+
 def fmt_seed_range(res: dict | None, ref: str = "care") -> str:
     """`43.1, inside CARE's one-seed range [30.2, 62.0] (5 seeds)` (x100) of against_seed_spread."""
     if res is None:
         return "-"
-    lo, hi = res["ref_range"] or (None, None)
-    if lo is None:
+    where = seed_range_place(res)
+    if where is None:
         return f"{100 * res['value']:.1f} ({arm_title(ref)} has too few seeds for a range)"
-    where = "inside" if lo <= res["value"] <= hi else "above" if res["value"] > hi else "below"
+    lo, hi = res["ref_range"]
     return (f"{100 * res['value']:.1f}, {where} {arm_title(ref)}'s one-seed range [{100 * lo:.1f}, {100 * hi:.1f}]"
             f" ({len(res['ref_seed_means'])} seeds)")
 
@@ -203,9 +211,7 @@ def ablation_spread_table(summary: dict) -> str:
                 cells += [", ".join(f"{100 * x:.1f}" for x in res["ref_seed_means"]),
                           "[{:.1f}, {:.1f}]".format(*(100 * x for x in res["ref_range"])) if res["ref_range"] else "-"]
             else:
-                lo, hi = res["ref_range"] or (None, None)
-                where = "-" if lo is None else "inside" if lo <= res["value"] <= hi else "outside"
-                cells += [f"{100 * res['value']:.1f}", where]
+                cells += [f"{100 * res['value']:.1f}", seed_range_place(res) or "-"]
         lines.append(f"| {what} | {n_seeds(summary, name)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
