@@ -86,6 +86,11 @@ def parse_contrast(summary: dict, text: str) -> tuple[dict, bool]:
     return study_stats.difference(*arms), True
 
 
+def check_closed_loop_mode(mode: str) -> None:
+    if mode not in study_lib.CLOSED_LOOP:
+        raise QuoteError(f"unknown mode {mode!r}; expected one of {list(study_lib.CLOSED_LOOP)}")
+
+
 def claim_verdicts(summary: dict) -> dict:
     return {c["name"]: c["verdict"] for c in study_claims.evaluate(summary)}
 
@@ -112,8 +117,7 @@ def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
         family = fields[0][len("val-corr"):].strip()
         if len(fields) != 3 or family not in families:
             raise QuoteError(f"expected {{{{val-corr <family> | <split> | <mode>}}}} with a family of {sorted(families)}")
-        if fields[2] not in study_lib.CLOSED_LOOP:
-            raise QuoteError(f"unknown mode {fields[2]!r}; expected one of {list(study_lib.CLOSED_LOOP)}")
+        check_closed_loop_mode(fields[2])
         return fmt_corr(val_correlation(summary, families[family], split_key(summary, fields[1]), fields[2]))
     if fields[0].startswith("seed-range"):
         if len(fields) != 3:
@@ -121,8 +125,7 @@ def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
         weights, signed = parse_contrast(summary, fields[0][len("seed-range"):].strip())
         if signed:
             raise QuoteError("expected one arm in {{seed-range <arm> | <split> | <mode>}}")
-        if fields[2] not in study_lib.CLOSED_LOOP:
-            raise QuoteError(f"unknown mode {fields[2]!r}; expected one of {list(study_lib.CLOSED_LOOP)}")
+        check_closed_loop_mode(fields[2])
         (arm,) = weights
         res = study_stats.against_seed_spread(summary.get("evals", {}), arm, "care", split_key(summary, fields[1]), fields[2])
         return NOT_RUN if res is None else fmt_seed_range(res)

@@ -181,6 +181,11 @@ def seed_range_place(res: dict) -> str | None:
     return "inside" if lo <= res["value"] <= hi else "above" if res["value"] > hi else "below"
 
 
+def fmt_range(lo_hi) -> str:
+    """`[30.2, 62.0]` (x100) of a prediction interval."""
+    return "[{:.1f}, {:.1f}]".format(*(100 * x for x in lo_hi))
+
+
 def fmt_seed_range(res: dict | None, ref: str = "care") -> str:
     """`43.1, inside CARE's one-seed range [30.2, 62.0] (5 seeds)` (x100) of against_seed_spread."""
     if res is None:
@@ -188,8 +193,7 @@ def fmt_seed_range(res: dict | None, ref: str = "care") -> str:
     where = seed_range_place(res)
     if where is None:
         return f"{100 * res['value']:.1f} ({arm_title(ref)} has too few seeds for a range)"
-    lo, hi = res["ref_range"]
-    return (f"{100 * res['value']:.1f}, {where} {arm_title(ref)}'s one-seed range [{100 * lo:.1f}, {100 * hi:.1f}]"
+    return (f"{100 * res['value']:.1f}, {where} {arm_title(ref)}'s one-seed range {fmt_range(res['ref_range'])}"
             f" ({len(res['ref_seed_means'])} seeds)")
 
 
@@ -209,7 +213,7 @@ def ablation_spread_table(summary: dict) -> str:
                 cells += ["-", "-"]
             elif name == "care":
                 cells += [", ".join(f"{100 * x:.1f}" for x in res["ref_seed_means"]),
-                          "[{:.1f}, {:.1f}]".format(*(100 * x for x in res["ref_range"])) if res["ref_range"] else "-"]
+                          fmt_range(res["ref_range"]) if res["ref_range"] else "-"]
             else:
                 cells += [f"{100 * res['value']:.1f}", seed_range_place(res) or "-"]
         lines.append(f"| {what} | {n_seeds(summary, name)} | " + " | ".join(cells) + " |")
