@@ -16,6 +16,11 @@ A quote is `{{...}}` with fields separated by `|` (spaces around them are ignore
     {{seed-range care-nll | test-hard | r_cls}}        an arm's own score against the 95% prediction
                                                        interval of one more CARE seed: 43.1, inside
                                                        CARE's one-seed range [22.4, 68.5] (4 seeds)
+    {{val-fit care-s4 | attention | test-hard | r_cls}} one run's score against the line of score on
+                                                       final validation minADE over the other runs of
+                                                       its family: 44.6 ± 5.6 (fit over the other 12
+                                                       attention runs); scored 31.7, 12.9 below,
+                                                       outside the band
 
 An arm is a variant (base, base_risk, plantf, car, care), an ablation (care-nll, ...), a
 risk-aware choice (care+risksel) or a reference (ref:constant_velocity); a split is its summary key
@@ -31,7 +36,7 @@ import re
 from care_jax.metrics.registry import TABLE2
 from experiments import study as study_lib
 from experiments import study_claims, study_stats
-from experiments.study_tables import fmt, fmt_corr, fmt_seed_range, val_correlation
+from experiments.study_tables import fmt, fmt_corr, fmt_seed_range, fmt_val_fit, val_correlation, val_fit_left_out
 
 QUOTE = re.compile(r"\{\{(.*?)\}\}", re.S)
 NOT_RUN = "(not run yet)"
@@ -119,6 +124,18 @@ def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
             raise QuoteError(f"expected {{{{val-corr <family> | <split> | <mode>}}}} with a family of {sorted(families)}")
         check_closed_loop_mode(fields[2])
         return fmt_corr(val_correlation(summary, families[family], split_key(summary, fields[1]), fields[2]))
+    if fields[0].startswith("val-fit"):
+        families = {k: vs for k, _, vs in study_lib.ENCODER_FAMILIES}
+        run = fields[0][len("val-fit"):].strip()
+        if len(fields) != 4 or fields[1] not in families:
+            raise QuoteError(f"expected {{{{val-fit <run> | <family> | <split> | <mode>}}}} with a family of {sorted(families)}")
+        check_closed_loop_mode(fields[3])
+        runs = {n for n, t in summary.get("training", {}).items()
+                if t.get("group") == "main" and t.get("variant") in families[fields[1]]}
+        if run not in runs:
+            raise QuoteError(f"unknown run {run!r} of the {fields[1]} family; expected one of {sorted(runs)}")
+        res = val_fit_left_out(summary, families[fields[1]], run, split_key(summary, fields[2]), fields[3])
+        return fmt_val_fit(res, fields[1])
     if fields[0].startswith("seed-range"):
         if len(fields) != 3:
             raise QuoteError("expected {{seed-range <arm> | <split> | <mode>}}")

@@ -199,6 +199,21 @@ def combine(verdicts: list) -> str:
     return UNDECIDED
 
 
+def line_prediction(x, y, x_new: float) -> dict | None:
+    """Least-squares line of y on x, evaluated at x_new, with a rough band of +- 2 residual SDs
+    (ddof 2; it leaves out the line's own uncertainty, so it is a little narrow for few points).
+    {"predicted", "half", "n"}; None for fewer than 3 points or a constant x."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) != len(y):
+        raise ValueError(f"line_prediction: {len(x)} x values but {len(y)} y values")
+    if len(x) < 3 or np.ptp(x) == 0:
+        return None
+    slope, intercept = np.polyfit(x, y, 1)
+    resid = y - (slope * x + intercept)
+    sd = float(np.sqrt((resid ** 2).sum() / (len(x) - 2)))
+    return {"predicted": float(slope * x_new + intercept), "half": 2.0 * sd, "n": len(x)}
+
+
 def _ranks(x: np.ndarray) -> np.ndarray:
     """Ranks from 1, ties sharing their average rank (as Spearman's rho needs)."""
     order = np.argsort(x, kind="stable")

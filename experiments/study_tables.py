@@ -321,6 +321,31 @@ def val_correlation(summary: dict, variants, split: str, mode: str) -> dict | No
     return study_stats.correlation([p[3] for p in pts], [p[4] for p in pts])
 
 
+def val_fit_left_out(summary: dict, variants, run: str, split: str, mode: str) -> dict | None:
+    """`run`'s closed-loop score against what the line of score on final validation minADE over the
+    other runs of its family (val_points) predicts for its minADE: {"predicted", "half", "n",
+    "value", "min_ade"} (x1, not x100). None where `run` is not evaluated on `split`."""
+    pts = val_points(summary, variants, split, mode)
+    own = [p for p in pts if p[0] == run]
+    if not own:
+        return None
+    rest = [p for p in pts if p[0] != run]
+    fit = study_stats.line_prediction([p[3] for p in rest], [p[4] for p in rest], own[0][3])
+    if fit is None:
+        return None
+    return {**fit, "value": own[0][4], "min_ade": own[0][3]}
+
+
+def fmt_val_fit(res: dict | None, family: str) -> str:
+    """`46.9 ± 7.5 (fit over the other 12 attention runs); scored 39.7, 7.2 below, inside the band`."""
+    if res is None:
+        return "(not run yet)"
+    off = 100 * (res["value"] - res["predicted"])
+    where = "inside" if abs(off) <= 100 * res["half"] else "outside"
+    return (f"{100 * res['predicted']:.1f} ± {100 * res['half']:.1f} (fit over the other {res['n']} {family} runs);"
+            f" scored {100 * res['value']:.1f}, {abs(off):.1f} {'above' if off > 0 else 'below'}, {where} the band")
+
+
 def fmt_p(p: float) -> str:
     return "< 0.001" if p < 0.001 else f"{p:.3f}"
 

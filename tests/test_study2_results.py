@@ -285,6 +285,41 @@ def test_validation_minade_against_closed_loop_within_a_family(summary):
     assert f"| test-hard | R-CLS | {len(pts)} | {r:+.2f} |" in table and "MLP ego encoder" in table
 
 
+def test_line_prediction_matches_the_closed_form_least_squares_line():
+    x, y = np.array([0.0, 1.0, 2.0, 3.0]), np.array([1.0, 2.0, 2.0, 5.0])
+    slope = ((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum()  # 1.2
+    intercept = y.mean() - slope * x.mean()  # 0.7
+    sd = np.sqrt(((y - slope * x - intercept) ** 2).sum() / (len(x) - 2))
+    res = study_stats.line_prediction(x, y, 4.0)
+    assert res["predicted"] == pytest.approx(intercept + 4.0 * slope) and res["predicted"] == pytest.approx(5.5)
+    assert res["half"] == pytest.approx(2 * sd) and res["n"] == 4
+    assert study_stats.line_prediction([0.0, 1.0], [0.0, 1.0], 2.0) is None  # no residual left
+    assert study_stats.line_prediction([1.0, 1.0, 1.0], [0.0, 1.0, 2.0], 2.0) is None  # constant x
+    with pytest.raises(ValueError, match="3 x values but 2 y values"):
+        study_stats.line_prediction([0.0, 1.0, 2.0], [0.0, 1.0], 2.0)
+
+
+def test_a_run_is_placed_against_the_validation_fit_of_the_other_runs(summary):
+    """val-fit leaves the run itself out of the line: the fit over the family's other runs, at its minADE."""
+    from experiments import study_quotes as q
+    from experiments import study_tables
+
+    family = ("plantf", "car", "care")
+    pts = study_tables.val_points(summary, family, "test-hard", "r_cls")
+    rest = [p for p in pts if p[0] != "care-s4"]
+    (own,) = [p for p in pts if p[0] == "care-s4"]
+    want = study_stats.line_prediction([p[3] for p in rest], [p[4] for p in rest], own[3])
+    res = study_tables.val_fit_left_out(summary, family, "care-s4", "test-hard", "r_cls")
+    assert res["n"] == len(pts) - 1 and res["value"] == own[4] and res["min_ade"] == own[3]
+    assert res["predicted"] == pytest.approx(want["predicted"]) and res["half"] == pytest.approx(want["half"])
+    assert q.fill("{{val-fit care-s4 | attention | test-hard | r_cls}}", summary) == study_tables.fmt_val_fit(res, "attention")
+    one = {"predicted": 0.469, "half": 0.075, "n": 12, "min_ade": 1.0}
+    assert (study_tables.fmt_val_fit({**one, "value": 0.397}, "attention")
+            == "46.9 ± 7.5 (fit over the other 12 attention runs); scored 39.7, 7.2 below, inside the band")
+    assert study_tables.fmt_val_fit({**one, "value": 0.560}, "attention").endswith("9.1 above, outside the band")
+    assert study_tables.val_fit_left_out(summary, family, "care-nll-s0", "test-hard", "r_cls") is None  # not a main run
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_correlation_matches_a_numpy_reference(seed):
     rng = np.random.default_rng(seed)
@@ -329,6 +364,10 @@ def test_correlation_permutation_p_is_exact_for_few_runs():
     ("{{seed-range care-nll - care | test-hard | r_cls}}", "one arm"),
     ("{{seed-range care-nll | test-hard | ols}}", "unknown mode 'ols'"),
     ("{{seed-range care-nl | test-hard | r_cls}}", "unknown arm 'care-nl'"),
+    ("{{val-fit care-s4 | transformer | test-hard | r_cls}}", "with a family of"),
+    ("{{val-fit care-s4 | attention | test-hard}}", "expected"),
+    ("{{val-fit care-s4 | attention | test-hard | ols}}", "unknown mode 'ols'"),
+    ("{{val-fit base-s0 | attention | test-hard | r_cls}}", "unknown run 'base-s0' of the attention family"),
 ])
 def test_a_bad_discussion_quote_is_an_error_naming_it(summary, text, match):
     from experiments import study_quotes as q
