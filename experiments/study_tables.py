@@ -173,6 +173,44 @@ def ablation_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def run_margin(t: dict) -> float:
+    """The ALM margin m a run trained with: its `loss.alm_margin=` override, else LossConfig's default."""
+    from care_jax.training.losses import LossConfig
+
+    for o in t.get("overrides", ()):
+        if o.startswith("loss.alm_margin="):
+            return float(o.split("=", 1)[1])
+    return LossConfig().alm_margin
+
+
+def attention_table(summary: dict) -> str:
+    """The ego-state attention (PlanTF's SDE, CAR's and CARE's MDCA) at the end of training, per arm
+    over its finished runs: validation entropy (ln C = uniform) and dispersion mean |a - 1/C| (the
+    log's alm_g + the run's margin), and at the last training step the dispersion under state
+    dropout and the ALM multiplier. Cells are `mean` for one run, `mean (min-max)` for several."""
+    def cell(vals, digits):
+        if not vals:
+            return "-"
+        m = f"{np.mean(vals):.{digits}f}"
+        return m if len(vals) == 1 else f"{m} ({min(vals):.{digits}f}-{max(vals):.{digits}f})"
+
+    lines = ["| Arm | runs | val entropy | val dispersion | train dispersion (last step) | train ALM lambda (last step) |",
+             "|---|---|---|---|---|---|"]
+    arms = [(v, arm_title(v)) for v in ("plantf", "car", "care")] + [(a, what) for a, _, what in study_lib.ABLATIONS]
+    for arm, title in arms:
+        runs = [t for t in summary["training"].values()
+                if t.get("arm", t.get("variant")) == arm and t.get("done") and "attn_entropy" in final_val(t)]
+        if not runs:
+            continue
+        val = [final_val(t) for t in runs]
+        train = [t.get("final_train", {}) for t in runs]
+        lines.append(f"| {title} | {len(runs)} | {cell([v['attn_entropy'] for v in val], 4)} | "
+                     f"{cell([v['alm_g'] + run_margin(t) for v, t in zip(val, runs)], 4)} | "
+                     f"{cell([x['alm_g'] + run_margin(t) for x, t in zip(train, runs) if 'alm_g' in x], 3)} | "
+                     f"{cell([x['alm_lambda'] for x in train if 'alm_lambda' in x], 0)} |")
+    return "\n".join(lines)
+
+
 def seed_range_place(res: dict) -> str | None:
     """inside / above / below the reference's one-seed range (against_seed_spread); None without one."""
     if not res["ref_range"]:

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from care_jax.training import alm
@@ -41,3 +42,24 @@ def test_penalty_gradient_and_lambda_is_constant():
 def test_attention_entropy():
     np.testing.assert_allclose(alm.attention_entropy(jnp.full((3, 6), 1 / 6)), np.log(6), rtol=1e-6)
     np.testing.assert_allclose(alm.attention_entropy(jax.nn.one_hot(jnp.array([1]), 6)), 0.0, atol=1e-6)
+
+
+def test_dropout_floor_is_the_dispersion_of_uniform_attention_over_the_kept_tokens():
+    """Masks drawn as EgoStateAttention draws them (tokens 3.. each with p; x, y, yaw never), the
+    attention uniform over the kept tokens: the mean of g + m over many rows is the floor, and no
+    attention over the kept tokens goes below it row by row (random softmax rows as a check)."""
+    rng = np.random.default_rng(0)
+    p, c = 0.75, 6
+    drop = rng.random((200_000, c)) < p
+    drop[:, :3] = False
+    kept = (~drop).astype(np.float64)
+    uniform = kept / kept.sum(-1, keepdims=True)
+    floor = alm.dropout_floor(c, 3, p)
+    assert floor == pytest.approx(0.125)
+    np.testing.assert_allclose(float(alm.constraint(jnp.asarray(uniform, jnp.float32), 0.0)), floor, rtol=5e-3)
+    logits = np.where(drop[:1000], -np.inf, rng.normal(0, 2, (1000, c)))
+    a = np.exp(logits - logits.max(-1, keepdims=True))
+    a /= a.sum(-1, keepdims=True)
+    row = np.mean(np.abs(a - 1 / c), -1)
+    assert np.all(row >= 2 * drop[:1000].sum(-1) / c**2 - 1e-9)
+    assert alm.dropout_floor(c, 3, 0.0) == 0.0

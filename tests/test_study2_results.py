@@ -444,3 +444,28 @@ def test_the_ablation_table_compares_validation_at_the_ablation_seeds_of_evaluat
     del summary["evals"]["care-s0"]  # seed 0 still training: no CARE run at the ablation seed is evaluated
     summary["training"]["care-s0"]["val_curve"] = [{"step": 0, "min_ade": 18.0}]
     assert care_row().split(" | ")[-5] == "-"
+
+
+def test_the_attention_table_adds_each_runs_own_margin_and_skips_unfinished_runs():
+    from experiments import study_tables
+
+    def run(arm, g_val, g_train, lam, entropy=1.7917, overrides=(), done=True):
+        return {"arm": arm, "variant": "care" if arm.startswith("care") else arm, "done": done,
+                "overrides": list(overrides), "val_curve": [{"attn_entropy": entropy, "alm_g": g_val}],
+                "final_train": {"alm_g": g_train, "alm_lambda": lam}}
+
+    summary = {"training": {
+        "plantf-s0": run("plantf", -0.10, 0.005, 0.0, entropy=1.7750),
+        "plantf-s1": run("plantf", -0.11, 0.006, 0.0, entropy=1.7850),
+        "care-s0": run("care", -0.1194, 0.005, 221.0),
+        "care-s1": run("care", 0.3, 0.3, 9.0, done=False),  # still training: not in the row
+        "care-m0-s0": run("care-m0", 0.0, 0.125, 4493.0, overrides=("loss.alm_margin=0.0",)),
+        "base-s0": {"arm": "base", "variant": "base", "done": True, "val_curve": [{"min_ade": 1.0}]},
+    }}
+    rows = study_tables.attention_table(summary).splitlines()
+    assert rows[2] == "| PlanTF (SDE) | 2 | 1.7800 (1.7750-1.7850) | 0.0150 (0.0100-0.0200) | 0.126 (0.125-0.126) | 0 (0-0) |"
+    assert rows[3] == "| CARE | 1 | 1.7917 | 0.0006 | 0.125 | 221 |"
+    assert rows[4].startswith("| CARE, ALM margin m = 0 (preset 0.12) | 1 |")
+    assert rows[4].endswith("| 1 | 1.7917 | 0.0000 | 0.125 | 4493 |")
+    assert len(rows) == 5  # no CAR runs, no row; the MLP family has no attention
+    assert study_tables.run_margin({"overrides": ["loss.alm_margin=0.3"]}) == 0.3

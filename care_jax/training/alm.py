@@ -20,6 +20,16 @@ def constraint(attention: jax.Array, margin: float) -> jax.Array:
     return jnp.mean(jnp.abs(attention - 1.0 / c)) - margin
 
 
+def dropout_floor(num_tokens: int, num_maskable: int, p: float) -> float:
+    """The lowest expected g + m that any attention can reach when state dropout masks each of
+    `num_maskable` of the `num_tokens` tokens with probability p (model.mdca_state_dropout). With k
+    tokens masked, the C - k kept ones sum to 1 > (C - k) / C, so sum_i |a_i - 1/C| >= 2k / C (equal
+    when every kept a_i >= 1/C, e.g. uniform over the kept tokens); the mean over C tokens is
+    2k / C^2 and E[k] = num_maskable p. At C = 6, 3 maskable, p = 0.75 it is 0.125, above the
+    margin 0.12: the constraint cannot be met in training, so lambda grows at every step."""
+    return 2.0 * num_maskable * p / num_tokens ** 2
+
+
 def penalty(g: jax.Array, lam: jax.Array, rho: float) -> jax.Array:
     gp = jnp.maximum(g, 0.0)
     return jax.lax.stop_gradient(lam) * gp + 0.5 * rho * gp * gp
