@@ -32,7 +32,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from care_jax.presets import variant_config  # noqa: E402
 from care_jax.training import alm  # noqa: E402
 from experiments import results_edition1  # noqa: E402
 from experiments import study as study_lib  # noqa: E402
@@ -100,13 +99,14 @@ STATS_TEXT = (
 )
 
 
-def attention_intro() -> str:
-    """Why the training dispersion sits where it does: the state-dropout floor, from the preset."""
-    p = variant_config("care").model.mdca_state_dropout
+def attention_intro(summary: dict) -> str:
+    """Why the training dispersion sits where it does: the state-dropout floor of CARE's study config."""
+    cfg = tables.entry_config(summary, {"variant": "care"})
+    p = cfg.model.mdca_state_dropout
     floor = alm.dropout_floor(6, 3, p)
     return ("One learned query attends over the six ego-state tokens (x, y, yaw, v, a, steer); entropy "
             f"ln 6 = {np.log(6):.4f} is uniform. Dispersion is mean |a - 1/6|, the quantity the ALM holds under "
-            f"the margin ({tables.run_margin({}):.2f}). In training, state dropout masks each of v, a and steer with "
+            f"the margin ({cfg.loss.alm_margin:.2f}). In training, state dropout masks each of v, a and steer with "
             f"p = {p:.2f}, and the masked tokens' attention is 0, so no attention can get below "
             f"{floor:.3f} on average (`care_jax.training.alm.dropout_floor`). Validation runs without dropout.\n")
 
@@ -160,7 +160,7 @@ def page(summary: dict, rel) -> list[str]:
               "`study_stats.against_seed_spread`). A score outside the range is one that another CARE seed "
               "would rarely give; inside, the ablation is not told apart from CARE at this budget.\n",
               tables.ablation_spread_table(summary), "",
-              "### The ego-state attention at the end of training\n", attention_intro(),
+              "### The ego-state attention at the end of training\n", attention_intro(summary),
               tables.attention_table(summary), "",
               "## Risk at inference time (`eval.py --select risk`; same checkpoints, x100)\n",
               tables.risksel_table(summary), ""]

@@ -88,12 +88,7 @@ class Job:
 
 def run_config(study: study_lib.Study, run: study_lib.Run):
     """The config train.py builds for `run` (preset + the study's and the run's overrides)."""
-    from care_jax.presets import variant_config
-
-    cfg = variant_config(run.variant, study.preset or None)
-    cfg.seed, cfg.data.shuffle_seed = run.seed, run.seed
-    scaling.apply_overrides(cfg, study.overrides + run.overrides)
-    return cfg
+    return study_lib.run_config(run.variant, study.preset, study.overrides + run.overrides, run.seed)
 
 
 def check_overrides(overrides, what: str) -> None:

@@ -181,6 +181,19 @@ def tail_risks(study: Study) -> list[TailRisk]:
     return out + [TailRisk(f"ref:{p}", None, p) for p in TAIL_RISK_REFERENCES]
 
 
+def run_config(variant: str, preset: str | None, overrides, seed: int | None = None):
+    """The config train.py builds for one run: `preset` of `variant`, its seed (model and data
+    order), then the `section.field=value` overrides."""
+    from care_jax.presets import variant_config
+    from experiments import scaling
+
+    cfg = variant_config(variant, preset or None)
+    if seed is not None:
+        cfg.seed, cfg.data.shuffle_seed = seed, seed
+    scaling.apply_overrides(cfg, overrides)
+    return cfg
+
+
 def shared_data_root() -> Path | None:
     """The real-data folder: $CARE_JAX_SHARED_DATA, else ../shared/data beside the repository."""
     env = os.environ.get("CARE_JAX_SHARED_DATA")

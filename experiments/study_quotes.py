@@ -44,6 +44,7 @@ FACTOR_NAMES = {"risk": 0, "mdca": 1, "interaction": 2}  # study_stats.FACTORS, 
 METRICS = ("score",) + tuple(k for _, k in TABLE2)
 TAIL_METRICS = ("plan_var_mean", "plan_cvar_mean", "plan_cvar_max")
 REAL_ALIASES = {"waymo": "womd_scenarionet", "nuscenes": "nuscenes_scenarionet"}
+FAMILIES = {k: vs for k, _, vs in study_lib.ENCODER_FAMILIES}  # ego-encoder family -> its variants
 
 
 class QuoteError(ValueError):
@@ -118,23 +119,21 @@ def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:
         (arm,) = weights
         return str(len([s for s in study_stats.arm_entries(summary.get("evals", {}), arm) if s is not None]))
     if fields[0].startswith("val-corr"):
-        families = {k: vs for k, _, vs in study_lib.ENCODER_FAMILIES}
         family = fields[0][len("val-corr"):].strip()
-        if len(fields) != 3 or family not in families:
-            raise QuoteError(f"expected {{{{val-corr <family> | <split> | <mode>}}}} with a family of {sorted(families)}")
+        if len(fields) != 3 or family not in FAMILIES:
+            raise QuoteError(f"expected {{{{val-corr <family> | <split> | <mode>}}}} with a family of {sorted(FAMILIES)}")
         check_closed_loop_mode(fields[2])
-        return fmt_corr(val_correlation(summary, families[family], split_key(summary, fields[1]), fields[2]))
+        return fmt_corr(val_correlation(summary, FAMILIES[family], split_key(summary, fields[1]), fields[2]))
     if fields[0].startswith("val-fit"):
-        families = {k: vs for k, _, vs in study_lib.ENCODER_FAMILIES}
         run = fields[0][len("val-fit"):].strip()
-        if len(fields) != 4 or fields[1] not in families:
-            raise QuoteError(f"expected {{{{val-fit <run> | <family> | <split> | <mode>}}}} with a family of {sorted(families)}")
+        if len(fields) != 4 or fields[1] not in FAMILIES:
+            raise QuoteError(f"expected {{{{val-fit <run> | <family> | <split> | <mode>}}}} with a family of {sorted(FAMILIES)}")
         check_closed_loop_mode(fields[3])
         runs = {n for n, t in summary.get("training", {}).items()
-                if t.get("group") == "main" and t.get("variant") in families[fields[1]]}
+                if t.get("group") == "main" and t.get("variant") in FAMILIES[fields[1]]}
         if run not in runs:
             raise QuoteError(f"unknown run {run!r} of the {fields[1]} family; expected one of {sorted(runs)}")
-        res = val_fit_left_out(summary, families[fields[1]], run, split_key(summary, fields[2]), fields[3])
+        res = val_fit_left_out(summary, FAMILIES[fields[1]], run, split_key(summary, fields[2]), fields[3])
         return fmt_val_fit(res, fields[1])
     if fields[0].startswith("seed-range"):
         if len(fields) != 3:

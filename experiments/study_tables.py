@@ -173,14 +173,10 @@ def ablation_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def run_margin(t: dict) -> float:
-    """The ALM margin m a run trained with: its `loss.alm_margin=` override, else LossConfig's default."""
-    from care_jax.training.losses import LossConfig
-
-    for o in t.get("overrides", ()):
-        if o.startswith("loss.alm_margin="):
-            return float(o.split("=", 1)[1])
-    return LossConfig().alm_margin
+def entry_config(summary: dict, t: dict):
+    """The config of a summary's training entry `t` (study_lib.run_config; seeds left at the preset's)."""
+    st = summary.get("study", {})
+    return study_lib.run_config(t["variant"], st.get("preset"), list(st.get("overrides", ())) + list(t.get("overrides", ())))
 
 
 def attention_table(summary: dict) -> str:
@@ -199,14 +195,15 @@ def attention_table(summary: dict) -> str:
     arms = [(v, arm_title(v)) for v in ("plantf", "car", "care")] + [(a, what) for a, _, what in study_lib.ABLATIONS]
     for arm, title in arms:
         runs = [t for t in summary["training"].values()
-                if t.get("arm", t.get("variant")) == arm and t.get("done") and "attn_entropy" in final_val(t)]
+                if t["arm"] == arm and t.get("done") and "attn_entropy" in final_val(t)]
         if not runs:
             continue
         val = [final_val(t) for t in runs]
         train = [t.get("final_train", {}) for t in runs]
+        margin = [entry_config(summary, t).loss.alm_margin for t in runs]
         lines.append(f"| {title} | {len(runs)} | {cell([v['attn_entropy'] for v in val], 4)} | "
-                     f"{cell([v['alm_g'] + run_margin(t) for v, t in zip(val, runs)], 4)} | "
-                     f"{cell([x['alm_g'] + run_margin(t) for x, t in zip(train, runs) if 'alm_g' in x], 3)} | "
+                     f"{cell([v['alm_g'] + m for v, m in zip(val, margin)], 4)} | "
+                     f"{cell([x['alm_g'] + m for x, m in zip(train, margin) if 'alm_g' in x], 3)} | "
                      f"{cell([x['alm_lambda'] for x in train if 'alm_lambda' in x], 0)} |")
     return "\n".join(lines)
 

@@ -454,7 +454,7 @@ def test_the_attention_table_adds_each_runs_own_margin_and_skips_unfinished_runs
                 "overrides": list(overrides), "val_curve": [{"attn_entropy": entropy, "alm_g": g_val}],
                 "final_train": {"alm_g": g_train, "alm_lambda": lam}}
 
-    summary = {"training": {
+    summary = {"study": {"preset": "cpu", "overrides": []}, "training": {
         "plantf-s0": run("plantf", -0.10, 0.005, 0.0, entropy=1.7750),
         "plantf-s1": run("plantf", -0.11, 0.006, 0.0, entropy=1.7850),
         "care-s0": run("care", -0.1194, 0.005, 221.0),
@@ -468,4 +468,4 @@ def test_the_attention_table_adds_each_runs_own_margin_and_skips_unfinished_runs
     assert rows[4].startswith("| CARE, ALM margin m = 0 (preset 0.12) | 1 |")
     assert rows[4].endswith("| 1 | 1.7917 | 0.0000 | 0.125 | 4493 |")
     assert len(rows) == 5  # no CAR runs, no row; the MLP family has no attention
-    assert study_tables.run_margin({"overrides": ["loss.alm_margin=0.3"]}) == 0.3
+    assert study_tables.entry_config(summary, {"variant": "care", "overrides": ["loss.alm_margin=0.3"]}).loss.alm_margin == 0.3
