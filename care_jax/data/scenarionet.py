@@ -50,6 +50,9 @@ from care_jax import datatypes, np_geometry
 from care_jax.data import scenarionet_map
 
 MPH = 0.44704
+# Real lanes are at most a few hundred metres long (the shared WOMD / nuScenes scenes: <= 215 m).
+# A longer one means corrupt coordinates, and resampling it every 2 m would exhaust memory.
+MAX_LANE_LENGTH_M = 10_000.0
 
 
 class ScenarioNetError(ValueError):
@@ -262,14 +265,18 @@ def _convert(raw: dict, sizes: datatypes.WorldSizes, name: str, spacing: float):
     return datatypes.validate_world(w, sizes, name=name), origin
 
 
-def _lane_features(feats: dict):
+def _lane_features(feats: dict, name: str):
     lanes = {}
     for k, f in feats.items():
         typ = str(f.get("type", ""))
         if not typ.startswith("LANE_") or typ == "LANE_BIKE_LANE":
             continue
         pts = scenarionet_map.xy_array(f.get("polyline", np.zeros((0, 3))))
-        if len(pts) < 2 or np.linalg.norm(np.diff(pts, axis=0), axis=1).sum() < 1e-3:
+        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) >= 2 else 0.0
+        if not length <= MAX_LANE_LENGTH_M:  # also catches NaN / inf coordinates
+            raise ScenarioNetError(f"{name}: map_features[{k!r}].polyline is {length:.3g} m long (expected at most "
+                                   f"{MAX_LANE_LENGTH_M:g} m; corrupt coordinates?)")
+        if len(pts) < 2 or length < 1e-3:
             continue  # 1-point / zero-length lanes (MetaDrive skips them too)
         lanes[k] = (f, pts)
     return lanes
@@ -342,7 +349,7 @@ def _exit_lanes(lanes, has_links):
 
 def _fill_lanes(w, feats, lights, sizes, origin, ego_path, dataset, spacing, offset, Ts, name):
     P, L, S = sizes.lane_points, sizes.max_lanes, sizes.max_successors
-    lanes = _lane_features(feats)
+    lanes = _lane_features(feats, name)
     has_links = any("exit_lanes" in f for f, _ in lanes.values())
     kept = _nearest_chunks(_lane_chunks(lanes, feats, origin, P, dataset, spacing), ego_path, L)
     _widen_to_road(kept, lanes, feats, origin)

@@ -8,6 +8,7 @@ read_tables already lives in tests/test_nuplan.py and tests/test_nuplan_map.py).
 import io
 import os
 import pickle
+import re
 import struct
 
 import numpy as np
@@ -227,6 +228,26 @@ def test_truncated_real_file(small_real, tmp_path_factory, frac):
     p.write_bytes(data[: int(frac * len(data))])
     with pytest.raises(scenarionet.ScenarioNetError, match="cut.pkl"):
         scenarionet.load(p)
+
+
+@pytest.mark.parametrize("coord", [4.3e7, np.inf, np.nan])
+def test_lane_with_corrupt_coordinate_is_refused_quickly(small_real, tmp_path, coord):
+    """A flipped exponent byte once turned one lane point into 4.3e7 m: resampling that lane every
+    2 m took minutes and gigabytes (an xdist worker died in the flipped-bytes fuzz below)."""
+    import time
+
+    raw, _ = small_real
+    bad = pickle.loads(pickle.dumps(raw))
+    key = next(k for k, v in bad["map_features"].items() if str(v.get("type", "")).startswith("LANE_"))
+    line = np.array(bad["map_features"][key]["polyline"], np.float64)
+    line[len(line) // 2, 0] = coord
+    bad["map_features"][key]["polyline"] = line
+    p = tmp_path / "far_lane.pkl"
+    p.write_bytes(pickle.dumps(bad, protocol=4))
+    t0 = time.perf_counter()
+    with pytest.raises(scenarionet.ScenarioNetError, match=re.escape(f"far_lane.pkl: map_features[{key!r}].polyline")):
+        scenarionet.load(p)
+    assert time.perf_counter() - t0 < 5.0
 
 
 @given(st.lists(st.tuples(st.integers(0, 10**9), st.integers(1, 255)), min_size=1, max_size=6))
