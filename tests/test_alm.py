@@ -63,3 +63,61 @@ def test_dropout_floor_is_the_dispersion_of_uniform_attention_over_the_kept_toke
     row = np.mean(np.abs(a - 1 / c), -1)
     assert np.all(row >= 2 * drop[:1000].sum(-1) / c**2 - 1e-9)
     assert alm.dropout_floor(c, 3, 0.0) == 0.0
+
+
+def _kept_reference(a, kept, margin):
+    """g over the kept tokens, written out row by row (NumPy, float64)."""
+    rows = []
+    for a_n, m_n in zip(a, kept):
+        k = max(int(m_n.sum()), 1)
+        rows.append(sum(abs(a_n[i] - 1 / k) for i in range(len(a_n)) if m_n[i]) / k)
+    return float(np.mean(rows)) - margin
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.0, 0.3))
+def test_kept_token_constraint_matches_numpy(seed, margin):
+    rng = np.random.default_rng(seed)
+    drop = rng.random((7, 6)) < 0.75
+    drop[:, :3] = False
+    logits = np.where(drop, -np.inf, rng.normal(0, 3, (7, 6)))
+    a = np.exp(logits - logits.max(-1, keepdims=True))
+    a /= a.sum(-1, keepdims=True)
+    g = alm.constraint(jnp.asarray(a, jnp.float32), margin, jnp.asarray(~drop))
+    np.testing.assert_allclose(g, _kept_reference(a, ~drop, margin), rtol=1e-5, atol=1e-6)
+    # every token kept: the paper's eq. 3
+    np.testing.assert_allclose(alm.constraint(jnp.asarray(a, jnp.float32), margin, jnp.ones((7, 6), bool)),
+                               alm.constraint(jnp.asarray(a, jnp.float32), margin), rtol=1e-6, atol=1e-7)
+
+
+def test_kept_token_constraint_removes_the_dropout_floor():
+    """Uniform attention over the kept tokens meets any margin under "kept" (g = -m), where over
+    all tokens it sits at the floor; and the gradient through the kept-token g is finite."""
+    rng = np.random.default_rng(1)
+    drop = rng.random((4096, 6)) < 0.75
+    drop[:, :3] = False
+    kept = ~drop
+    uniform = kept / kept.sum(-1, keepdims=True)
+    a = jnp.asarray(uniform, jnp.float32)
+    np.testing.assert_allclose(alm.constraint(a, 0.12, jnp.asarray(kept)), -0.12, atol=1e-6)
+    assert float(alm.constraint(a, 0.12)) > 0.0  # all-token g: 0.125 - 0.12 on average
+    logits = jnp.asarray(np.where(drop, -1e9, rng.normal(0, 2, (4096, 6))), jnp.float32)
+    grad = jax.grad(lambda z: alm.constraint(jax.nn.softmax(z, -1), 0.0, jnp.asarray(kept)))(logits)
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_ego_attention_reports_the_tokens_it_kept():
+    """EgoStateAttention's kept mask is the tokens whose attention is not zero in training (x, y,
+    yaw always kept) and all True at evaluation; the MLP encoder keeps all."""
+    from care_jax.model.encoders import EgoMLP, EgoStateAttention
+
+    x = jnp.asarray(np.random.default_rng(2).normal(0, 1, (64, 6)), jnp.float32)
+    m = EgoStateAttention(16, 2, 0.75)
+    params = m.init(jax.random.key(0), x, False)
+    _, attn, kept = m.apply(params, x, True, rngs={"dropout": jax.random.key(1)})
+    attn, kept = np.asarray(attn), np.asarray(kept)
+    assert kept[:, :3].all() and not kept[:, 3:].all()
+    np.testing.assert_array_equal(attn > 1e-12, kept)
+    assert np.asarray(m.apply(params, x, False)[2]).all()
+    mlp = EgoMLP(16)
+    assert np.asarray(mlp.apply(mlp.init(jax.random.key(0), x, False), x, False)[2]).all()

@@ -100,6 +100,28 @@ def test_total_loss_matches_numpy_reference(variant, score):
     np.testing.assert_allclose(float(total), ref["loss"], rtol=2e-4)
 
 
+def test_alm_tokens_kept_measures_g_over_the_kept_tokens_only():
+    """loss.alm_tokens = "kept": g uses the model's ego_tokens_kept; "all" (default) ignores it."""
+    c = tiny_config("care")
+    c.loss.alm_margin = 0.01
+    x = tiny_batch(c, batch=6)
+    out = fake_output(c, x)
+    kept = np.ones((6, 6), bool)
+    kept[:, 4:] = False
+    a = np.asarray(out.ego_attention, np.float64) * kept
+    a /= a.sum(-1, keepdims=True)
+    out = out.replace(ego_attention=jnp.asarray(a, jnp.float32), ego_tokens_kept=jnp.asarray(kept))
+    _, m_all = compute_loss(out, x, c.loss, c.risk, 0.7)
+    np.testing.assert_allclose(float(m_all["alm_g"]), np.abs(a - 1 / 6).mean() - 0.01, rtol=1e-5)
+    c.loss.alm_tokens = "kept"
+    _, m_kept = compute_loss(out, x, c.loss, c.risk, 0.7)
+    np.testing.assert_allclose(float(m_kept["alm_g"]), np.abs(a[:, :4] - 1 / 4).mean() - 0.01, rtol=1e-5)
+    with pytest.raises(ValueError, match="alm_tokens"):
+        c.loss.alm_tokens = "some"
+        from care_jax.training.losses import LossConfig
+        LossConfig.from_config(c.loss)
+
+
 def test_risk_changes_the_chosen_mode_and_gives_no_gradient_to_risk_inputs():
     c = tiny_config("care")
     c.loss.agent_weight = 0.0

@@ -14,3 +14,4 @@ class PlannerOutput:
     agent_pred: jax.Array  # [B, N, F, 2] relative to each agent's present centre, ego frame
     ego_attention: jax.Array  # [B, 6] (zeros for the MLP ego encoder)
     map_overflow: jax.Array = None  # [] int32: valid polylines dropped by map compaction (0 = none)
+    ego_tokens_kept: jax.Array = None  # [B, 6] bool: ego tokens state dropout left visible (None = all)

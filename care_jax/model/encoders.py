@@ -184,7 +184,7 @@ class EgoMLP(nn.Module):
     @nn.compact
     def __call__(self, ego_state, train: bool):
         x = Dense(self.dim, name="fc2", dtype=self.dtype)(nn.relu(Dense(self.dim, name="fc1", dtype=self.dtype)(ego_state)))
-        return x, jnp.zeros(ego_state.shape[:-1] + (ego_state.shape[-1],), x.dtype)
+        return x, jnp.zeros(ego_state.shape, x.dtype), jnp.ones(ego_state.shape, bool)
 
 
 class EgoStateAttention(nn.Module):
@@ -192,7 +192,8 @@ class EgoStateAttention(nn.Module):
     StateAttentionEncoder). `state_dropout` > 0 (SDE, training only): tokens 3.. (v, a, steer) are
     each masked independently with that probability; x, y, yaw are never masked.
 
-    Returns (token [B, d], attention [B, C] averaged over heads, rows in the simplex).
+    Returns (token [B, d], attention [B, C] averaged over heads, rows in the simplex, kept [B, C]
+    bool: the tokens state dropout left visible, all True outside training).
     """
 
     dim: int = 128
@@ -215,6 +216,7 @@ class EgoStateAttention(nn.Module):
         k = dense("k")(tokens).reshape(b, c, h, dh)
         v = dense("v")(tokens).reshape(b, c, h, dh)
         logits = jnp.einsum("hd,bchd->bhc", q * dh ** -0.5, k)
+        drop = jnp.zeros((b, c), bool)
         if train and self.state_dropout > 0.0:
             rng = self.make_rng("dropout")
             drop = jax.random.bernoulli(rng, self.state_dropout, (b, c))
@@ -222,4 +224,4 @@ class EgoStateAttention(nn.Module):
             logits = jnp.where(drop[:, None, :], NEG, logits)
         attn = jax.nn.softmax(logits, axis=-1)  # [B, H, C]
         out = jnp.einsum("bhc,bchd->bhd", attn, v).reshape(b, d)
-        return dense("out")(out), jnp.mean(attn.astype(jnp.float32), axis=1)
+        return dense("out")(out), jnp.mean(attn.astype(jnp.float32), axis=1), ~drop

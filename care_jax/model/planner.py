@@ -58,10 +58,10 @@ class PlanTF(nn.Module):
         x_agent = jnp.where(agent_valid[..., None], x_agent, 0.0)
         # --- ego ----------------------------------------------------------------------------
         if self.ego_encoder == "mlp":
-            x_ego, attn = EgoMLP(d, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
+            x_ego, attn, kept = EgoMLP(d, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
         elif self.ego_encoder in ("sde", "mdca"):
             p = self.state_dropout if self.ego_encoder == "sde" else self.mdca_state_dropout
-            x_ego, attn = EgoStateAttention(d, self.ego_heads, p, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
+            x_ego, attn, kept = EgoStateAttention(d, self.ego_heads, p, dtype=dt, name="ego_encoder")(inputs.ego_state, train)
         else:
             raise ValueError(f"model.ego_encoder must be one of {EGO_ENCODERS}, got {self.ego_encoder!r}")
         type_emb = nn.Embed(len(AGENT_TYPES) + 1, d, embedding_init=small_normal, name="agent_type_emb")
@@ -101,6 +101,7 @@ class PlanTF(nn.Module):
             logits=score[..., 0].astype(f32),
             agent_pred=ag.reshape(b, n, t, 2).astype(f32),
             ego_attention=attn,
+            ego_tokens_kept=kept,
             map_overflow=jnp.asarray(overflow, jnp.int32),
         )
 

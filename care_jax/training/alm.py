@@ -14,10 +14,17 @@ import jax
 import jax.numpy as jnp
 
 
-def constraint(attention: jax.Array, margin: float) -> jax.Array:
-    """attention [B, C] (rows in the simplex) -> g [] = mean |a - 1/C| - margin."""
-    c = attention.shape[-1]
-    return jnp.mean(jnp.abs(attention - 1.0 / c)) - margin
+def constraint(attention: jax.Array, margin: float, kept: jax.Array | None = None) -> jax.Array:
+    """attention [B, C] (rows in the simplex) -> g [] = mean |a - 1/C| - margin (eq. 3).
+
+    kept [B, C] bool (loss.alm_tokens = "kept"): each row is measured only over the k tokens state
+    dropout kept, against their uniform 1/k, and averaged over them; the masked tokens (attention
+    0) are left out, so the `dropout_floor` is gone. With every token kept it is eq. 3."""
+    if kept is None:
+        return jnp.mean(jnp.abs(attention - 1.0 / attention.shape[-1])) - margin
+    k = jnp.maximum(jnp.sum(kept, axis=-1, keepdims=True), 1).astype(attention.dtype)
+    dev = jnp.sum(jnp.where(kept, jnp.abs(attention - 1.0 / k), 0.0), axis=-1) / k[..., 0]
+    return jnp.mean(dev) - margin
 
 
 def dropout_floor(num_tokens: int, num_maskable: int, p: float) -> float:
@@ -26,7 +33,8 @@ def dropout_floor(num_tokens: int, num_maskable: int, p: float) -> float:
     tokens masked, the C - k kept ones sum to 1 > (C - k) / C, so sum_i |a_i - 1/C| >= 2k / C (equal
     when every kept a_i >= 1/C, e.g. uniform over the kept tokens); the mean over C tokens is
     2k / C^2 and E[k] = num_maskable p. At C = 6, 3 maskable, p = 0.75 it is 0.125, above the
-    margin 0.12: the constraint cannot be met in training, so lambda grows at every step."""
+    margin 0.12: the constraint cannot be met in training, so lambda grows at every step
+    (unless g is measured over the kept tokens only: loss.alm_tokens = "kept")."""
     return 2.0 * num_maskable * p / num_tokens ** 2
 
 

@@ -38,6 +38,7 @@ from care_jax.datatypes import ModelInputs
 from care_jax.training import alm as alm_lib
 
 MODE_SCORES = ("expert_ade", "nll", "l2")
+ALM_TOKENS = ("all", "kept")
 ADE_SCALE = 1.0  # m: the Laplace scale of "expert_ade" (one metre of mean displacement = one nat)
 
 
@@ -54,10 +55,14 @@ class LossConfig:
     alm: bool = True  # MDCA attention constraint (CAR, CARE)
     alm_margin: float = 0.12  # m of g = mean |a - 1/C| - m (eq. 3)
     alm_rho: float = 3.0  # penalty weight rho (eq. 4)
+    # tokens g is measured over: "all" (eq. 3 over the C tokens; with state dropout it cannot go
+    # below alm.dropout_floor) | "kept" (the tokens state dropout kept, against their own uniform)
+    alm_tokens: str = "all"
 
     def __post_init__(self):
         checks = FieldChecks("loss", self)
         checks.need(self.mode_score in MODE_SCORES, "mode_score", f"one of {MODE_SCORES}")
+        checks.need(self.alm_tokens in ALM_TOKENS, "alm_tokens", f"one of {ALM_TOKENS}")
         checks.need(is_number(self.lambda_kl) and self.lambda_kl >= 0, "lambda_kl", ">= 0")
         checks.need(is_number(self.alm_rho) and self.alm_rho >= 0, "alm_rho", ">= 0")
         for name in ("reg_weight", "cls_weight", "agent_weight", "alm_margin"):
@@ -140,7 +145,8 @@ def compute_loss(output, inputs: ModelInputs, loss_cfg: Any, risk_cfg: Any = Non
     task = loss_cfg.reg_weight * reg + loss_cfg.cls_weight * cls + loss_cfg.agent_weight * agent
     total = task + (loss_cfg.lambda_kl * kl if loss_cfg.risk else 0.0)
     attn = output.ego_attention
-    g = alm_lib.constraint(attn, loss_cfg.alm_margin)
+    kept = output.ego_tokens_kept if loss_cfg.alm_tokens == "kept" else None
+    g = alm_lib.constraint(attn, loss_cfg.alm_margin, kept)
     if loss_cfg.alm:
         pen = alm_lib.penalty(g, jnp.asarray(alm_lambda, jnp.float32), loss_cfg.alm_rho)
         total = total + pen
