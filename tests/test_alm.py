@@ -44,14 +44,21 @@ def test_attention_entropy():
     np.testing.assert_allclose(alm.attention_entropy(jax.nn.one_hot(jnp.array([1]), 6)), 0.0, atol=1e-6)
 
 
+def encoder_drop_mask(rng, rows: int, p: float, c: int = 6) -> np.ndarray:
+    """[rows, c] bool, True = masked, drawn as EgoStateAttention draws it (tokens 3.. each with
+    probability p; x, y, yaw never)."""
+    drop = rng.random((rows, c)) < p
+    drop[:, :3] = False
+    return drop
+
+
 def test_dropout_floor_is_the_dispersion_of_uniform_attention_over_the_kept_tokens():
     """Masks drawn as EgoStateAttention draws them (tokens 3.. each with p; x, y, yaw never), the
     attention uniform over the kept tokens: the mean of g + m over many rows is the floor, and no
     attention over the kept tokens goes below it row by row (random softmax rows as a check)."""
     rng = np.random.default_rng(0)
     p, c = 0.75, 6
-    drop = rng.random((200_000, c)) < p
-    drop[:, :3] = False
+    drop = encoder_drop_mask(rng, 200_000, p, c)
     kept = (~drop).astype(np.float64)
     uniform = kept / kept.sum(-1, keepdims=True)
     floor = alm.dropout_floor(c, 3, p)
@@ -78,8 +85,7 @@ def _kept_reference(a, kept, margin):
 @given(st.integers(0, 10_000), st.floats(0.0, 0.3))
 def test_kept_token_constraint_matches_numpy(seed, margin):
     rng = np.random.default_rng(seed)
-    drop = rng.random((7, 6)) < 0.75
-    drop[:, :3] = False
+    drop = encoder_drop_mask(rng, 7, 0.75)
     logits = np.where(drop, -np.inf, rng.normal(0, 3, (7, 6)))
     a = np.exp(logits - logits.max(-1, keepdims=True))
     a /= a.sum(-1, keepdims=True)
@@ -94,8 +100,7 @@ def test_kept_token_constraint_removes_the_dropout_floor():
     """Uniform attention over the kept tokens meets any margin under "kept" (g = -m), where over
     all tokens it sits at the floor; and the gradient through the kept-token g is finite."""
     rng = np.random.default_rng(1)
-    drop = rng.random((4096, 6)) < 0.75
-    drop[:, :3] = False
+    drop = encoder_drop_mask(rng, 4096, 0.75)
     kept = ~drop
     uniform = kept / kept.sum(-1, keepdims=True)
     a = jnp.asarray(uniform, jnp.float32)

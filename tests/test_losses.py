@@ -7,7 +7,7 @@ import pytest
 
 from care_jax import risk as risk_lib
 from care_jax.datatypes import PlannerOutput
-from care_jax.training.losses import compute_loss, smooth_l1
+from care_jax.training.losses import LossConfig, compute_loss, smooth_l1
 from helpers import tiny_batch, tiny_config
 
 
@@ -116,9 +116,8 @@ def test_alm_tokens_kept_measures_g_over_the_kept_tokens_only():
     c.loss.alm_tokens = "kept"
     _, m_kept = compute_loss(out, x, c.loss, c.risk, 0.7)
     np.testing.assert_allclose(float(m_kept["alm_g"]), np.abs(a[:, :4] - 1 / 4).mean() - 0.01, rtol=1e-5)
+    c.loss.alm_tokens = "some"
     with pytest.raises(ValueError, match="alm_tokens"):
-        c.loss.alm_tokens = "some"
-        from care_jax.training.losses import LossConfig
         LossConfig.from_config(c.loss)
 
 
