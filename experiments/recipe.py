@@ -45,7 +45,14 @@ PARTIAL = ROOT / "experiments" / "results" / "recipe_partial"
 # The screening budget and the closed-loop validation every run logs (selection uses it only where
 # the recipe says best_metric=cl_score).
 SCREEN = ["train.num_steps=4000", "train.eval_every=1000", "train.cl_val_per_type=5", "train.keep=4"]
+# The confirmation budget: the shipped recipe's 12,000 steps, a larger validation split (140 scenes)
+# and every periodic checkpoint kept, so the selection rules can be compared afterwards.
+FULL = ["train.num_steps=12000", "train.eval_every=1000", "train.cl_val_per_type=10", "train.keep=12"]
+BUDGETS = {"screen": SCREEN, "full": FULL}
 RECIPES = {
+    # the shipped recipe with only the selection rule changed: best/ = the highest closed-loop
+    # validation score among the periodic checkpoints
+    "select": ["train.best_metric=cl_score"],
     # the shipped recipe (presets.apply_cpu) at the screening budget: best/ by the validation loss
     "old": [],
     # best/ by closed-loop validation, EMA, 10% warm-up, the classifier on full futures only, the
@@ -68,8 +75,8 @@ def run_name(recipe: str, seed: int) -> str:
     return f"{recipe}-s{seed}"
 
 
-def train_command(recipe: str, seed: int, runs_dir: Path, extra: list[str]) -> list[str]:
-    sets = [*SCREEN, *RECIPES[recipe], f"seed={seed}", *extra]
+def train_command(recipe: str, seed: int, runs_dir: Path, extra: list[str], budget: str = "screen") -> list[str]:
+    sets = [*BUDGETS[budget], *RECIPES[recipe], f"seed={seed}", *extra]
     return [sys.executable, str(ROOT / "train.py"), "--config", str(ROOT / "configs" / "care.py"),
             "--workdir", str(runs_dir / run_name(recipe, seed)), "--cpu_devices=1", "--noprogress",
             *[f"--config.{s}" for s in sets]]
@@ -88,7 +95,7 @@ def run(args) -> int:
             wd = args.runs_dir / run_name(r, s)
             wd.mkdir(parents=True, exist_ok=True)
             log = open(wd / "recipe.log", "a")
-            cmd = train_command(r, s, args.runs_dir, args.set)
+            cmd = train_command(r, s, args.runs_dir, args.set, args.budget)
             log.write(f"\n$ {' '.join(cmd)}\n")
             log.flush()
             running.append((run_name(r, s), subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), log))
@@ -180,8 +187,8 @@ def fmt(x, digits=1) -> str:
 
 
 def table(args) -> int:
-    lines = ["| run | steps | val NR-CLS by eval (EMA / raw) | best-loss rule: step, score | best-score rule: step, "
-             "score | val minADE | val cls | executed = label |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| run | steps | val split | val NR-CLS by eval (EMA / raw) | best-loss rule: step, score | best-score rule: step, "
+             "score | val minADE | val cls | executed = label |", "|---|---|---|---|---|---|---|---|---|"]
     for d in sorted(p for p in ARCHIVE.iterdir() if (p / "metrics.jsonl").is_file()):
         s = run_summary(read_rows(d))
         if not s["steps"]:
@@ -189,13 +196,14 @@ def table(args) -> int:
         evals = ", ".join(
             f"{st // 1000}k: {fmt(a)}" + (f" / {fmt(b)}" if b is not None else "") for st, a, b in s["evals"]
         )
+        per_type = json.loads((d / "config.json").read_text())["train"]["cl_val_per_type"]
         lines.append(
-            f"| {d.name} | {s['steps']} | {evals} | {s['best_task_step']}, {fmt(s['best_task_cl'])} | "
+            f"| {d.name} | {s['steps']} | val:{per_type} | {evals} | {s['best_task_step']}, {fmt(s['best_task_cl'])} | "
             f"{s['best_cl_step']}, {fmt(s['best_cl'])} | {fmt(s['last_min_ade'], 2)} | {fmt(s['last_cls'], 3)} "
             f"| {fmt(s['last_mode_best'], 2)} |"
         )
     text = (
-        "Closed-loop validation (`val:5`, 70 scenes, NR-CLS x 100) of each screening run, from "
+        "Closed-loop validation (`val:<n>`: n scenes of each of the 14 types, NR-CLS x 100) of each recipe run, from "
         "experiments/results/recipe/*/metrics.jsonl (`python experiments/recipe.py table`).\n\n"
         + "\n".join(lines)
         + "\n"
@@ -318,6 +326,8 @@ def main(argv=None) -> int:
     r.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     r.add_argument("--jobs", type=int, default=2)
     r.add_argument("--set", action="append", default=[], help="extra config overrides, e.g. train.num_steps=12000")
+    r.add_argument("--budget", choices=sorted(BUDGETS), default="screen",
+                   help="screen: 4,000 steps, val:5; full: 12,000 steps, val:10, every checkpoint kept")
     r.add_argument("--runs-dir", type=Path, default=RUNS)
     a = sub.add_parser("archive")
     a.add_argument("--runs-dir", type=Path, default=RUNS)

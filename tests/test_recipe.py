@@ -45,6 +45,9 @@ def test_train_command_uses_the_screen_budget_the_recipe_and_the_seed(tmp_path):
     assert cmd[cmd.index("--workdir") + 1] == str(tmp_path / "new-s3")
     for name, sets in recipe.RECIPES.items():
         assert all("=" in s for s in sets), name
+    full = [c for c in recipe.train_command("select", 0, tmp_path, [], budget="full") if c.startswith("--config.")]
+    assert "--config.train.num_steps=12000" in full and "--config.train.num_steps=4000" not in full
+    assert "--config.train.best_metric=cl_score" in full and "--config.train.cl_val_per_type=10" in full
 
 
 def _fake_run(root, name, steps, num_steps):
