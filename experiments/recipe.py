@@ -7,6 +7,7 @@ compared on the closed-loop validation split (`val:<n>`, never a test split).
     python experiments/recipe.py table        # experiments/results/recipe/screen.md from the archive
     python experiments/recipe.py correlate    # every kept checkpoint on test-random: which rule tracks it
     python experiments/recipe.py classifier   # does the score head pick the expert's nearest mode?
+    python experiments/recipe.py execution --ckpt RUN ...  # eval.py --select rules on val:<n>
 
 `correlate` is analysis, not selection: it scores the kept checkpoints of the screening runs on
 test-random to measure how well each selection rule (validation task loss, closed-loop validation
@@ -318,6 +319,31 @@ def classifier(args) -> int:
     return 0
 
 
+def execution(args) -> int:
+    """Which mode a checkpoint executes (eval.py --select), scored on the closed-loop validation split
+    only (a recipe choice): one eval.py call per rule over the same checkpoints, into
+    experiments/results/recipe/execution.json."""
+    ckpts = [str(c) for c in args.ckpt]
+    result = {"how": f"python experiments/recipe.py execution --per-type {args.per_type} "
+                     + " ".join(f"--ckpt {c}" for c in ckpts) + f" (val:{args.per_type}, NR-CLS and R-CLS x 100)",
+              "scores": {}}
+    for rule in args.rule:
+        out = args.runs_dir / f"_execution_{rule}"
+        cmd = [sys.executable, str(ROOT / "eval.py"), "--split", f"val:{args.per_type}", "--modes", "nr_cls,r_cls",
+               "--select", rule, "--no-gif", "--quiet", "--out", str(out)]
+        for c in ckpts:
+            cmd += ["--ckpt", c]
+        subprocess.run(cmd, check=True, cwd=ROOT)
+        res = json.loads((out / "metrics.json").read_text())["planners"]
+        for c, name in zip(ckpts, res):
+            overall = res[name][f"val:{args.per_type}"]["overall"]
+            result["scores"].setdefault(c, {})[rule] = {m: 100 * overall[m]["score"] for m in ("nr_cls", "r_cls")}
+        print(json.dumps(result["scores"], indent=1), flush=True)
+    ARCHIVE.mkdir(parents=True, exist_ok=True)
+    (ARCHIVE / "execution.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -341,9 +367,16 @@ def main(argv=None) -> int:
     cf = sub.add_parser("classifier")
     cf.add_argument("--runs-dir", type=Path, default=RUNS)
     cf.add_argument("--run", action="append", default=[], help="run names (default: every finished run)")
+    ex = sub.add_parser("execution")
+    ex.add_argument("--ckpt", action="append", required=True, help="run directories (repeatable)")
+    ex.add_argument("--rule", action="append", default=None, help="eval.py --select rules (default: all)")
+    ex.add_argument("--per-type", type=int, default=5)
+    ex.add_argument("--runs-dir", type=Path, default=RUNS)
     args = ap.parse_args(argv)
+    if args.cmd == "execution" and not args.rule:
+        args.rule = ["logit", "consensus", "mean", "risk"]
     return {"run": run, "archive": archive, "table": table, "correlate": correlate,
-            "restore": restore, "classifier": classifier}[args.cmd](args)
+            "restore": restore, "classifier": classifier, "execution": execution}[args.cmd](args)
 
 
 if __name__ == "__main__":

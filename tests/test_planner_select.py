@@ -51,6 +51,47 @@ def test_risk_aware_plan_trades_probability_for_risk_like_numpy():
         assert np.allclose(plan[:, 2], 0.0)  # yaw from (cos, sin) = (1, 0)
 
 
+def _three_modes():
+    """Modes at lateral offsets 0, 1 and 10 m; the score head prefers the outlier."""
+    t = np.linspace(1.0, 20.0, 10, dtype=np.float32)
+    modes = [np.stack([t, y * np.ones_like(t), np.ones_like(t), 0 * t], -1) for y in (0.0, 1.0, 10.0)]
+    traj = np.stack(modes)[None]
+    return PlannerOutput(trajectory=jnp.asarray(traj), logits=jnp.asarray([[0.0, 0.2, 0.5]], jnp.float32),
+                         agent_pred=jnp.zeros((1, 2, 10, 2), jnp.float32), ego_attention=jnp.zeros((1, 6)))
+
+
+def test_consensus_plan_is_the_minimum_bayes_risk_mode_like_numpy():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        xy = rng.normal(size=(3, 6, 8, 2)).astype(np.float32) * 5
+        logits = rng.normal(size=(3, 6)).astype(np.float32)
+        p = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+        want = [int(np.argmin([sum(p[b, j] * np.linalg.norm(xy[b, k] - xy[b, j], axis=-1).mean() for j in range(6))
+                               for k in range(6)])) for b in range(3)]
+        got = np.asarray(planners.consensus_mode(jnp.asarray(xy), jnp.asarray(logits)))
+        np.testing.assert_array_equal(got, want)
+    out = _three_modes()
+    # the top mode (10 m) is the outlier: the consensus picks the y = 1 mode (p = 0.26, 0.32, 0.42:
+    # expected displacement 4.0 m for y = 1, 4.5 m for y = 0, 5.5 m for y = 10)
+    plan = np.asarray(planners.consensus_plan(out))[0]
+    np.testing.assert_allclose(plan[:, 1], 1.0)
+    assert np.asarray(planners.best_plan(out))[0, 0, 1] == 10.0
+
+
+def test_mean_plan_is_the_probability_weighted_mean_like_numpy():
+    out = _three_modes()
+    p = np.asarray(jax.nn.softmax(out.logits))[0]
+    plan = np.asarray(planners.mean_plan(out))[0]
+    np.testing.assert_allclose(plan[:, 1], p @ np.array([0.0, 1.0, 10.0]), rtol=1e-6)
+    np.testing.assert_allclose(plan[:, 0], np.asarray(out.trajectory)[0, 0, :, 0], rtol=1e-6)
+    np.testing.assert_allclose(plan[:, 2], 0.0, atol=1e-7)
+    # headings: the mean of (cos, sin) of 0 and pi/2 with equal weights points at pi/4
+    traj = np.zeros((1, 2, 3, 4), np.float32)
+    traj[0, 0, :, 2], traj[0, 1, :, 3] = 1.0, 1.0
+    two = PlannerOutput(trajectory=jnp.asarray(traj), logits=jnp.zeros((1, 2)), agent_pred=None, ego_attention=None)
+    np.testing.assert_allclose(np.asarray(planners.mean_plan(two))[0, :, 2], np.pi / 4, rtol=1e-6)
+
+
 def test_learned_planners_share_a_compiled_rollout_per_architecture():
     class M:  # a stand-in module: only equality and hashing matter here
         def __init__(self, dim):
@@ -66,6 +107,7 @@ def test_learned_planners_share_a_compiled_rollout_per_architecture():
     assert a == b and hash(a) == hash(b)  # seeds of one variant: one program
     assert a != planners.LearnedPlanner(M(64), {"w": 1})
     assert a != planners.LearnedPlanner(M(32), {"w": 1}, select="risk")
+    assert a != planners.LearnedPlanner(M(32), {"w": 1}, select="consensus")
     with pytest.raises(ValueError, match="select"):
         planners.LearnedPlanner(M(32), {}, select="best")
 

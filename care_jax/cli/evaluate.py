@@ -35,7 +35,7 @@ from care_jax.config_util import ConfigError, load_config
 from care_jax.evaluation import plots, report, runner, splits, tail_series
 from care_jax.metrics import closed_loop
 from care_jax.sim import rollout
-from care_jax.sim.planners import LearnedPlanner, make_planner
+from care_jax.sim.planners import SELECTIONS, LearnedPlanner, make_planner
 
 
 def parse_args(argv=None):
@@ -66,9 +66,10 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-gif", action="store_true")
     ap.add_argument("--gif-every", type=int, default=3, help="simulation steps per GIF frame")
-    ap.add_argument("--select", default="logit", choices=("logit", "risk"),
-                    help="mode a checkpoint executes: logit (highest probability) or risk (eq. 13-15 at "
-                         "inference: -log p + lambda_cvar * tail risk against its own agent predictions)")
+    ap.add_argument("--select", default="logit", choices=SELECTIONS,
+                    help="mode a checkpoint executes: logit (highest probability), risk (eq. 13-15 at "
+                         "inference: -log p + lambda_cvar * tail risk against its own agent predictions), "
+                         "consensus (argmin_k sum_j p_j ADE(k, j)) or mean (the probability-weighted mean plan)")
     ap.add_argument("--tail-risk", type=Path, default=None, metavar="FILE",
                     help="write the per-step plan VaR/CVaR of one planner on one split (default test-hard) to "
                          "FILE.npz instead of scoring")

@@ -86,7 +86,7 @@ class ConstantVelocityPlanner(Planner):
         return jnp.stack([v * tt, jnp.zeros_like(tt), jnp.zeros_like(tt)], -1)
 
 
-SELECTIONS = ("logit", "risk")
+SELECTIONS = ("logit", "risk", "consensus", "mean")
 
 
 class LearnedPlanner(Planner):
@@ -95,7 +95,12 @@ class LearnedPlanner(Planner):
       * select="logit" (default, PlanTF and the paper): the highest-probability mode;
       * select="risk": the risk-aware score of training (eq. 13-15) used at inference,
         argmin_k -log p_k + lambda_cvar r_k, with r_k the tail risk of mode k against the model's
-        own agent predictions (`risk_cfg`, by default the checkpoint's risk section)."""
+        own agent predictions (`risk_cfg`, by default the checkpoint's risk section);
+      * select="consensus": the minimum-Bayes-risk mode under the score head's own distribution,
+        argmin_k sum_j p_j ADE(mode k, mode j), the mode with the least expected displacement from
+        the future the model believes in (robust to a score head near chance);
+      * select="mean": the probability-weighted mean of the modes (positions, and the heading of
+        the mean (cos, sin)), not one of the modes."""
 
     def __init__(self, model, params, name: str = "learned", select: str = "logit", risk_cfg=None):
         if select not in SELECTIONS:
@@ -132,7 +137,31 @@ class LearnedPlanner(Planner):
         out = self.model.apply({"params": params}, batched, train=False)
         if self.select == "logit":
             return best_plan(out)[0]
+        if self.select == "consensus":
+            return consensus_plan(out)[0]
+        if self.select == "mean":
+            return mean_plan(out)[0]
         return risk_aware_plan(out, batched, self.risk_cfg)[0]
+
+
+def consensus_mode(traj_xy: jax.Array, logits: jax.Array) -> jax.Array:
+    """[B] argmin_k sum_j p_j ADE(k, j) of modes traj_xy [B, M, F, 2] with probabilities softmax(logits)."""
+    d = jnp.linalg.norm(traj_xy[:, :, None] - traj_xy[:, None, :], axis=-1).mean(-1)  # [B, M, M]
+    expected = jnp.einsum("bkj,bj->bk", d, jax.nn.softmax(logits, axis=-1))
+    return jnp.argmin(expected, axis=-1)
+
+
+def consensus_plan(out) -> jax.Array:
+    """[B, F, 3] plan of the consensus mode (LearnedPlanner, select="consensus")."""
+    k = consensus_mode(out.trajectory[..., :2], out.logits)
+    return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
+
+
+def mean_plan(out) -> jax.Array:
+    """[B, F, 3] probability-weighted mean of the modes (LearnedPlanner, select="mean")."""
+    p = jax.nn.softmax(out.logits, axis=-1)
+    m = jnp.einsum("bm,bmfc->bfc", p, out.trajectory)
+    return jnp.concatenate([m[..., :2], jnp.arctan2(m[..., 3], m[..., 2])[..., None]], axis=-1)
 
 
 def risk_aware_plan(out, inputs: datatypes.ModelInputs, risk_cfg) -> jax.Array:
