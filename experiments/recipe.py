@@ -188,8 +188,8 @@ def fmt(x, digits=1) -> str:
 
 
 def table(args) -> int:
-    lines = ["| run | steps | val split | val NR-CLS by eval (EMA / raw) | best-loss rule: step, score | best-score rule: step, "
-             "score | val minADE | val cls | executed = label |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| run | steps | val split | val NR-CLS by eval (EMA / raw) | best-loss rule: step, score | "
+             "best-score rule: step, score | val minADE | val cls | executed = label |", "|---" * 9 + "|"]
     for d in sorted(p for p in ARCHIVE.iterdir() if (p / "metrics.jsonl").is_file()):
         s = run_summary(read_rows(d))
         if not s["steps"]:
@@ -344,6 +344,25 @@ def execution(args) -> int:
     return 0
 
 
+def confirm(args) -> int:
+    """One eval.py call: the runs' shipped checkpoints (best/) beside the reference planners on
+    test-random (every scenario), the study's fresh split and the real ScenarioNet folders present
+    here; OLS, NR-CLS and R-CLS. Writes <out>/metrics.json and report.md (commit them)."""
+    from experiments.study import FRESH_FIRST_SEED, real_split_dirs
+
+    splits = ["test-random", f"synthetic:{FRESH_FIRST_SEED}:280", *real_split_dirs()][: args.max_splits]
+    cmd = [sys.executable, str(ROOT / "eval.py"), "--per-type", "20", "--modes", "ols,nr_cls,r_cls",
+           "--planner", args.planners, "--no-gif", "--out", str(args.out)]
+    for sp in splits:
+        cmd += ["--split", sp]
+    for c in args.ckpt:
+        cmd += ["--ckpt", str(c)]
+    if args.select:
+        cmd += ["--select", args.select]
+    print("$ " + " ".join(cmd), flush=True)
+    return subprocess.run(cmd, cwd=ROOT).returncode
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -372,11 +391,18 @@ def main(argv=None) -> int:
     ex.add_argument("--rule", action="append", default=None, help="eval.py --select rules (default: all)")
     ex.add_argument("--per-type", type=int, default=5)
     ex.add_argument("--runs-dir", type=Path, default=RUNS)
+    co = sub.add_parser("confirm")
+    co.add_argument("--ckpt", action="append", required=True, help="run directories (repeatable)")
+    co.add_argument("--planners", default="log_replay,rule_based,pdm_closed")
+    co.add_argument("--select", default=None, help="eval.py --select (default: eval.py's)")
+    co.add_argument("--max-splits", type=int, default=None, help="only the first N splits")
+    co.add_argument("--out", type=Path, default=ARCHIVE / "confirm")
     args = ap.parse_args(argv)
     if args.cmd == "execution" and not args.rule:
         args.rule = ["logit", "consensus", "mean", "risk"]
     return {"run": run, "archive": archive, "table": table, "correlate": correlate,
-            "restore": restore, "classifier": classifier, "execution": execution}[args.cmd](args)
+            "restore": restore, "classifier": classifier, "execution": execution,
+            "confirm": confirm}[args.cmd](args)
 
 
 if __name__ == "__main__":
