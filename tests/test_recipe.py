@@ -106,3 +106,15 @@ def test_docs_quote_the_committed_screen_runs():
         assert f"{new['best_cl']:.1f} against {old['best_cl']:.1f}" in doc, seed
         last_raw = new["evals"][-1][2]
         assert f"{new['last_cl']:.1f} / {last_raw:.1f}" in doc, seed
+
+
+def test_docs_quote_the_committed_execution_rules():
+    """The validation-split means of docs/training.md are those of execution.json."""
+    doc = " ".join((Path(recipe.ROOT) / "docs/training.md").read_text().split())
+    data = json.loads((recipe.ARCHIVE / "execution.json").read_text())["scores"]
+    assert len(data) == 6
+    mean = {(rule, m): np.mean([v[rule][m] for v in data.values()]) for rule in ("logit", "consensus", "mean")
+            for m in ("nr_cls", "r_cls")}
+    for m, word in (("nr_cls", "NR-CLS"), ("r_cls", "R-CLS")):
+        assert (f"{word} {mean['consensus', m]:.1f} and {mean['mean', m]:.1f} against {mean['logit', m]:.1f}"
+                in doc.replace("(consensus) and", "and").replace(" (mean) against", " against")), m
