@@ -1,5 +1,6 @@
-"""experiments/diagnose.py: its per-scenario quantities against NumPy / hand-made cases, the summary
-and page on fabricated results, and (slow) the whole command on a tiny trained checkpoint."""
+"""care_jax/evaluation/diagnose.py (`python -m experiments.diagnose`): its per-scenario quantities
+against NumPy / hand-made cases, the summary and page on fabricated results, and (slow) the whole
+command on a tiny trained checkpoint."""
 
 import json
 import subprocess
@@ -12,8 +13,8 @@ import numpy as np
 import pytest
 
 from care_jax import datatypes, testing
+from care_jax.evaluation import diagnose
 from care_jax.sim.expert_log import log_from_world
-from experiments import diagnose
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
