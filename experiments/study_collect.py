@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from care_jax.evaluation.report import PAIRED_KEYS
+from care_jax.metrics import aggregate
 from experiments import study as study_lib
-from experiments import study_stats
 
 QUANTILES = np.linspace(0.0, 1.0, 101)  # where each run's ECDF of per-step VaR / CVaR is stored
 DIGITS = 4
@@ -128,7 +128,7 @@ def tail_curves(tails: list[dict]) -> dict:
     for q in ("var", "cvar"):
         x = np.stack([t[q][p] for t, p in zip(tails, pick)]).astype(np.float64)  # [seeds, N, S]
         m = np.stack([t["valid"][p] for t, p in zip(tails, pick)]).astype(bool)
-        mean, lo, hi = study_stats.crossed_bootstrap_series(x, m)
+        mean, lo, hi = aggregate.crossed_bootstrap_series(x, m)
         out[q] = {"mean": [_num(v) for v in mean], "lo": [_num(v) for v in lo], "hi": [_num(v) for v in hi]}
         out["ecdf"][q] = [_num(v) for v in np.quantile(x[m], QUANTILES)] if m.any() else []
         out["ecdf_seeds"][q] = [[_num(v) for v in np.quantile(xs[ms], QUANTILES)] for xs, ms in zip(x, m) if ms.any()]

@@ -8,7 +8,7 @@ A quote is `{{...}}` with fields separated by `|` (spaces around them are ignore
     {{care | test-random | nr_cls}}                    one arm's mean, x100: 63.6 [58.7, 68.6]
     {{factor risk | test-hard | r_cls}}                2 x 2 effect: factor risk, mdca or interaction
     {{care - car | test-hard | r_cls | plan_var_mean}} tail risk (plan_* keys): raw, 3 digits
-    {{verdict | CARE best overall}}                    a claim's verdict (experiments/study_claims.py)
+    {{verdict | CARE best overall}}                    a claim's verdict (experiments/study_stats.py)
     {{seeds | care}}                                   how many seeds of an arm were evaluated
     {{val-corr attention | test-random | r_cls}}       final validation minADE against a closed-loop
                                                        score over one ego-encoder family's runs:
@@ -35,7 +35,7 @@ import re
 
 from care_jax.metrics.registry import TABLE2
 from experiments import study as study_lib
-from experiments import study_claims, study_stats
+from experiments import study_stats
 from experiments.study_tables import fmt, fmt_corr, fmt_seed_range, fmt_val_fit, val_correlation, val_fit_left_out
 
 QUOTE = re.compile(r"\{\{(.*?)\}\}", re.S)
@@ -98,7 +98,7 @@ def check_closed_loop_mode(mode: str) -> None:
 
 
 def claim_verdicts(summary: dict) -> dict:
-    return {c["name"]: c["verdict"] for c in study_claims.evaluate(summary)}
+    return {c["name"]: c["verdict"] for c in study_stats.evaluate_claims(summary)}
 
 
 def quote(summary: dict, body: str, verdicts: dict | None = None) -> str:

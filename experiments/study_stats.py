@@ -1,5 +1,5 @@
 """The study's statistics (second edition): means, paired differences and factor effects over
-seeds and scenarios, their 95% intervals, and the verdict rule of the paper's claims.
+seeds and scenarios, their 95% intervals, and the paper's five claims with their verdicts.
 
 Data layout (summary.json, experiments/study_collect.py): `source` = {entry name: {"arm", "seed",
 "splits": {split: {"ids": [...], "per_scenario": {mode: {metric: [value per id]}}}}}}. An arm is
@@ -10,20 +10,29 @@ A contrast is {arm: weight}: {"care": 1, "car": -1} is CARE - CAR, {"care": 1} C
 each seed s that every seeded arm of the contrast has, and each scenario i that every entry has,
 d[s, i] = sum_arm weight * score[arm, s, i] (paired per seed and scenario). The estimate is the
 mean of d; its 95% interval a percentile bootstrap that resamples seeds and scenarios
-independently, with replacement (a crossed two-way bootstrap; 2000 resamples, seeded). With one
+independently, with replacement (care_jax.metrics.aggregate.crossed_bootstrap: a crossed two-way
+bootstrap, 2000 resamples, seeded). With one
 seed it is the scenario bootstrap eval.py reports; with 3 seeds the seed part understates the seed
 variance by a factor of about 2/3, so read intervals of few seeds as a little optimistic.
+
+Each claim (`claims`) is a list of differences (a contrast on one split, mode and metric, with the
+sign the claim predicts). Every difference gets a verdict from its 95% interval (`verdict`: holds if
+the interval lies on the predicted side of 0, does not hold if it lies on the other side, else
+undecided); the claim combines them (`combine`: holds if all hold, does not hold if any does not,
+else undecided). Edit the definitions in `claims`, in one place; RESULTS.md prints them beside the
+verdicts.
 """
 
 from __future__ import annotations
 
-import itertools
-import warnings
+import dataclasses
 
 import numpy as np
 
-BOOTSTRAP = 2000
-LEVEL = 0.95
+from care_jax.metrics import aggregate
+from care_jax.metrics.registry import TABLE2
+from experiments.study import VARIANT_TITLES
+
 HOLDS, FAILS, UNDECIDED = "holds", "does not hold", "undecided"
 
 
@@ -69,74 +78,14 @@ def contrast_matrix(source: dict, weights: dict, split: str, mode: str, key: str
     return d, seeds, ids
 
 
-def crossed_bootstrap(d: np.ndarray, num: int = BOOTSTRAP, seed: int = 0, level: float = LEVEL) -> list:
-    """Percentile interval of mean(d) when rows (seeds) and columns (scenarios) are resampled
-    independently with replacement: resample b has the statistic r_b^T d c_b with r_b, c_b the
-    resample counts divided by the sizes."""
-    d = np.asarray(d, np.float64)
-    rng = np.random.default_rng(seed)
-    rows = rng.integers(0, d.shape[0], size=(num, d.shape[0]))
-    cols = rng.integers(0, d.shape[1], size=(num, d.shape[1]))
-    wr = np.stack([np.bincount(r, minlength=d.shape[0]) for r in rows]) / d.shape[0]
-    wc = np.stack([np.bincount(c, minlength=d.shape[1]) for c in cols]) / d.shape[1]
-    stats = np.einsum("bs,sn,bn->b", wr, d, wc)
-    a = 100.0 * (1.0 - level) / 2.0
-    lo, hi = np.percentile(stats, [a, 100.0 - a])
-    return [float(lo), float(hi)]
-
-
-def crossed_bootstrap_series(x: np.ndarray, mask: np.ndarray, num: int = 500, seed: int = 0, level: float = LEVEL):
-    """Per-column (step) mean of x [seeds, scenarios, steps] over its valid entries (mask), with the
-    crossed-bootstrap percentile band of each step: (mean, lo, hi), [steps] each (NaN where no
-    entry is valid). Fewer resamples than the scalar intervals: a band for a figure."""
-    x = np.where(mask, np.asarray(x, np.float64), 0.0)
-    m = np.asarray(mask, np.float64)
-    rng = np.random.default_rng(seed)
-    ns, nn = x.shape[:2]
-    wr = np.stack([np.bincount(r, minlength=ns) for r in rng.integers(0, ns, size=(num, ns))]).astype(np.float64)
-    wc = np.stack([np.bincount(c, minlength=nn) for c in rng.integers(0, nn, size=(num, nn))]).astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = x.sum((0, 1)) / m.sum((0, 1))
-        stats = np.einsum("bs,snt,bn->bt", wr, x, wc, optimize=True) / np.einsum(
-            "bs,snt,bn->bt", wr, m, wc, optimize=True
-        )
-    a = 100.0 * (1.0 - level) / 2.0
-    with warnings.catch_warnings():  # steps without any valid entry stay NaN
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lo, hi = np.nanpercentile(stats, [a, 100.0 - a], axis=0)
-    return mean, lo, hi
-
-
 def contrast(source: dict, weights: dict, split: str, mode: str, key: str = "score") -> dict | None:
     """{"mean", "ci95", "n_seeds", "n_scenarios"} of a contrast, None without data."""
     m = contrast_matrix(source, weights, split, mode, key)
     if m is None:
         return None
     d, seeds, ids = m
-    return {"mean": float(d.mean()), "ci95": crossed_bootstrap(d), "n_seeds": len(seeds) if seeds != [None] else 0,
-            "n_scenarios": len(ids)}
-
-
-# Student's t quantile t_{0.975}(df) for df = 1..30 (two-sided 95%); beyond 30 the normal's 1.960.
-T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-        2.045, 2.042)
-
-
-def t975(df: int) -> float:
-    if df < 1:
-        raise ValueError(f"t975: df must be >= 1, got {df}")
-    return T975[df - 1] if df <= len(T975) else 1.960
-
-
-def prediction_interval(values) -> list | None:
-    """Where one more draw should land, from k draws: mean +- t_{0.975}(k-1) sd sqrt(1 + 1/k), the 95%
-    prediction interval of a normal spread (sd with k - 1). None for fewer than 2 draws."""
-    v = np.asarray(values, np.float64)
-    if len(v) < 2:
-        return None
-    half = t975(len(v) - 1) * v.std(ddof=1) * np.sqrt(1.0 + 1.0 / len(v))
-    return [float(v.mean() - half), float(v.mean() + half)]
+    return {"mean": float(d.mean()), "ci95": aggregate.crossed_bootstrap(d),
+            "n_seeds": len(seeds) if seeds != [None] else 0, "n_scenarios": len(ids)}
 
 
 def against_seed_spread(source: dict, arm: str, ref: str, split: str, mode: str, key: str = "score") -> dict | None:
@@ -161,7 +110,7 @@ def against_seed_spread(source: dict, arm: str, ref: str, split: str, mode: str,
 
     a, r = seed_means(ma), seed_means(mr)
     return {"value": float(a.mean()), "seeds": len(a), "ref_seed_means": [float(x) for x in r],
-            "ref_range": prediction_interval(r)}
+            "ref_range": aggregate.prediction_interval(r)}
 
 
 def difference(a: str, b: str) -> dict:
@@ -204,60 +153,67 @@ def combine(verdicts: list) -> str:
     return UNDECIDED
 
 
-def line_prediction(x, y, x_new: float) -> dict | None:
-    """Least-squares line of y on x, evaluated at x_new, with a rough band of +- 2 residual SDs
-    (ddof 2; it leaves out the line's own uncertainty, so it is a little narrow for few points).
-    {"predicted", "half", "n"}; None for fewer than 3 points or a constant x."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    if len(x) != len(y):
-        raise ValueError(f"line_prediction: {len(x)} x values but {len(y)} y values")
-    if len(x) < 3 or np.ptp(x) == 0:
-        return None
-    slope, intercept = np.polyfit(x, y, 1)
-    resid = y - (slope * x + intercept)
-    sd = float(np.sqrt((resid ** 2).sum() / (len(x) - 2)))
-    return {"predicted": float(slope * x_new + intercept), "half": 2.0 * sd, "n": len(x)}
+# ---------------------------------------------------------------------------------------------
+# the paper's claims
+# ---------------------------------------------------------------------------------------------
+
+SUB_TITLES = {k: t for t, k in TABLE2}
+OTHERS = ("base", "base_risk", "plantf", "car")
+HEADLINE = (("test-random", "r_cls"), ("test-hard", "r_cls"))  # the paper's headline columns
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks from 1, ties sharing their average rank (as Spearman's rho needs)."""
-    order = np.argsort(x, kind="stable")
-    r = np.empty(len(x), np.float64)
-    r[order] = np.arange(1, len(x) + 1)
-    for v in np.unique(x):
-        tie = x == v
-        r[tie] = r[tie].mean()
-    return r
+@dataclasses.dataclass(frozen=True)
+class Difference:
+    label: str
+    weights: dict
+    split: str
+    mode: str
+    key: str = "score"
+    sign: int = 1  # +1: the claim predicts a positive difference
+    source: str = "evals"  # evals | tail_risk (summary.json section)
 
 
-def _pearson(x: np.ndarray, y: np.ndarray) -> float:
-    x, y = x - x.mean(), y - y.mean()
-    den = np.sqrt((x * x).sum() * (y * y).sum())
-    return float((x * y).sum() / den) if den > 0 else float("nan")
+def claims() -> list[tuple[str, str, list[Difference]]]:
+    """(short name, the claim, its differences)."""
+    mode_title = {"nr_cls": "NR-CLS", "r_cls": "R-CLS"}
+    best = [Difference(f"CARE - {VARIANT_TITLES[v]}, {s} {mode_title[m]}", difference("care", v), s, m)
+            for s, m in HEADLINE for v in OTHERS]
+    risk = [Difference(f"risk module main effect, {s} {mode_title[m]}", FACTORS[0][1], s, m) for s, m in HEADLINE]
+    mdca = [Difference(f"MDCA + ALM main effect, {s} {mode_title[m]}", FACTORS[1][1], s, m) for s, m in HEADLINE]
+    subs = [
+        Difference(
+            f"CARE - PlanTF (SDE), test-hard R-CLS {SUB_TITLES[k]}",
+            difference("care", "plantf"),
+            "test-hard",
+            "r_cls",
+            k,
+        )
+        for k in ("no_at_fault_collisions", "ttc_within_bound", "drivable_area_compliance", "comfortable")
+    ]
+    tail = [Difference(f"CARE - CAR, test-hard mean per-step {q} of the executed plan",
+                       difference("care", "car"), "test-hard", "r_cls", key, -1, "tail_risk")
+            for q, key in (("VaR", "plan_var_mean"), ("CVaR", "plan_cvar_mean"))]
+    return [
+        ("CARE best overall", "CARE scores above every other variant (R-CLS, test-random and test-hard)", best),
+        ("risk module helps", "adding the risk module raises R-CLS (2 x 2 main effect)", risk),
+        ("MDCA helps on top", "adding MDCA + ALM raises R-CLS (2 x 2 main effect, with and without the risk module)",
+         mdca),
+        ("CARE improves the sub-metrics", "CARE beats its PlanTF baseline on collisions, TTC, drivable area and "
+                                          "comfort (test-hard R-CLS)", subs),
+        ("VaR/CVaR ECDF shifts left", "CARE's executed plans carry lower per-step VaR and CVaR than CAR's on "
+                                      "test-hard (lower = the ECDF lies to the left)", tail),
+    ]
 
 
-def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
-    """Association of two per-run quantities: Pearson r, Spearman rho, the two-sided permutation
-    p-value of r (the share of relabellings of y with |r| at least the observed one: every one of
-    them for n <= 8, else `num` random ones, seeded, plus the observed one) and the least-squares slope of y on x.
-    None for fewer than 3 runs or a constant x or y."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    if len(x) != len(y):
-        raise ValueError(f"correlation: {len(x)} x values but {len(y)} y values")
-    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return None
-    r = _pearson(x, y)
-    exact = len(x) <= 8
-    if exact:
-        perms = np.array(list(itertools.permutations(range(len(x)))))
-    else:
-        rng = np.random.default_rng(seed)
-        perms = np.stack([rng.permutation(len(x)) for _ in range(num)])
-    xc, yp = x - x.mean(), y[perms] - y.mean()
-    rs = (yp * xc).sum(1) / np.sqrt((xc * xc).sum() * (yp * yp).sum(1))
-    hits = int(np.sum(np.abs(rs) >= abs(r) - 1e-12))
-    # every relabelling: the exact p (the identity is among them); random ones: (hits + 1) / (num + 1),
-    # which counts the observed labelling too and so is never 0
-    p = hits / len(perms) if exact else (hits + 1) / (num + 1)
-    slope = float((xc * (y - y.mean())).sum() / (xc * xc).sum())
-    return {"n": len(x), "pearson": r, "spearman": _pearson(_ranks(x), _ranks(y)), "p": p, "slope": slope}
+def evaluate_claims(summary: dict) -> list[dict]:
+    """[{"name", "claim", "verdict", "differences": [{"label", "sign", "result", "verdict"}]}]."""
+    out = []
+    for name, text, diffs in claims():
+        rows = []
+        for d in diffs:
+            res = contrast(summary.get(d.source, {}), d.weights, d.split, d.mode, d.key)
+            rows.append({"label": d.label, "sign": d.sign, "result": res,
+                         "verdict": verdict(res["ci95"] if res else None, d.sign)})
+        out.append({"name": name, "claim": text, "verdict": combine([r["verdict"] for r in rows]),
+                    "differences": rows})
+    return out

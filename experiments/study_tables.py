@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from care_jax.evaluation.report import MODE_TITLES
+from care_jax.metrics import aggregate
 from care_jax.metrics.registry import TABLE2
 from experiments import study as study_lib
-from experiments import study_claims, study_stats
+from experiments import study_stats
 
 REF_TITLES = {"log_replay": "Log replay (expert)", "rule_based": "Rule-based (PDM-Closed-like)",
               "constant_velocity": "Constant velocity"}
@@ -324,7 +325,7 @@ def claims_table(summary: dict) -> str:
         "| Claim | verdict | deciding difference | predicted sign | seeds | estimate [95% interval] | its verdict |",
         "|---|---|---|---|---|---|---|",
     ]
-    for c in study_claims.evaluate(summary):
+    for c in study_stats.evaluate_claims(summary):
         seeds = [d["result"]["n_seeds"] for d in c["differences"] if d["result"]]
         verdict = f"**{c['verdict']}**"
         if c["verdict"] != study_stats.UNDECIDED and seeds and min(seeds) < PROVISIONAL_SEEDS:
@@ -368,7 +369,7 @@ def val_points(summary: dict, variants, split: str, mode: str) -> list[tuple]:
 
 def val_correlation(summary: dict, variants, split: str, mode: str) -> dict | None:
     pts = val_points(summary, variants, split, mode)
-    return study_stats.correlation([p[3] for p in pts], [p[4] for p in pts])
+    return aggregate.correlation([p[3] for p in pts], [p[4] for p in pts])
 
 
 def val_fit_left_out(summary: dict, variants, run: str, split: str, mode: str) -> dict | None:
@@ -380,7 +381,7 @@ def val_fit_left_out(summary: dict, variants, run: str, split: str, mode: str) -
     if not own:
         return None
     rest = [p for p in pts if p[0] != run]
-    fit = study_stats.line_prediction([p[3] for p in rest], [p[4] for p in rest], own[0][3])
+    fit = aggregate.line_prediction([p[3] for p in rest], [p[4] for p in rest], own[0][3])
     if fit is None:
         return None
     return {**fit, "value": own[0][4], "min_ade": own[0][3]}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import study_claims, study_stats, study_tables
+from experiments import study_stats, study_tables
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -69,7 +69,7 @@ def summary() -> dict:
 
 
 def test_the_verdicts_are_the_studys(summary):
-    claims = study_claims.evaluate(summary)
+    claims = study_stats.evaluate_claims(summary)
     assert len(claims) == 5
     for c in claims:
         assert f"| {c['name']} | {c['verdict']} |" in README, c["name"]
@@ -80,7 +80,7 @@ def test_the_quoted_differences_and_the_study_size_are_the_summarys(summary):
     care_car = study_stats.contrast(summary["evals"], study_stats.difference("care", "car"), "test-random", "r_cls")
     assert (f"CARE - CAR is {study_tables.fmt(care_car, signed=True)} R-CLS on test-random over "
             f"{care_car['n_seeds']} seeds") in text
-    risk = next(c for c in study_claims.evaluate(summary) if c["name"] == "risk module helps")
+    risk = next(c for c in study_stats.evaluate_claims(summary) if c["name"] == "risk module helps")
     effect = next(d["result"] for d in risk["differences"] if "test-hard R-CLS" in d["label"])
     assert f"main effect on test-hard R-CLS is {study_tables.fmt(effect, signed=True)}" in text
     tr = summary["training"]

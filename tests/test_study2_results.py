@@ -1,6 +1,6 @@
-"""The second edition's results (experiments/study_stats.py, study_collect.py, study_claims.py,
-study_results.py) on fabricated eval outputs whose answer is known: variants differ by set offsets on
-every scenario, so each paired difference is exact and each claim's verdict is known."""
+"""The second edition's results (experiments/study_stats.py, study_collect.py, study_results.py) on
+fabricated eval outputs whose answer is known: variants differ by set offsets on every scenario, so
+each paired difference is exact and each claim's verdict is known."""
 
 import json
 import re
@@ -13,7 +13,7 @@ from care_jax.cli import evaluate
 from care_jax.metrics import aggregate
 from care_jax.metrics.registry import TABLE2
 from experiments import study as study_lib
-from experiments import study_claims, study_collect, study_results, study_stats
+from experiments import study_collect, study_results, study_stats
 
 STUDY = study_lib.Study()
 TYPES = datatypes.SCENARIO_TYPES[:14]
@@ -164,7 +164,7 @@ def test_claims_follow_the_sign_of_the_effect(tmp_path, care_minus_car, want):
     offsets = dict(OFFSETS, care=OFFSETS["car"] + care_minus_car)
     fabricate(tmp_path / "runs", offsets)
     s = study_collect.collect(study_lib.load_study(tmp_path / "runs"), tmp_path / "runs")
-    verdicts = {c["name"]: c for c in study_claims.evaluate(s)}
+    verdicts = {c["name"]: c for c in study_stats.evaluate_claims(s)}
     best = verdicts["CARE best overall"]
     assert best["verdict"] == want
     care_car = [d for d in best["differences"] if d["label"].startswith("CARE - CAR,")]
@@ -230,7 +230,7 @@ def test_a_verdict_on_fewer_than_three_seeds_is_marked_provisional(monkeypatch):
                 "differences": [{"label": "A - B, test-random R-CLS", "sign": 1, "result": res, "verdict": verdict}]}
 
     claims = [claim("one seed", "holds", 1), claim("three seeds", "holds", 3), claim("two seeds", "undecided", 2)]
-    monkeypatch.setattr(study_claims, "evaluate", lambda summary: claims)
+    monkeypatch.setattr(study_stats, "evaluate_claims", lambda summary: claims)
     md = study_tables.claims_table({})
     assert "| **one seed**: text | **holds** (provisional: 1 seed) | A - B, test-random R-CLS | + | 1 | +5.0" in md
     assert "| **three seeds**: text | **holds** | A - B" in md  # enough seeds: no mark
@@ -283,20 +283,6 @@ def test_validation_minade_against_closed_loop_within_a_family(summary):
     assert f"| test-hard | R-CLS | {len(pts)} | {r:+.2f} |" in table and "MLP ego encoder" in table
 
 
-def test_line_prediction_matches_the_closed_form_least_squares_line():
-    x, y = np.array([0.0, 1.0, 2.0, 3.0]), np.array([1.0, 2.0, 2.0, 5.0])
-    slope = ((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum()  # 1.2
-    intercept = y.mean() - slope * x.mean()  # 0.7
-    sd = np.sqrt(((y - slope * x - intercept) ** 2).sum() / (len(x) - 2))
-    res = study_stats.line_prediction(x, y, 4.0)
-    assert res["predicted"] == pytest.approx(intercept + 4.0 * slope) and res["predicted"] == pytest.approx(5.5)
-    assert res["half"] == pytest.approx(2 * sd) and res["n"] == 4
-    assert study_stats.line_prediction([0.0, 1.0], [0.0, 1.0], 2.0) is None  # no residual left
-    assert study_stats.line_prediction([1.0, 1.0, 1.0], [0.0, 1.0, 2.0], 2.0) is None  # constant x
-    with pytest.raises(ValueError, match="3 x values but 2 y values"):
-        study_stats.line_prediction([0.0, 1.0, 2.0], [0.0, 1.0], 2.0)
-
-
 def test_a_run_is_placed_against_the_validation_fit_of_the_other_runs(summary):
     """val-fit leaves the run itself out of the line: the fit over the family's other runs, at its minADE."""
     from experiments import study_quotes as q
@@ -306,7 +292,7 @@ def test_a_run_is_placed_against_the_validation_fit_of_the_other_runs(summary):
     pts = study_tables.val_points(summary, family, "test-hard", "r_cls")
     rest = [p for p in pts if p[0] != "care-s4"]
     (own,) = [p for p in pts if p[0] == "care-s4"]
-    want = study_stats.line_prediction([p[3] for p in rest], [p[4] for p in rest], own[3])
+    want = aggregate.line_prediction([p[3] for p in rest], [p[4] for p in rest], own[3])
     res = study_tables.val_fit_left_out(summary, family, "care-s4", "test-hard", "r_cls")
     assert res["n"] == len(pts) - 1 and res["value"] == own[4] and res["min_ade"] == own[3]
     assert res["predicted"] == pytest.approx(want["predicted"]) and res["half"] == pytest.approx(want["half"])
@@ -318,35 +304,6 @@ def test_a_run_is_placed_against_the_validation_fit_of_the_other_runs(summary):
             == "46.9 ± 7.5 (fit over the other 12 attention runs); scored 39.7, 7.2 below, inside the band")
     assert study_tables.fmt_val_fit({**one, "value": 0.560}, "attention").endswith("9.1 above, outside the band")
     assert study_tables.val_fit_left_out(summary, family, "care-nll-s0", "test-hard", "r_cls") is None  # not a main run
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_correlation_matches_a_numpy_reference(seed):
-    rng = np.random.default_rng(seed)
-    x = rng.normal(size=11)
-    y = 0.5 * x + rng.normal(size=11)
-    c = study_stats.correlation(x, y)
-    rank = lambda v: np.argsort(np.argsort(v)).astype(float)  # noqa: E731 (no ties in continuous data)
-    assert c["n"] == 11
-    assert c["pearson"] == pytest.approx(np.corrcoef(x, y)[0, 1])
-    assert c["spearman"] == pytest.approx(np.corrcoef(rank(x), rank(y))[0, 1])
-    assert c["slope"] == pytest.approx(np.polyfit(x, y, 1)[0])
-    assert 0.0 < c["p"] <= 1.0
-    # 20,000 random relabellings: never 0, at least 1 / 20,001 even for a perfect fit
-    assert study_stats.correlation(x, 2 * x + 1)["p"] == pytest.approx(1 / 20001)
-
-
-def test_correlation_permutation_p_is_exact_for_few_runs():
-    # 4 runs in the same order: of the 24 relabellings only it and its reverse reach |r| = 1
-    c = study_stats.correlation([1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 9.0])
-    assert c["spearman"] == pytest.approx(1.0) and c["p"] == pytest.approx(2 / 24)
-    # ties share their average rank: ranks (1, 2.5, 2.5, 4) against (1, 2, 3, 4)
-    tied = study_stats.correlation([1.0, 2.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0])
-    assert tied["spearman"] == pytest.approx(np.corrcoef([1, 2.5, 2.5, 4], [1, 2, 3, 4])[0, 1])
-    assert study_stats.correlation([1.0, 2.0], [1.0, 2.0]) is None  # too few runs
-    assert study_stats.correlation([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None  # constant x
-    with pytest.raises(ValueError, match="3 x values but 2 y values"):
-        study_stats.correlation([1.0, 2.0, 3.0], [1.0, 2.0])
 
 
 @pytest.mark.parametrize("text, match", [
@@ -383,30 +340,6 @@ def test_the_committed_discussion_renders_against_the_committed_summary():
         pytest.skip("no committed summary or discussion")
     out = q.fill(study_results.DISCUSSION.read_text(), json.loads(study_results.SUMMARY.read_text()))
     assert "{{" not in out and "}}" not in out
-
-
-@pytest.mark.parametrize("df", [1, 2, 4, 9, 30])
-def test_t975_covers_95_percent_of_students_t(df):
-    """Against numpy's own Student t sampler, not the table the quantile comes from."""
-    x = np.random.default_rng(df).standard_t(df, 400_000)
-    assert np.mean(np.abs(x) <= study_stats.t975(df)) == pytest.approx(0.95, abs=0.002)
-
-
-def test_t975_rejects_zero_degrees_of_freedom():
-    with pytest.raises(ValueError, match="df must be >= 1"):
-        study_stats.t975(0)
-
-
-@pytest.mark.parametrize("k", [2, 4, 5])
-def test_prediction_interval_covers_one_more_draw_95_percent_of_the_time(k):
-    rng = np.random.default_rng(k)
-    draws = rng.normal(3.0, 2.0, (20_000, k + 1))
-    hits = 0
-    for row in draws:
-        lo, hi = study_stats.prediction_interval(row[:k])
-        hits += lo <= row[k] <= hi
-    assert hits / len(draws) == pytest.approx(0.95, abs=0.01)
-    assert study_stats.prediction_interval([1.0]) is None
 
 
 def test_an_ablation_is_placed_against_cares_seed_spread(summary):
