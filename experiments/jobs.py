@@ -1,10 +1,11 @@
 """The job runner of the experiments: child processes that a signal stops cleanly, one logged and
-timed command (`run_logged`), the wall-time record, done markers, and the pool that runs jobs on
-pinned cores. experiments/run_study.py and experiments/scaling.py define what their jobs are;
+timed command (`run_logged`), the wall-time record, done markers, the pool that runs jobs on
+pinned cores, and what the study and the scaling curve share (train.py commands, their relative
+cost, the shared dataset build). experiments/run_study.py and experiments/scaling.py define what their jobs are;
 everything about running them is here.
 
-A job is a function `fn(cores) -> message` that takes a core from the queue, runs its commands with
-`run_logged` and puts the core back. SIGTERM / SIGINT (`stop_on_signals`) pass SIGTERM on to the
+A job is a function `fn(core) -> message` that runs its commands with `run_logged` on the core
+`run_pool` lends it. SIGTERM / SIGINT (`stop_on_signals`) pass SIGTERM on to the
 running commands (train.py saves a checkpoint and exits 0, eval.py stops) and start nothing new; the
 jobs then fail, their wall time is recorded, and re-running the same command resumes them.
 """
@@ -25,6 +26,8 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+from care_jax.data.build import default_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -153,16 +156,24 @@ def apply_overrides(cfg, overrides) -> None:
 
 
 def run_pool(named: list, jobs: int, dry: bool) -> list[str]:
-    """Run every (name, fn) of `named`, fn(cores) -> message, on `jobs` worker slots (each pinned to
-    a core where taskset exists; fn takes its core from the queue and puts it back), in the given
+    """Run every (name, fn) of `named`, fn(core) -> message, on `jobs` worker slots (each pinned to
+    a core where taskset exists: a job takes a core from the pool and puts it back), in the given
     start order; print each result as it ends; the names of the failed ones."""
     cores: queue.Queue = queue.Queue()
     ncpu = os.cpu_count() or 1
     for i in range(max(1, jobs)):
         cores.put(i % ncpu if jobs <= ncpu else None)
+
+    def on_core(fn):
+        core = cores.get()
+        try:
+            return fn(core)
+        finally:
+            cores.put(core)
+
     failed, t0, todo = [], time.time(), list(named)
     with cf.ThreadPoolExecutor(1 if dry else max(1, jobs)) as ex:  # dry run: in order
-        futs = {ex.submit(fn, cores): name for name, fn in todo}
+        futs = {ex.submit(on_core, fn): name for name, fn in todo}
         for i, f in enumerate(cf.as_completed(futs), 1):
             try:
                 msg = f.result()
@@ -173,13 +184,22 @@ def run_pool(named: list, jobs: int, dry: bool) -> list[str]:
     return failed
 
 
-def on_core(cores: queue.Queue, fn):
-    """fn(core) with a core taken from `cores` and put back after."""
-    core = cores.get()
-    try:
-        return fn(core)
-    finally:
-        cores.put(core)
+def train_cost(steps: int, width: int) -> float:
+    """Relative cost of a training run: steps x (width / 32)^1.25 (width 64 measured ~2.4x width 32
+    per step on the scaling curve)."""
+    return steps * (width / 32) ** 1.25
+
+
+def train_cmd(config_spec: str, workdir: Path, seed: int, overrides) -> list[str]:
+    """The train.py command of one run: the config, its seed (model and data order), the overrides."""
+    return [PY, "train.py", f"--config={config_spec}", f"--workdir={workdir}", "--noprogress", f"--config.seed={seed}",
+            f"--config.data.shuffle_seed={seed}"] + [f"--config.{o}" for o in overrides]
+
+
+def build_dataset(cfg) -> None:
+    """The shared dataset of `cfg`, once, with every core (parallel training runs would race to build it)."""
+    cfg.data.workers = max(1, os.cpu_count() or 1)
+    print(f"dataset: {default_dataset(cfg)}", flush=True)
 
 
 def int_list(text: str) -> tuple:

@@ -47,7 +47,6 @@ import sys
 import time
 from pathlib import Path
 
-from care_jax.data.build import default_dataset
 from care_jax.presets import default_config
 from experiments import jobs, study_archive
 from experiments import study as study_lib
@@ -72,9 +71,7 @@ def check_overrides(overrides, what: str) -> None:
 
 
 def train_cmd(study: study_lib.Study, runs: Path, run: study_lib.Run) -> list[str]:
-    cmd = [PY, "train.py", f"--config={study.config_spec(run.variant)}", f"--workdir={run.workdir(runs)}",
-           "--noprogress", f"--config.seed={run.seed}", f"--config.data.shuffle_seed={run.seed}"]
-    return cmd + [f"--config.{o}" for o in study.overrides + run.overrides]
+    return jobs.train_cmd(study.config_spec(run.variant), run.workdir(runs), run.seed, study.overrides + run.overrides)
 
 
 def eval_cmd(study: study_lib.Study, runs: Path, ev: study_lib.Eval, real: list[str]) -> list[str]:
@@ -154,13 +151,13 @@ def status_total(study: study_lib.Study, runs: Path, todo: list, medians: dict, 
 
 
 def job_cost(study: study_lib.Study, runs: Path, job: Job) -> float:
-    """Relative cost of what is left of a job: a pending training counts steps x (width / 32)^1.25
-    (as the scaling curve's train_cost) and outweighs any evaluation, so that jobs that still train
-    tie with each other (and keep the seed-major order); otherwise a fixed share per evaluation
-    (the reference job's counts once per planner) and per tail-risk simulation."""
+    """Relative cost of what is left of a job: a pending training counts jobs.train_cost (as the
+    scaling curve's points) and outweighs any evaluation, so that jobs that still train tie with
+    each other (and keep the seed-major order); otherwise a fixed share per evaluation (the
+    reference job's counts once per planner) and per tail-risk simulation."""
     if job.run is not None and not train_done(runs, job.run):
         cfg = run_config(study, job.run)
-        return cfg.train.num_steps * (cfg.model.dim / 32) ** 1.25
+        return jobs.train_cost(cfg.train.num_steps, cfg.model.dim)
     per_planner = 1 if job.run is not None else len(study_lib.REFERENCE_PLANNERS)
     left = sum(not eval_done(runs, e) for e in job.evals) * per_planner + 0.3 * sum(
         not tail_done(runs, t) for t in job.tails
@@ -305,12 +302,8 @@ def run_jobs(study, runs: Path, todo: list, real: list[str], env: dict, slots: i
              archive: Path | None = None, budget: Budget | None = None) -> list[str]:
     """Every job of `todo` on `slots` pinned slots (jobs.run_pool), each saved into `archive` when it
     completes, none started that `budget` refuses; the names of the failed ones."""
-    def run_one(j):
-        return lambda cores: jobs.on_core(
-            cores, lambda core: job(study, runs, j, real, env, core, dry, archive, budget)
-        )
-
-    return jobs.run_pool([(j.name, run_one(j)) for j in todo], slots, dry)
+    return jobs.run_pool([(j.name, lambda core, j=j: job(study, runs, j, real, env, core, dry, archive, budget))
+                          for j in todo], slots, dry)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -362,9 +355,7 @@ def merge_study(runs: Path, study: study_lib.Study) -> study_lib.Study:
 
 def build_dataset(study: study_lib.Study) -> None:
     """The shared dataset, once, with every core (parallel training runs would race to build it)."""
-    cfg = run_config(study, study_lib.main_runs(study)[0])
-    cfg.data.workers = max(1, os.cpu_count() or 1)
-    print(f"dataset: {default_dataset(cfg)}", flush=True)
+    jobs.build_dataset(run_config(study, study_lib.main_runs(study)[0]))
 
 
 def main(argv=None) -> int:

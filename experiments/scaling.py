@@ -37,17 +37,15 @@ import time
 from pathlib import Path
 
 from care_jax import config_util, inference
-from care_jax.data.build import default_dataset
 from care_jax.evaluation.runner import MODES
 from experiments import jobs
-from experiments.study import REFERENCE, REFERENCE_PLANNERS
+from experiments.study import REFERENCE, REFERENCE_PLANNERS, SCENE_SECTIONS
 
 PY = jobs.PY
 ROOT = jobs.ROOT
 RUNS_DIR = ROOT / "experiments" / "runs" / "scaling"
 SPLIT = "test-random"
 TRAINED = "SCALING_DONE"  # marks a point whose training reached its last step
-SCENE_SECTIONS = ("world", "synthetic", "sim")  # --set may not change these (see curve_from_args)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,12 +106,6 @@ def points(curve: Curve) -> list[Point]:
     return [Point(w, s, curve) for s in sorted(curve.steps) for w in curve.widths]
 
 
-def train_cost(p: Point) -> float:
-    """Relative cost of training a point: steps x width^1.25 (width 64 measured ~2.4x width 32 per
-    step, see the module docstring)."""
-    return p.steps * (p.width / 32) ** 1.25
-
-
 def schedule(runs: Path, todo: list, slots: int) -> list:
     """Start order. One slot keeps the order of `todo`; with several slots the longest training
     starts first (longest-processing-time order), so that the largest point does not start last and
@@ -122,7 +114,7 @@ def schedule(runs: Path, todo: list, slots: int) -> list:
         return list(todo)
 
     def cost(p):
-        return 0.0 if p is None or train_done(runs, p) else train_cost(p)
+        return 0.0 if p is None or train_done(runs, p) else jobs.train_cost(p.steps, p.width)
 
     return sorted(todo, key=lambda p: -cost(p))  # stable: equal costs keep their order
 
@@ -141,10 +133,7 @@ def eval_out(runs: Path, name: str) -> Path:
 
 
 def train_cmd(runs: Path, p: Point) -> list[str]:
-    c = p.curve
-    cmd = [PY, "train.py", f"--config={c.config_spec}", f"--workdir={workdir(runs, p)}", "--noprogress",
-           f"--config.seed={c.seed}", f"--config.data.shuffle_seed={c.seed}"]
-    return cmd + [f"--config.{o}" for o in p.overrides()]
+    return jobs.train_cmd(p.curve.config_spec, workdir(runs, p), p.curve.seed, p.overrides())
 
 
 def eval_cmd(runs: Path, curve: Curve, p: Point | None) -> list[str]:
@@ -186,12 +175,11 @@ def job(runs: Path, curve: Curve, p: Point | None, env: dict, core, dry: bool) -
 
 
 def build_dataset(curve: Curve) -> None:
-    """The shared dataset, once, with every core (parallel training runs would race to build it).
-    Every override goes into the config: features / synthetic / data fields change the data."""
+    """The shared dataset. Every override goes into the config: features / synthetic / data fields
+    change the data."""
     cfg = config_util.load_config(curve.config_spec)
     jobs.apply_overrides(cfg, curve.data_overrides() + curve.overrides)
-    cfg.data.workers = max(1, os.cpu_count() or 1)
-    print(f"dataset: {default_dataset(cfg)}", flush=True)
+    jobs.build_dataset(cfg)
 
 
 def parse_args(argv=None):
@@ -234,10 +222,8 @@ def merge_curve(runs: Path, curve: Curve) -> Curve:
 
 def run_jobs(runs: Path, curve: Curve, todo: list, env: dict, slots: int, dry: bool) -> list[str]:
     """Every point of `todo` (None = the reference planners) through `job`; the names of the failed ones."""
-    def run_one(p):
-        return lambda cores: jobs.on_core(cores, lambda core: job(runs, curve, p, env, core, dry))
-
-    return jobs.run_pool([(p.name if p else REFERENCE, run_one(p)) for p in todo], slots, dry)
+    return jobs.run_pool([(p.name if p else REFERENCE, lambda core, p=p: job(runs, curve, p, env, core, dry))
+                          for p in todo], slots, dry)
 
 
 def main(argv=None) -> int:
