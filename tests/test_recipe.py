@@ -118,3 +118,17 @@ def test_docs_quote_the_committed_execution_rules():
     for m, word in (("nr_cls", "NR-CLS"), ("r_cls", "R-CLS")):
         assert (f"{word} {mean['consensus', m]:.1f} and {mean['mean', m]:.1f} against {mean['logit', m]:.1f}"
                 in doc.replace("(consensus) and", "and").replace(" (mean) against", " against")), m
+
+
+def test_confirm_scores_every_run_beside_the_references_on_every_split(tmp_path, monkeypatch):
+    calls = []
+    done = argparse.Namespace(returncode=0)
+    monkeypatch.setattr(recipe.subprocess, "run", lambda cmd, cwd: calls.append(cmd) or done)
+    args = argparse.Namespace(ckpt=[tmp_path / "a", tmp_path / "b"], planners="log_replay,rule_based", select=None,
+                              max_splits=None, out=tmp_path / "out")
+    assert recipe.confirm(args) == 0
+    cmd = calls[0]
+    splits = [cmd[i + 1] for i, c in enumerate(cmd) if c == "--split"]
+    assert splits[0] == "test-random" and splits[1].startswith("synthetic:317")  # the study's fresh split
+    assert [cmd[i + 1] for i, c in enumerate(cmd) if c == "--ckpt"] == [str(tmp_path / "a"), str(tmp_path / "b")]
+    assert cmd[cmd.index("--per-type") + 1] == "20" and "--select" not in cmd
