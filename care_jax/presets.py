@@ -150,18 +150,23 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 
 def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """The recipe of the shipped checkpoint (checkpoints/care/, issue 13): the study's 3-layer model
+    """The default recipe (configs/care.py) and that of the shipped checkpoints: the study's 3-layer model
     at width 32, 12,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
     1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), the body-circle
     risk geometry, and PlanTF's state dropout on MDCA's v / a / steer tokens (not in the paper:
     without it the planner keeps its current speed, docs/training.md). It is the scaling curve's
-    point w32-s12000 with `--set model.mdca_state_dropout=0.75` (tests/test_scaling.py checks the
-    two configs are equal): 55 min (3,275 s) of training on one CPU core of the 2-core machine, the other core busy
-    (NR-CLS 69.8 on test-random against 40.4 after 4,000 steps)."""
+    point w32-s12000 with `--set model.mdca_state_dropout=0.75`, and its best/ chosen by the
+    closed-loop validation score instead of the validation loss (tests/test_scaling.py checks the
+    two configs are equal up to the selection fields)."""
     c = apply_study(c)  # width 32, warm-up 50 and log every 50 come from there
     c.model.mdca_state_dropout = 0.75
     c.train.num_steps = 12000
-    c.train.eval_every = 1500
+    # best/ = the highest closed-loop validation score (val:10, 140 scenes of a seed range of their
+    # own) among 12 evaluations: the driving of neighbouring checkpoints swings by 10-20 points,
+    # and the validation loss does not track it (docs/training.md, "Model selection")
+    c.train.eval_every = 1000
+    c.train.cl_val_per_type = 10
+    c.train.best_metric = "cl_score"
     c.data.num_scenes = 8000
     c.data.frames_per_scene = 0
     c.data.min_future_steps = 10

@@ -51,11 +51,11 @@ SCREEN = ["train.num_steps=4000", "train.eval_every=1000", "train.cl_val_per_typ
 FULL = ["train.num_steps=12000", "train.eval_every=1000", "train.cl_val_per_type=10", "train.keep=12"]
 BUDGETS = {"screen": SCREEN, "full": FULL}
 RECIPES = {
-    # the shipped recipe with only the selection rule changed: best/ = the highest closed-loop
-    # validation score among the periodic checkpoints
+    # the earlier default with only the selection rule changed: best/ = the highest closed-loop
+    # validation score among the periodic checkpoints (the default since these runs)
     "select": ["train.best_metric=cl_score"],
-    # the shipped recipe (presets.apply_cpu) at the screening budget: best/ by the validation loss
-    "old": [],
+    # the recipe of the screen's time (presets.apply_cpu before selection by score): best/ by the validation loss
+    "old": ["train.best_metric=task"],
     # best/ by closed-loop validation, EMA, 10% warm-up, the classifier on full futures only, the
     # risk ramped in after the agent predictions have settled
     "new": ["train.best_metric=cl_score", "train.ema_decay=0.999", "train.warmup_steps=400",

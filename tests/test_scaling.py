@@ -304,4 +304,6 @@ def test_the_cpu_preset_is_the_curves_largest_point():
     point = scaling.Point(32, 12000, curve)
     cfg = variant_config("care", "study")
     jobs.apply_overrides(cfg, ("seed=0", "data.shuffle_seed=0") + point.overrides())
+    # the recipe's selection: best/ by the closed-loop validation score, evaluated every 1,000 steps
+    jobs.apply_overrides(cfg, ("train.eval_every=1000", "train.cl_val_per_type=10", "train.best_metric=cl_score"))
     assert cfg.to_dict() == variant_config("care", "cpu").to_dict()
