@@ -363,6 +363,60 @@ def confirm(args) -> int:
     return subprocess.run(cmd, cwd=ROOT).returncode
 
 
+SUMMARY_MODES = ("ols", "nr_cls", "r_cls")
+
+
+def summarize(args) -> int:
+    """Compact the confirm evaluations (eval.py metrics.json files, one per call) into
+    experiments/results/recipe/confirm.json: per planner, split and mode the mean score x 100, its
+    interval and the per-scenario scores (for the seed statistics), and per group of runs named
+    <recipe>-s<seed> the mean over seeds with a crossed seed x scenario interval and max - min."""
+    from care_jax.metrics import aggregate
+
+    planners: dict = {}
+    for f in args.metrics:
+        data = json.loads(Path(f).read_text())
+        for name, by_split in data["planners"].items():
+            for split, res in by_split.items():
+                ids = [r["id"] for r in res["per_scenario"]]
+                for mode in SUMMARY_MODES:
+                    if mode not in res["overall"]:
+                        continue
+                    entry = planners.setdefault(name, {}).setdefault(split, {})
+                    entry[mode] = {"score": 100 * res["overall"][mode]["score"],
+                                   "ci95": [100 * x for x in res["overall_ci95"][mode]["score"]],
+                                   "per_scenario": [round(100 * r[mode]["score"], 4) for r in res["per_scenario"]]}
+                    entry["ids"] = ids
+    groups: dict = {}
+    for name in planners:
+        if "-s" in name and name.rsplit("-s", 1)[1].isdigit():
+            groups.setdefault(name.rsplit("-s", 1)[0], []).append(name)
+    seeds = {}
+    for group, names in sorted(groups.items()):
+        names = sorted(names)
+        for split in planners[names[0]]:
+            for mode in SUMMARY_MODES:
+                if not all(mode in planners[n].get(split, {}) for n in names):
+                    continue
+                if len({tuple(planners[n][split]["ids"]) for n in names}) != 1:
+                    raise SystemExit(f"recipe.py summarize: {group} on {split}: the runs saw different scenarios")
+                d = np.asarray([planners[n][split][mode]["per_scenario"] for n in names])
+                per_seed = [planners[n][split][mode]["score"] for n in names]
+                seeds.setdefault(group, {}).setdefault(split, {})[mode] = {
+                    "seeds": names, "per_seed": per_seed, "mean": float(d.mean()),
+                    "ci95": aggregate.crossed_bootstrap(d) if len(names) > 1 else None,
+                    "max_minus_min": float(max(per_seed) - min(per_seed))}
+    out = {"how": "python -m experiments.recipe summarize " + " ".join(str(f) for f in args.metrics),
+           "planners": planners, "seed_groups": seeds}
+    ARCHIVE.mkdir(parents=True, exist_ok=True)
+    (ARCHIVE / "confirm.json").write_text(json.dumps(out, indent=None) + "\n")
+    for group, by_split in seeds.items():
+        for split, by_mode in by_split.items():
+            print(group, split, {m: (round(v["mean"], 1), [round(x, 1) for x in v["per_seed"]])
+                                 for m, v in by_mode.items()})
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -397,12 +451,14 @@ def main(argv=None) -> int:
     co.add_argument("--select", default=None, help="eval.py --select (default: eval.py's)")
     co.add_argument("--max-splits", type=int, default=None, help="only the first N splits")
     co.add_argument("--out", type=Path, default=ARCHIVE / "confirm")
+    su = sub.add_parser("summarize")
+    su.add_argument("metrics", nargs="+", type=Path, help="metrics.json files of confirm calls")
     args = ap.parse_args(argv)
     if args.cmd == "execution" and not args.rule:
         args.rule = ["logit", "consensus", "mean", "risk"]
     return {"run": run, "archive": archive, "table": table, "correlate": correlate,
             "restore": restore, "classifier": classifier, "execution": execution,
-            "confirm": confirm}[args.cmd](args)
+            "confirm": confirm, "summarize": summarize}[args.cmd](args)
 
 
 if __name__ == "__main__":

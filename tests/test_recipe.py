@@ -132,3 +132,33 @@ def test_confirm_scores_every_run_beside_the_references_on_every_split(tmp_path,
     assert splits[0] == "test-random" and splits[1].startswith("synthetic:317")  # the study's fresh split
     assert [cmd[i + 1] for i, c in enumerate(cmd) if c == "--ckpt"] == [str(tmp_path / "a"), str(tmp_path / "b")]
     assert cmd[cmd.index("--per-type") + 1] == "20" and "--select" not in cmd
+
+
+def _metrics(path, planners, n=4, seed=0):
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name in planners:
+        rows = [{"id": f"s{i}", "nr_cls": {"score": float(rng.uniform())}, "r_cls": {"score": float(rng.uniform())}}
+                for i in range(n)]
+        overall = {m: {"score": float(np.mean([r[m]["score"] for r in rows]))} for m in ("nr_cls", "r_cls")}
+        out[name] = {"test-random": {"per_scenario": rows, "overall": overall,
+                                     "overall_ci95": {m: {"score": [0.0, 1.0]} for m in overall}}}
+    path.write_text(json.dumps({"planners": out}))
+    return out
+
+
+def test_summarize_groups_seeds_and_reads_every_call(tmp_path, monkeypatch):
+    monkeypatch.setattr(recipe, "ARCHIVE", tmp_path / "archive")
+    a = _metrics(tmp_path / "a.json", ["select-s0", "select-s1", "rule_based"])
+    b = _metrics(tmp_path / "b.json", ["select-s2"], seed=1)
+    recipe.summarize(argparse.Namespace(metrics=[tmp_path / "a.json", tmp_path / "b.json"]))
+    res = json.loads((tmp_path / "archive" / "confirm.json").read_text())
+    g = res["seed_groups"]["select"]["test-random"]["nr_cls"]
+    per = [100 * np.mean([r["nr_cls"]["score"] for r in src[n]["test-random"]["per_scenario"]])
+           for src, n in ((a, "select-s0"), (a, "select-s1"), (b, "select-s2"))]
+    assert g["seeds"] == ["select-s0", "select-s1", "select-s2"] and "rule_based" not in res["seed_groups"]
+    np.testing.assert_allclose(g["per_seed"], per)
+    np.testing.assert_allclose(g["mean"], np.mean(per), atol=1e-3)  # per-scenario scores are rounded to 1e-4
+    assert g["max_minus_min"] == pytest.approx(max(per) - min(per))
+    assert g["ci95"][0] <= g["mean"] <= g["ci95"][1]
+    assert res["planners"]["rule_based"]["test-random"]["ids"] == ["s0", "s1", "s2", "s3"]
