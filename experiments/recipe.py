@@ -366,6 +366,35 @@ def confirm(args) -> int:
 SUMMARY_MODES = ("ols", "nr_cls", "r_cls")
 
 
+def split_title(split: str) -> str:
+    return Path(split).name if "/" in split else split
+
+
+def confirm_table(planners: dict, seeds: dict) -> str:
+    """confirm.md: OLS / NR-CLS / R-CLS (x 100) of every planner on every split, then each seed
+    group's mean with its crossed interval and max - min."""
+    splits = list(next(iter(planners.values())))
+    head = "| planner | " + " | ".join(f"{split_title(sp)} OLS / NR / R" for sp in splits) + " |"
+    lines = [head, "|---" * (len(splits) + 1) + "|"]
+
+    def cell(entry: dict) -> str:
+        return " / ".join(fmt(entry[m]["score"]) if m in entry else "-" for m in SUMMARY_MODES)
+
+    for name, by_split in planners.items():
+        lines.append(f"| {name} | " + " | ".join(cell(by_split.get(sp, {})) for sp in splits) + " |")
+    lines += ["", "| seed group | split | mode | per seed | mean [95% crossed interval] | max - min |",
+              "|---|---|---|---|---|---|"]
+    for group, by_split in seeds.items():
+        for sp, by_mode in by_split.items():
+            for m, v in by_mode.items():
+                ci = f" [{fmt(v['ci95'][0])}, {fmt(v['ci95'][1])}]" if v["ci95"] else ""
+                lines.append(f"| {group} | {split_title(sp)} | {m} | " + ", ".join(fmt(x) for x in v["per_seed"])
+                             + f" | {fmt(v['mean'])}{ci} | {fmt(v['max_minus_min'])} |")
+    return ("Confirmation of the recipe runs beside the reference planners (x 100), from "
+            "experiments/results/recipe/confirm.json (`python -m experiments.recipe summarize ...`).\n\n"
+            + "\n".join(lines) + "\n")
+
+
 def summarize(args) -> int:
     """Compact the confirm evaluations (eval.py metrics.json files, one per call) into
     experiments/results/recipe/confirm.json: per planner, split and mode the mean score x 100, its
@@ -410,6 +439,7 @@ def summarize(args) -> int:
            "planners": planners, "seed_groups": seeds}
     ARCHIVE.mkdir(parents=True, exist_ok=True)
     (ARCHIVE / "confirm.json").write_text(json.dumps(out, indent=None) + "\n")
+    (ARCHIVE / "confirm.md").write_text(confirm_table(planners, seeds))
     for group, by_split in seeds.items():
         for split, by_mode in by_split.items():
             print(group, split, {m: (round(v["mean"], 1), [round(x, 1) for x in v["per_seed"]])

@@ -162,3 +162,5 @@ def test_summarize_groups_seeds_and_reads_every_call(tmp_path, monkeypatch):
     assert g["max_minus_min"] == pytest.approx(max(per) - min(per))
     assert g["ci95"][0] <= g["mean"] <= g["ci95"][1]
     assert res["planners"]["rule_based"]["test-random"]["ids"] == ["s0", "s1", "s2", "s3"]
+    md = (tmp_path / "archive" / "confirm.md").read_text()
+    assert f"| select | test-random | nr_cls | {per[0]:.1f}, {per[1]:.1f}, {per[2]:.1f} |" in md
