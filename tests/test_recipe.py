@@ -164,3 +164,18 @@ def test_summarize_groups_seeds_and_reads_every_call(tmp_path, monkeypatch):
     assert res["planners"]["rule_based"]["test-random"]["ids"] == ["s0", "s1", "s2", "s3"]
     md = (tmp_path / "archive" / "confirm.md").read_text()
     assert f"| select | test-random | nr_cls | {per[0]:.1f}, {per[1]:.1f}, {per[2]:.1f} |" in md
+
+
+def test_docs_quote_the_committed_confirmation():
+    doc = " ".join((Path(recipe.ROOT) / "docs/training.md").read_text().split())
+    seeds = json.loads((recipe.ARCHIVE / "confirm.json").read_text())["seed_groups"]["select"]
+    for split, words in (("test-random", "test-random (280 scenarios) the three seeds score"),):
+        nr, r = seeds[split]["nr_cls"], seeds[split]["r_cls"]
+        assert words in doc
+        assert "NR-CLS " + ", ".join(f"{x:.1f}" for x in nr["per_seed"]) + f" (mean {nr['mean']:.1f}" in doc
+        for ci in (nr["ci95"], r["ci95"]):
+            assert f"[{ci[0]:.1f}, {ci[1]:.1f}]" in doc
+        assert "R-CLS " + ", ".join(f"{x:.1f}" for x in r["per_seed"]) + f" (mean {r['mean']:.1f}" in doc
+        assert f"seed spread is now {nr['max_minus_min']:.1f} (NR) and {r['max_minus_min']:.1f}" in doc
+    fresh = [k for k in seeds if k.startswith("synthetic:")][0]
+    assert f"NR-CLS {seeds[fresh]['nr_cls']['mean']:.1f}, R-CLS {seeds[fresh]['r_cls']['mean']:.1f}" in doc
