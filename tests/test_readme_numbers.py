@@ -105,3 +105,16 @@ def test_the_seed_spread_is_the_summarys(summary):
     assert nr["n_seeds"] == r["n_seeds"] == 5
     assert (f"over 5 seeds, CARE scores {study_tables.fmt(nr)} NR-CLS and {study_tables.fmt(r)} R-CLS on "
             f"test-random") in text
+
+
+def test_the_recipe_confirmation_is_the_committed_one():
+    """The 3-seed scores and the validation time the README quotes come from experiments/results/recipe/."""
+    text = prose()
+    seeds = json.loads((ROOT / "experiments/results/recipe/confirm.json").read_text())["seed_groups"]["select"]
+    nr, r = seeds["test-random"]["nr_cls"]["per_seed"], seeds["test-random"]["r_cls"]["per_seed"]
+    assert ("over 3 new seeds it scores NR-CLS " + ", ".join(f"{x:.1f}" for x in nr) + " and R-CLS "
+            + ", ".join(f"{x:.1f}" for x in r) + " on test-random") in text
+    log = (ROOT / "experiments/results/recipe/select-s0/metrics.jsonl").read_text()
+    rows = [json.loads(line) for line in log.split("\n") if line.strip()]
+    cl = [row["cl_seconds"] for row in rows if "cl_seconds" in row]
+    assert len(cl) == 12 and f"plus about {sum(cl) / 60:.0f} min for the 12 closed-loop validations" in text
