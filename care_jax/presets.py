@@ -150,14 +150,14 @@ def apply_study(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 
 def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """The default recipe (configs/care.py) and that of the shipped checkpoints: the study's 3-layer model
-    at width 32, 12,000 steps of 32 samples over 8,000 synthetic scenes with a training frame every
-    1 s from t = 2 s to 16 s (the late ones with a partly valid future, masked), the body-circle
-    risk geometry, and PlanTF's state dropout on MDCA's v / a / steer tokens (not in the paper:
-    without it the planner keeps its current speed, docs/training.md). It is the scaling curve's
-    point w32-s12000 with `--set model.mdca_state_dropout=0.75`, and its best/ chosen by the
-    closed-loop validation score instead of the validation loss (tests/test_scaling.py checks the
-    two configs are equal up to the selection fields)."""
+    """The default recipe (configs/care.py; the shipped checkpoints were trained by it with best/
+    by the validation loss): the study's 3-layer model at width 32, 12,000 steps of 32 samples
+    over 8,000 synthetic scenes with a training frame every 1 s from t = 2 s to 16 s (the late ones
+    with a partly valid future, masked), the body-circle risk geometry, and PlanTF's state dropout
+    on MDCA's v / a / steer tokens (not in the paper: without it the planner keeps its current
+    speed, docs/training.md). It is the scaling curve's point w32-s12000 with `--set
+    model.mdca_state_dropout=0.75`, and its best/ chosen by the closed-loop validation score
+    (tests/test_scaling.py checks the two configs are equal up to the selection fields)."""
     c = apply_study(c)  # width 32, warm-up 50 and log every 50 come from there
     c.model.mdca_state_dropout = 0.75
     c.train.num_steps = 12000
