@@ -37,6 +37,8 @@ import numpy as np
 from care_jax import inference
 from care_jax.data import build as data_build
 from care_jax.data.loader import Loader
+from care_jax.metrics import aggregate
+from experiments.study import FRESH_FIRST_SEED, real_split_dirs
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "experiments" / "runs" / "recipe"
@@ -113,9 +115,9 @@ def run(args) -> int:
 
 
 def latest_step(directory: Path) -> int | None:
-    """The newest complete orbax step folder (it holds the commit file orbax writes last)."""
-    steps = [int(p.name) for p in directory.glob("[0-9]*") if (p / "_CHECKPOINT_METADATA").is_file()]
-    return max(steps) if steps else None
+    """The newest complete orbax step folder (inference.latest_complete_step), None where there is none."""
+    step = inference.latest_complete_step(directory)
+    return step if step >= 0 else None
 
 
 def finished(wd: Path) -> bool:
@@ -348,8 +350,6 @@ def confirm(args) -> int:
     """One eval.py call: the runs' shipped checkpoints (best/) beside the reference planners on
     test-random (every scenario), the study's fresh split and the real ScenarioNet folders present
     here; OLS, NR-CLS and R-CLS. Writes <out>/metrics.json and report.md (commit them)."""
-    from experiments.study import FRESH_FIRST_SEED, real_split_dirs
-
     splits = ["test-random", f"synthetic:{FRESH_FIRST_SEED}:280", *real_split_dirs()][: args.max_splits]
     cmd = [sys.executable, str(ROOT / "eval.py"), "--per-type", "20", "--modes", "ols,nr_cls,r_cls",
            "--planner", args.planners, "--no-gif", "--out", str(args.out)]
@@ -400,8 +400,6 @@ def summarize(args) -> int:
     experiments/results/recipe/confirm.json: per planner, split and mode the mean score x 100, its
     interval and the per-scenario scores (for the seed statistics), and per group of runs named
     <recipe>-s<seed> the mean over seeds with a crossed seed x scenario interval and max - min."""
-    from care_jax.metrics import aggregate
-
     planners: dict = {}
     for f in args.metrics:
         data = json.loads(Path(f).read_text())
