@@ -151,10 +151,14 @@ def consensus_mode(traj_xy: jax.Array, logits: jax.Array) -> jax.Array:
     return jnp.argmin(expected, axis=-1)
 
 
+def mode_plan(out, k: jax.Array) -> jax.Array:
+    """[B, F, 3] plan of mode k [B] (best_plan with the choice made elsewhere)."""
+    return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
+
+
 def consensus_plan(out) -> jax.Array:
     """[B, F, 3] plan of the consensus mode (LearnedPlanner, select="consensus")."""
-    k = consensus_mode(out.trajectory[..., :2], out.logits)
-    return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
+    return mode_plan(out, consensus_mode(out.trajectory[..., :2], out.logits))
 
 
 def mean_plan(out) -> jax.Array:
@@ -168,8 +172,7 @@ def risk_aware_plan(out, inputs: datatypes.ModelInputs, risk_cfg) -> jax.Array:
     """[B, F, 3] plan of the mode argmin_k -log p_k + lambda_cvar r_k (eq. 13-15), r_k = tail risk
     of mode k against the predicted agents (as in training, care_jax.training.losses)."""
     r = risk_lib.plan_tail_risk(out.trajectory, out.agent_pred, inputs, risk_cfg)
-    k = risk_lib.risk_aware_mode(out.logits, r, risk_cfg.lambda_cvar)
-    return best_plan(out.replace(logits=jax.nn.one_hot(k, out.logits.shape[-1])))
+    return mode_plan(out, risk_lib.risk_aware_mode(out.logits, r, risk_cfg.lambda_cvar))
 
 
 # ----------------------------------------------------------------------------------------------
