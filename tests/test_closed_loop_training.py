@@ -248,6 +248,23 @@ def test_batches_are_training_seeds_at_covered_start_times():
     np.testing.assert_array_equal(b.worlds.ego.xy, again.worlds.ego.xy)
 
 
+def test_prefetched_batches_are_the_batches_of_their_index():
+    c = _cl_config()
+    plain, ahead = cl.WorldBatchSource(c, prefetch=0), cl.WorldBatchSource(c, prefetch=2)
+    try:
+        got = [next(ahead) for _ in range(3)]
+        ahead.set_state({"index": 1})  # a resume that goes back: the batches made ahead are dropped
+        got.append(next(ahead))
+        assert ahead.get_state() == {"index": 2}
+        for b, i in zip(got, (0, 1, 2, 1)):
+            want = plain.batch(i)
+            np.testing.assert_array_equal(b.t0, want.t0)
+            np.testing.assert_array_equal(b.worlds.ego.xy, want.worlds.ego.xy)
+    finally:
+        ahead.close()
+    assert ahead._pool is None and not ahead._ahead
+
+
 @pytest.mark.slow
 def test_a_preempted_run_resumes_exactly(trainers, tmp_path):
     c, tr, _ = trainers["bptt"]

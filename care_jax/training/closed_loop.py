@@ -16,6 +16,7 @@ ego states are the same numbers (tests/test_closed_loop_training.py checks it).
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 
@@ -321,10 +322,14 @@ def make_closed_loop_step(model, tx, config, augment: Callable | None = None):
 class WorldBatchSource:
     """Batches of synthetic training scenes (seeds [first_seed, first_seed + num_scenes), all below
     TRAIN_SEED_LIMIT) at a logged start time drawn uniformly from those whose horizon the log
-    covers. Batch i depends only on (data.shuffle_seed, i); the state is {'index': i}."""
+    covers. Batch i depends only on (data.shuffle_seed, i); the state is {'index': i}.
+
+    Iterating generates the next `prefetch` batches on a reader thread while the train step runs
+    (scene generation is NumPy, about a third of a closed-loop step on 2 cores if done in line);
+    the batches are the same numbers either way, since batch i is a function of i."""
 
     def __init__(self, config, batch_size: int | None = None, first_seed: int | None = None,
-                 num_scenes: int | None = None, seed: int | None = None):
+                 num_scenes: int | None = None, seed: int | None = None, prefetch: int = 2):
         self.config = config
         cfg = ClosedLoopConfig.from_config(config.closed_loop)
         self.horizon = cfg.horizon
@@ -334,6 +339,9 @@ class WorldBatchSource:
         self.seed = int(config.data.shuffle_seed) if seed is None else seed
         self.now = datatypes.WorldSizes.from_config(config.world).now
         self.index = 0
+        self.prefetch = max(int(prefetch), 0)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="cl-batches") if self.prefetch else None
+        self._ahead: dict[int, Future] = {}  # batch index -> its generation on the reader thread
 
     def scene(self, seed: int, u: float):
         """(world, t0): the scene of `seed` at the start time at fraction u of the admissible range."""
@@ -356,15 +364,34 @@ class WorldBatchSource:
         return self
 
     def __next__(self) -> ClosedLoopBatch:
-        b = self.batch(self.index)
+        i = self.index
+        fut = self._ahead.pop(i, None)
+        b = fut.result() if fut is not None else self.batch(i)
         self.index += 1
+        if self._pool is not None:
+            for j in range(i + 1, i + 1 + self.prefetch):
+                if j not in self._ahead:
+                    self._ahead[j] = self._pool.submit(self.batch, j)
         return b
 
     def get_state(self) -> dict:
         return {"index": int(self.index)}
 
     def set_state(self, state: dict) -> None:
+        self._drop_ahead()
         self.index = int(state["index"])
+
+    def _drop_ahead(self) -> None:
+        for fut in self._ahead.values():
+            fut.cancel()
+        self._ahead.clear()
+
+    def close(self) -> None:
+        """Stop the reader thread (train_and_evaluate calls this when the run ends)."""
+        self._drop_ahead()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
 
 # ----------------------------------------------------------------------------------------------
