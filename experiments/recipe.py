@@ -216,23 +216,6 @@ def table(args) -> int:
     return 0
 
 
-def spearman(a, b) -> float:
-    """Spearman rank correlation (average ranks for ties)."""
-    def ranks(x):
-        x = np.asarray(x, np.float64)
-        order = np.argsort(x, kind="stable")
-        r = np.empty(len(x))
-        r[order] = np.arange(len(x))
-        for v in np.unique(x):  # ties share their mean rank
-            r[x == v] = r[x == v].mean()
-        return r
-
-    ra, rb = ranks(a), ranks(b)
-    if ra.std() == 0 or rb.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(ra, rb)[0, 1])
-
-
 def correlate(args) -> int:
     """Score every kept periodic checkpoint of the runs on test-random (one eval.py call) and write
     experiments/results/recipe/checkpoint_test_<tag>.json with the rank correlation of each rule."""
@@ -260,8 +243,8 @@ def correlate(args) -> int:
     corr = {}
     for mode in ("test_nr_cls", "test_r_cls"):
         y = [p[mode] for p in points]
-        corr[mode] = {"val_task (lower is better, negated)": spearman([-p["val_task"] for p in points], y),
-                      "val_cl (closed-loop validation)": spearman([p["val_cl"] for p in points], y)}
+        corr[mode] = {"val_task (lower is better, negated)": aggregate.spearman([-p["val_task"] for p in points], y),
+                      "val_cl (closed-loop validation)": aggregate.spearman([p["val_cl"] for p in points], y)}
     result = {"how": f"every kept checkpoint of {args.runs_dir.name} scored on test-random, {args.per_type} per type, "
                      "NR-CLS and R-CLS x 100; Spearman over all (run, step) points",
               "points": points, "spearman": corr}

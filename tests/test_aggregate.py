@@ -73,3 +73,13 @@ def test_prediction_interval_covers_one_more_draw_95_percent_of_the_time(k):
         hits += lo <= row[k] <= hi
     assert hits / len(draws) == pytest.approx(0.95, abs=0.01)
     assert aggregate.prediction_interval([1.0]) is None
+
+
+def test_spearman_matches_the_rank_definition():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=20), rng.normal(size=20)
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    assert aggregate.spearman(a, b) == pytest.approx(np.corrcoef(ra, rb)[0, 1])
+    assert aggregate.spearman([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+    assert aggregate.spearman([1, 1, 2], [1, 1, 2]) == pytest.approx(1.0)  # ties share their mean rank
+    assert np.isnan(aggregate.spearman([1, 1, 1], [1, 2, 3]))

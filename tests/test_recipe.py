@@ -26,16 +26,6 @@ def test_run_summary_names_the_step_each_rule_ships():
     assert recipe.run_summary([{"step": 0, "split": "val", "task": 1.0}]) == {"steps": 0}
 
 
-def test_spearman_matches_the_rank_definition():
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(size=20), rng.normal(size=20)
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    assert recipe.spearman(a, b) == pytest.approx(np.corrcoef(ra, rb)[0, 1])
-    assert recipe.spearman([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
-    assert recipe.spearman([1, 1, 2], [1, 1, 2]) == pytest.approx(1.0)  # ties share their mean rank
-    assert np.isnan(recipe.spearman([1, 1, 1], [1, 2, 3]))
-
-
 def test_train_command_uses_the_screen_budget_the_recipe_and_the_seed(tmp_path):
     cmd = recipe.train_command("new", 3, tmp_path, ["train.num_steps=12000"])
     sets = [c for c in cmd if c.startswith("--config.")]

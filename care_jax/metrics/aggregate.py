@@ -172,6 +172,15 @@ def _pearson(x: np.ndarray, y: np.ndarray) -> float:
     return float((x * y).sum() / den) if den > 0 else float("nan")
 
 
+def spearman(x, y) -> float:
+    """Spearman's rank correlation of two equally long sequences (ties share their mean rank);
+    nan when either is constant."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) != len(y):
+        raise ValueError(f"spearman: {len(x)} x values but {len(y)} y values")
+    return _pearson(_ranks(x), _ranks(y))
+
+
 def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
     """Association of two per-run quantities: Pearson r, Spearman rho, the two-sided permutation
     p-value of r (the share of relabellings of y with |r| at least the observed one: every one of
@@ -196,4 +205,4 @@ def correlation(x, y, num: int = 20000, seed: int = 0) -> dict | None:
     # which counts the observed labelling too and so is never 0
     p = hits / len(perms) if exact else (hits + 1) / (num + 1)
     slope = float((xc * (y - y.mean())).sum() / (xc * xc).sum())
-    return {"n": len(x), "pearson": r, "spearman": _pearson(_ranks(x), _ranks(y)), "p": p, "slope": slope}
+    return {"n": len(x), "pearson": r, "spearman": spearman(x, y), "p": p, "slope": slope}
