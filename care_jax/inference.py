@@ -79,14 +79,21 @@ def load_planner(path: str | Path):
     """-> (config, model, params) from a run directory (best, else latest checkpoint) or a checkpoint
     directory; params are the EMA ones when the run kept them. Use as
     `model.apply({'params': params}, inputs, train=False)`."""
+    config, state = load_train_state(path)
+    params = jax.tree.map(jax.numpy.asarray, planner_params(state))
+    return config, build_model(config, map_groups=1), params
+
+
+def load_train_state(path: str | Path) -> tuple:
+    """-> (config, state) of the checkpoint load_planner reads: the whole restored TrainState as a
+    dict (params, ema_params, alm_lambda, ...), for runs that continue from it."""
     run_dir, mdir, step = resolve_checkpoint(path)
     config = read_config(run_dir)
     # The `state` item read directly: a read-only CheckpointManager would log three warnings on
     # every call (read_only=True -> save_interval_steps=0, create=False; "directory is read only").
     with ocp.StandardCheckpointer() as checkpointer:
         state = checkpointer.restore(mdir / str(step) / STATE_ITEM)
-    params = jax.tree.map(jax.numpy.asarray, planner_params(state))
-    return config, build_model(config, map_groups=1), params
+    return config, state
 
 
 def planner_params(state: dict):

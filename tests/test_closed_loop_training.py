@@ -199,9 +199,10 @@ def _cl_config(mode="bptt"):
 
 def test_config_section_validates_its_fields():
     with pytest.raises(ConfigError) as e:
-        cl.ClosedLoopConfig(grad_mode="reinforce", horizon=10, replan_every=3, risk_weight=-1.0, num_scenes=10 ** 7)
+        cl.ClosedLoopConfig(grad_mode="reinforce", horizon=10, replan_every=3, risk_weight=-1.0, num_scenes=10 ** 7,
+                            init_alm_lambda="yes")
     for part in ("closed_loop.grad_mode='reinforce'", "closed_loop.horizon=10: expected a multiple",
-                 "closed_loop.risk_weight=-1.0", "TRAIN_SEED_LIMIT"):
+                 "closed_loop.risk_weight=-1.0", "TRAIN_SEED_LIMIT", "closed_loop.init_alm_lambda='yes'"):
         assert part in str(e.value), part
     c = presets.variant_config("care", "closed_loop")
     assert c.closed_loop.enabled and c.closed_loop.init_from == "checkpoints/care"
@@ -297,6 +298,14 @@ def test_training_starts_from_init_from(trainers, tmp_path):
     for x, y in zip(jax.tree.leaves(jax.device_get(s.params)), jax.tree.leaves(jax.device_get(a["state"].params))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert int(s.step) == 0
+    # the ALM multiplier comes along (a fresh state would start it at 0 and release the constraint):
+    # the tiny run never violates the constraint, so a checkpoint with a multiplier is written here
+    mgr = ckpt.manager(tmp_path / "a" / ckpt.PERIODIC, 3)
+    ckpt.save(mgr, 5, a["state"].replace(alm_lambda=jnp.asarray(3.5, jnp.float32)), {"step": 5})
+    c2.closed_loop.init_from = str(tmp_path / "a" / ckpt.PERIODIC / "5")
+    assert float(cl.ClosedLoopTrainer(c2, 6, src.batch(0)).initial_state().alm_lambda) == 3.5
+    c2.closed_loop.init_alm_lambda = False
+    assert float(cl.ClosedLoopTrainer(c2, 6, src.batch(0)).initial_state().alm_lambda) == 0.0
     c2.closed_loop.init_from = str(tmp_path / "nope")
     with pytest.raises(FileNotFoundError, match="init_from"):
         cl.ClosedLoopTrainer(c2, 6, src.batch(0))

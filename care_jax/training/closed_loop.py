@@ -411,8 +411,10 @@ def _check_same_tree(got, want, where: str) -> None:
 
 class ClosedLoopTrainer(Trainer):
     """Trainer whose train step is the closed-loop one (batches: ClosedLoopBatch); evaluation is the
-    open-loop eval step on logged samples. Parameters start from closed_loop.init_from when given
-    (the EMA ones when that run kept them); the optimiser starts fresh."""
+    open-loop eval step on logged samples. From closed_loop.init_from, when given, come the
+    parameters (the EMA ones when that run kept them) and, with closed_loop.init_alm_lambda, the ALM
+    multiplier: the trained model sits on its attention constraint under that multiplier, and a
+    multiplier reset to 0 releases the constraint. The optimiser starts fresh."""
 
     def __init__(self, config, num_train: int, example_batch: ClosedLoopBatch, mesh=None):
         one = jax.tree.map(lambda x: np.asarray(x)[:1], example_batch)
@@ -424,13 +426,22 @@ class ClosedLoopTrainer(Trainer):
             if not path.exists():
                 raise FileNotFoundError(f"closed_loop.init_from={cfg.init_from!r} does not exist "
                                         f"(working directory {Path.cwd()})")
-            _, _, params = inference.load_planner(path)
-            params = jax.device_get(params)
+            _, state = inference.load_train_state(path)
+            params = jax.device_get(inference.planner_params(state))
             _check_same_tree(params, self._init_params, cfg.init_from)
             self._init_params = params
+            if cfg.init_alm_lambda:
+                self._init_alm_lambda = float(np.asarray(state.get("alm_lambda", 0.0)))
         raw = make_closed_loop_step(self.model, self.tx, config, augment_fn(config))
         self.train_step = jax.jit(lambda s, b: raw(s, b, self.lr_fn), in_shardings=(self.repl, self.data_sh),
                                   out_shardings=(self.repl, self.repl), donate_argnums=0)
+
+    _init_alm_lambda = 0.0
+
+    def initial_state(self):
+        state = super().initial_state()
+        lam = jax.device_put(jnp.asarray(self._init_alm_lambda, jnp.float32), self.repl)
+        return state.replace(alm_lambda=lam)
 
 
 def validation_batches(config) -> Callable:

@@ -34,6 +34,9 @@ class ClosedLoopConfig:
 
     enabled: bool = False  # train closed loop (care_jax.training.closed_loop.train) instead of open loop
     init_from: str = ""  # run or checkpoint directory whose parameters start the run ("" = random init)
+    # also take init_from's ALM multiplier (False: start it at 0, which releases the attention
+    # constraint the model was trained under)
+    init_alm_lambda: bool = True
     grad_mode: str = "bptt"  # bptt | stop_state
     horizon: int = 30  # simulated steps of 0.1 s per sample
     replan_every: int = 1  # steps between re-plans (the plan in between is tracked as held)
@@ -63,6 +66,7 @@ class ClosedLoopConfig:
             need(is_number(getattr(self, name)) and getattr(self, name) >= 0, name, "a finite number >= 0")
         need(is_number(self.drivable_delta) and self.drivable_delta > 0, "drivable_delta", "> 0 (m)")
         need(isinstance(self.init_from, str), "init_from", "a path string ('' = random init)")
+        need(isinstance(self.init_alm_lambda, bool), "init_alm_lambda", "True or False")
         for name in ("first_seed", "num_scenes", "val_scenes"):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 0, name, "an integer >= 0")
         need(self.num_scenes >= 1, "num_scenes", ">= 1")
