@@ -177,15 +177,20 @@ def apply_cpu(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 def apply_closed_loop(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """Closed-loop fine-tuning (care_jax.training.closed_loop, docs/closed_loop_training.md) of the
     CPU recipe's model: starts from checkpoints/care (care variant; others name their own
-    checkpoint with --config.closed_loop.init_from), 3 s horizons, 8 scenes a step, a short budget
-    at a tenth of the recipe's learning rate."""
+    checkpoint with --config.closed_loop.init_from), 8 scenes a step, a short budget. The horizon,
+    the weights and the learning rate are those of the fine-tuning run that scored best on the
+    closed-loop validation split: with the open-loop term at full weight and 3 s horizons the
+    validation score fell below the starting checkpoint's (docs/closed_loop_training.md)."""
     c.closed_loop.enabled = True
     if c.variant == "care":
         c.closed_loop.init_from = "checkpoints/care"
+    c.closed_loop.horizon = 50
+    c.closed_loop.open_loop_weight = 0.2
+    c.closed_loop.drivable_weight = 5.0
     c.train.batch_size = 8
     c.train.num_steps = 600
-    c.train.lr = 1e-4
-    c.train.min_lr = 1e-6
+    c.train.lr = 5e-5
+    c.train.min_lr = 1e-7
     c.train.warmup_steps = 20
     c.train.log_every = 10
     c.train.eval_every = 200
