@@ -70,3 +70,12 @@ def test_the_runs_that_keep_the_multiplier_start_from_the_checkpoints(run):
 def test_the_starting_checkpoints_validation_score_is_its_report():
     start = first(table1(RESULTS / "val_start_report.md")["care"]["val:10 NR-CLS"])
     assert f"val:10 NR-CLS {start:.2f}" in " ".join(DOC.split())
+
+
+def test_benchmarks_quote_the_committed_memory_rows():
+    rows_ = json.loads((ROOT / "bench/results/closed_loop_memory_h50.json").read_text())["rows"]
+    text = (ROOT / "BENCHMARKS.md").read_text()
+    for r in rows_:
+        cells = (f"| {r['rss_before_step_mib']} | {r['peak_rss_mib']} | {r['xla_temp_mib']} | {r['compile_s']} | "
+                 f"{r['step_s']} |")
+        assert cells in text, cells
