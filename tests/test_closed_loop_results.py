@@ -79,6 +79,9 @@ def test_benchmarks_quote_the_committed_memory_rows():
         cells = (f"| {r['rss_before_step_mib']} | {r['peak_rss_mib']} | {r['xla_temp_mib']} | {r['compile_s']} | "
                  f"{r['step_s']} |")
         assert cells in text, cells
+    on, off = (next(r for r in rows_ if r["remat"] == k) for k in ("on", "off"))
+    want = f"{on['xla_temp_mib']:.0f} MiB of buffers against {off['xla_temp_mib'] / 1024:.1f} GiB without"
+    assert want in " ".join(DOC.split()), want
 
 
 EVAL_REPORT = RESULTS / "eval_report.md"
