@@ -324,9 +324,9 @@ class WorldBatchSource:
     TRAIN_SEED_LIMIT) at a logged start time drawn uniformly from those whose horizon the log
     covers. Batch i depends only on (data.shuffle_seed, i); the state is {'index': i}.
 
-    Iterating generates the next `prefetch` batches on a reader thread while the train step runs
-    (scene generation is NumPy, about a third of a closed-loop step on 2 cores if done in line);
-    the batches are the same numbers either way, since batch i is a function of i."""
+    Iterating generates the next `prefetch` batches on a reader thread (scene generation is NumPy
+    on the host) while the train step runs; the batches are the same numbers either way, since
+    batch i is a function of i."""
 
     def __init__(self, config, batch_size: int | None = None, first_seed: int | None = None,
                  num_scenes: int | None = None, seed: int | None = None, prefetch: int = 2):
@@ -416,6 +416,8 @@ class ClosedLoopTrainer(Trainer):
     multiplier: the trained model sits on its attention constraint under that multiplier, and a
     multiplier reset to 0 releases the constraint. The optimiser starts fresh."""
 
+    _init_alm_lambda = 0.0  # the multiplier initial_state starts from
+
     def __init__(self, config, num_train: int, example_batch: ClosedLoopBatch, mesh=None):
         one = jax.tree.map(lambda x: np.asarray(x)[:1], example_batch)
         example = jax.device_get(jax.jit(lambda b: logged_inputs(b, config.features))(one))
@@ -435,8 +437,6 @@ class ClosedLoopTrainer(Trainer):
         raw = make_closed_loop_step(self.model, self.tx, config, augment_fn(config))
         self.train_step = jax.jit(lambda s, b: raw(s, b, self.lr_fn), in_shardings=(self.repl, self.data_sh),
                                   out_shardings=(self.repl, self.repl), donate_argnums=0)
-
-    _init_alm_lambda = 0.0
 
     def initial_state(self):
         state = super().initial_state()
