@@ -179,3 +179,9 @@ def test_the_offroad_shares_quoted_are_the_diagnoses():
     first_hit = {k: re.search(r"collision (\d+)% of all scenarios", (RESULTS / f"diagnose_{k}" / "diagnose.md")
                               .read_text())[1] for k in ("start", "tuned")}
     assert f"at-fault collision rises from {first_hit['start']}% to {first_hit['tuned']}%" in doc
+
+
+def test_the_ego_attention_stays_uniform_in_every_run():
+    values = {round(r["attn_entropy"], 4) for run in RUNS for r in rows(run) if r["split"] == "val"}
+    assert values == {1.7917}
+    assert "entropy 1.7917 in every fine-tuning run" in " ".join(DOC.split())
