@@ -1,5 +1,7 @@
 """Tiny configs and batches shared by the model/training tests (keep compile times small)."""
 
+from pathlib import Path
+
 import numpy as np
 
 from care_jax.datatypes import FeatureConfig
@@ -47,3 +49,15 @@ def fast_compile():
     jax.config.update("jax_disable_most_optimizations", True)
     yield
     jax.config.update("jax_disable_most_optimizations", old)
+
+
+def report_table1(path) -> dict:
+    """{planner: {column: cell}} of Table 1 of an eval.py report.md."""
+    section = Path(path).read_text().split("## Table 1", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("|")]
+    head = [c.strip() for c in rows[0].strip("|").split("|")]
+    out = {}
+    for row in rows[2:]:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        out[cells[0]] = dict(zip(head[1:], cells[1:]))
+    return out

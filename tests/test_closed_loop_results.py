@@ -7,6 +7,9 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers import report_table1 as table1
+
+from experiments import recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "experiments" / "results" / "closed_loop"
@@ -15,16 +18,12 @@ RUNS = sorted(p for p in (RESULTS / "runs").iterdir() if (p / "metrics.jsonl").i
 
 
 def rows(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    return recipe.read_rows(run)
 
 
-def table1(path: Path) -> dict:
-    """{planner: {column: cell}} of Table 1 of an eval.py report.md."""
-    section = path.read_text().split("## Table 1", 1)[1].split("\n## ", 1)[0]
-    lines = [line for line in section.splitlines() if line.startswith("|")]
-    head = [c.strip() for c in lines[0].strip("|").split("|")]
-    return {cells[0]: dict(zip(head[1:], cells[1:]))
-            for cells in ([c.strip() for c in row.strip("|").split("|")] for row in lines[2:])}
+def val_scores(run: Path) -> dict:
+    """{step: closed-loop validation score} of a run's log."""
+    return {r["step"]: r["cl_score"] for r in rows(run) if r["split"] == "val" and "cl_score" in r}
 
 
 def first(cell: str) -> float:
@@ -41,14 +40,12 @@ def doc_row(name: str) -> str:
 def test_every_committed_run_has_its_validation_scores_in_the_docs():
     assert len(RUNS) >= 3
     for run in RUNS:
-        val = [r for r in rows(run) if r["split"] == "val" and "cl_score" in r]
-        steps = json.loads((run / "config.json").read_text())["train"]["num_steps"]
-        by_step = {r["step"]: r["cl_score"] for r in val}
-        cells = " / ".join(f"{by_step[s]:.1f}" if s in by_step else "-" for s in range(200, steps + 1, 200))
-        row = doc_row(run.name)
-        assert cells in row, (run.name, cells)
         cfg = json.loads((run / "config.json").read_text())
         cl, tr = cfg["closed_loop"], cfg["train"]
+        by_step = val_scores(run)
+        cells = " / ".join(f"{by_step[s]:.1f}" if s in by_step else "-" for s in range(200, tr["num_steps"] + 1, 200))
+        row = doc_row(run.name)
+        assert cells in row, (run.name, cells)
         settings = (f" | {cl['horizon']} | {cl['open_loop_weight']:.1f} | {cl['drivable_weight']:.1f} | "
                     f"{tr['lr']:.0e} | ")
         assert settings in row and f"| {cl['grad_mode']}" in row, (run.name, settings)
@@ -127,12 +124,10 @@ def test_the_before_after_table_is_the_eval_report():
 def test_the_shipped_fine_tuned_checkpoint_is_the_evaluated_run():
     manifest = json.loads((ROOT / "checkpoints/care-cl/MANIFEST.json").read_text())
     assert Path(manifest["source"]).name == TUNED and manifest["from"] == "best"
-    val = [r for r in rows(RESULTS / "runs" / TUNED) if r["split"] == "val" and "cl_score" in r]
-    best = max(val, key=lambda r: r["cl_score"])
-    assert manifest["step"] == best["step"]
+    val = val_scores(RESULTS / "runs" / TUNED)
+    assert manifest["step"] == max(val, key=val.get)
     # the run the validation score picks among every committed fine-tuning run
-    bests = {run.name: max(r["cl_score"] for r in rows(run) if r["split"] == "val" and "cl_score" in r)
-             for run in RUNS}
+    bests = {run.name: max(val_scores(run).values()) for run in RUNS}
     assert max(bests, key=bests.get) == TUNED
 
 

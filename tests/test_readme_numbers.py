@@ -8,6 +8,7 @@ import statistics
 from pathlib import Path
 
 import pytest
+from helpers import report_table1
 
 from experiments import study_stats, study_tables
 
@@ -25,18 +26,6 @@ SHIPPED_ROWS = {"CARE (`checkpoints/care`)": "w32-s12000", "Rule-based (PDM-Clos
 def prose() -> str:
     """The README without its code blocks, lines joined (numbers in a sentence may wrap)."""
     return " ".join(re.sub(r"```.*?```", "", README, flags=re.S).split())
-
-
-def report_table1(path: Path) -> dict:
-    """{planner: {column: cell}} of Table 1 of an eval.py report.md."""
-    section = path.read_text().split("## Table 1", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in section.splitlines() if line.startswith("|")]
-    head = [c.strip() for c in rows[0].strip("|").split("|")]
-    out = {}
-    for row in rows[2:]:
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        out[cells[0]] = dict(zip(head[1:], cells[1:]))
-    return out
 
 
 def one_decimal(cell: str, interval: bool) -> str:
