@@ -1,5 +1,5 @@
 """The numbers docs/closed_loop_training.md quotes from the fine-tuning runs are those of the
-committed files: each run's validation scores (experiments/results/closed_loop/runs/*/metrics.jsonl),
+committed files: each run's validation scores (experiments/results/closed_loop/fine_tuning/*/metrics.jsonl),
 the starting checkpoint's validation report, and the before/after evaluation report."""
 
 import json
@@ -14,7 +14,7 @@ from experiments import recipe
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "experiments" / "results" / "closed_loop"
 DOC = (ROOT / "docs" / "closed_loop_training.md").read_text()
-RUNS = sorted(p for p in (RESULTS / "runs").iterdir() if (p / "metrics.jsonl").is_file())
+RUNS = sorted(p for p in (RESULTS / "fine_tuning").iterdir() if (p / "metrics.jsonl").is_file())
 
 
 def rows(run: Path) -> list[dict]:
@@ -124,7 +124,7 @@ def test_the_before_after_table_is_the_eval_report():
 def test_the_shipped_fine_tuned_checkpoint_is_the_evaluated_run():
     manifest = json.loads((ROOT / "checkpoints/care-cl/MANIFEST.json").read_text())
     assert Path(manifest["source"]).name == TUNED and manifest["from"] == "best"
-    val = val_scores(RESULTS / "runs" / TUNED)
+    val = val_scores(RESULTS / "fine_tuning" / TUNED)
     assert manifest["step"] == max(val, key=val.get)
     # the run the validation score picks among every committed fine-tuning run
     bests = {run.name: max(val_scores(run).values()) for run in RUNS}
